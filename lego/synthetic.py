@@ -147,6 +147,12 @@ def build_head_mesh(grid: HeadGrid = HeadGrid()) -> tuple[np.ndarray, np.ndarray
 
     cols, rows = grid.columns, grid.upper_rows + grid.lower_rows
     ring = np.arange(rows)[:, None] * cols + np.arange(cols)[None, :] + 1  # (rows, cols)
+    # Grazing rays can round differently on the two sides: copy the +x half's mirror image.
+    mirror = (cols - np.arange(cols)) % cols
+    right = np.arange(cols) > cols // 2
+    verts[ring[:, right]] = verts[ring[:, mirror[right]]] * np.array([-1.0, 1.0, 1.0])
+    verts[ring[:, [0, cols // 2]], 0] = 0.0
+    verts[0, 0] = 0.0
     nxt = np.roll(ring, -1, axis=1)
     cap = np.stack([np.zeros(cols, int), ring[0], nxt[0]], 1)
     a_, b_, c_, e_ = ring[:-1], nxt[:-1], ring[1:], nxt[1:]
@@ -344,7 +350,7 @@ def _pose_correctives(p: np.ndarray, weights: np.ndarray) -> np.ndarray:
     under_chin = jaw_w * _gauss(p, (0, -0.1, 0.05), 0.02)
     pd[:, :, 9 * 1 + 3 * 2 + 1] = under_chin[:, None] * [0, 0.0, 0.004]
     pd[:, :, 9 * 1 + 3 * 1 + 1] = under_chin[:, None] * [0, 0.003, 0.0]
-    neck_w = weights[:, 1] * _gauss(p, (0, -0.09, -0.02), 0.04)
+    neck_w = weights[:, 1] * _bump(p, (0, -0.1, -0.02), 0.05)
     pd[:, :, 9 * 0 + 3 * 0 + 2] = neck_w[:, None] * np.stack([np.sign(p[:, 0]) * 0.003, 0 * p[:, 0], 0 * p[:, 0]], 1)
     return pd
 

@@ -1,0 +1,125 @@
+"""The ``lego`` command.
+
+    lego build-data [--out DIR]     regenerate data/synthetic/ (bit-identical)
+    lego demo --out DIR             pictures, meshes and a summary of the model
+
+Every command writes into a staging folder and moves it into place only when
+it succeeds, so a failure leaves nothing half-written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def build_data(out: Path | None = None) -> list[Path]:
+    """Write the shipped synthetic data into ``out`` (default ``data/synthetic``)."""
+    from lego.synthetic import build_tiny_head, tiny_head_path
+
+    target = tiny_head_path() if out is None else Path(out) / "tiny_head.npz"
+    model = build_tiny_head()
+    model.save(target)
+    return [target]
+
+
+def demo(out: Path, *, n_faces: int = 6, seed: int = 0, size: int = 256) -> dict:
+    """The main job on the embedded model: renders, OBJ meshes and ``summary.json``.
+
+    Writes ``out/`` atomically: identities and expressions grids, the remeshed
+    template topologies (checkerboard + wireframe), and every mesh as OBJ.
+    """
+    from lego import seed_everything
+    from lego.mesh import remesh_template, save_mesh
+    from lego.synthetic import load_tiny_head
+    from lego.utils import atomic_dir
+    from lego.viz import gl_available, image_grid, render_mesh, save_png
+
+    start = time.perf_counter()
+    generator = seed_everything(seed)
+    model = load_tiny_head()
+    faces = model.faces.numpy()
+    summary: dict = {
+        "model": model.name, "vertices": model.n_verts, "faces": int(faces.shape[0]),
+        "identity_components": model.n_shape, "expression_components": model.n_expr,
+        "joints": model.n_joints, "renderer": "pyrender" if gl_available() else "matplotlib",
+        "seed": seed, "files": [],
+    }
+    with atomic_dir(out) as stage:
+        def write_mesh(name: str, verts: np.ndarray, f: np.ndarray) -> None:
+            save_mesh(stage / f"{name}.obj", verts, f)
+            summary["files"].append(f"{name}.obj")
+
+        def write_png(name: str, image: np.ndarray) -> None:
+            save_png(stage / f"{name}.png", image)
+            summary["files"].append(f"{name}.png")
+
+        write_mesh("template", model.v_template.numpy(), faces)
+        write_png("template", image_grid([render_mesh(model.v_template, faces, size=size, azimuth=a)
+                                          for a in (0, 30, 90)], ncols=3, labels=["front", "3/4", "profile"]))
+        with torch.no_grad():
+            beta, _ = model.sample_coefficients(n_faces, generator=generator)
+            identities = model(beta).numpy()
+            psi = torch.zeros(n_faces, model.n_expr)
+            for i in range(n_faces):
+                psi[i, i % model.n_expr] = 2.0
+            expressions = model(None, psi).numpy()
+            jaw = torch.zeros(1, 3 * model.n_joints)
+            jaw[0, 6] = 0.35
+            jaw_open = model(None, None, jaw).numpy()[0]
+        for i in range(n_faces):
+            write_mesh(f"identity_{i}", identities[i], faces)
+            write_mesh(f"expression_{i}", expressions[i], faces)
+        write_mesh("jaw_open", jaw_open, faces)
+        names = model.component_names.get("expression", [f"psi{i}" for i in range(model.n_expr)])
+        write_png("identities", image_grid([render_mesh(v, faces, size=size, azimuth=20) for v in identities],
+                                           ncols=3, labels=[f"identity {i}" for i in range(n_faces)]))
+        write_png("expressions", image_grid([render_mesh(v, faces, size=size, azimuth=20) for v in expressions]
+                                            + [render_mesh(jaw_open, faces, size=size, azimuth=20)], ncols=4,
+                                            labels=[names[i % model.n_expr] for i in range(n_faces)] + ["jaw pose"]))
+        tiles, labels, remeshed = [], [], {}
+        for kind in ("original", "loop1", "loop2", "simplified"):
+            verts, f, _, _ = remesh_template(model.v_template.numpy(), faces, kind)
+            write_mesh(f"topology_{kind}", verts, f)
+            remeshed[kind] = {"vertices": int(len(verts)), "faces": int(len(f))}
+            tiles.append(render_mesh(verts, f, size=size, azimuth=25, checkerboard=True, wireframe=True))
+            labels.append(f"{kind}: {len(verts)} v")
+        write_png("topologies", image_grid(tiles, ncols=4, labels=labels))
+        summary["topologies"] = remeshed
+        summary["seconds"] = round(time.perf_counter() - start, 2)
+        (stage / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="lego", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("build-data", help="regenerate data/synthetic/ (bit-identical)")
+    p.add_argument("--out", type=Path, default=None, help="folder to write into (default: data/synthetic)")
+    p = sub.add_parser("demo", help="run the demo on the embedded synthetic model")
+    p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (replaced atomically)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", type=int, default=256, help="picture size in pixels")
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "build-data":
+            for path in build_data(args.out):
+                print(f"wrote {path}")
+        elif args.command == "demo":
+            summary = demo(args.out, seed=args.seed, size=args.size)
+            print(f"wrote {len(summary['files'])} files and summary.json to {args.out} "
+                  f"in {summary['seconds']} s ({summary['vertices']} vertices, renderer {summary['renderer']})")
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"lego {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
