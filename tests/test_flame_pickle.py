@@ -574,3 +574,24 @@ def test_flame_arrays_rejects_too_many_components(small_model: dict[str, Any]) -
     assert flame_arrays(small_model, n_expr=50)["shapedirs"].shape == (N_SMALL, 3, 350)
     with pytest.raises(ValueError, match="missing keys"):
         flame_arrays({"v_template": np.zeros((3, 3))})
+
+
+def test_morphable_model_from_flame_real_size(real_size: tuple[Path, dict[str, Any], float]) -> None:
+    """The public entry point: a FLAME-layout pickle becomes a working MorphableModel."""
+    import torch
+
+    from lego.morphable import MorphableModel
+
+    path, model, _ = real_size
+    flame = MorphableModel.from_flame(path, n_shape=300, n_expr=100)
+    assert (flame.n_verts, flame.faces.shape[0], flame.n_shape, flame.n_expr) == (N_VERTS, N_FACES, 300, 100)
+    assert np.allclose(flame.expression_dirs[:, :, 0].numpy(), model["shapedirs"][:, :, 300], atol=1e-5)
+    assert flame.parents == [-1, 0, 1, 1, 1]
+    beta = torch.zeros(2, 300)
+    beta[0, 0] = 1.0
+    out = flame(beta, torch.zeros(2, 100), torch.zeros(2, 15))
+    assert out.shape == (2, N_VERTS, 3)
+    expected = model["v_template"] + model["shapedirs"][:, :, 0]
+    assert np.allclose(out[0].numpy(), expected, atol=1e-4)
+    small = MorphableModel.from_flame(path, n_shape=50, n_expr=20)
+    assert small.shapedirs.shape == (N_VERTS, 3, 70)

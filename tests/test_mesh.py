@@ -14,45 +14,6 @@ from lego.sampling import SurfaceSamples
 # -- real meshes ------------------------------------------------------------
 
 
-def _open_sphere() -> tuple[np.ndarray, np.ndarray]:
-    """An icosphere with its bottom cap removed: open, with a boundary, like the head."""
-    s = trimesh.creation.icosphere(subdivisions=3)
-    keep = (s.vertices[s.faces][:, :, 2] > -0.7).all(axis=1)
-    sub = trimesh.Trimesh(s.vertices, s.faces[keep], process=False)
-    sub.remove_unreferenced_vertices()
-    return np.asarray(sub.vertices), np.asarray(sub.faces, dtype=np.int64)
-
-
-def _head() -> tuple[np.ndarray, np.ndarray]:
-    """The project's synthetic head: the shipped file if built, else built here (slow)."""
-    from lego import synthetic
-
-    try:
-        head = synthetic.load_tiny_head()
-    except Exception:
-        head = synthetic.build_tiny_head()
-    v = head.v_template.detach().cpu().numpy().astype(np.float64)
-    f = head.faces.detach().cpu().numpy().astype(np.int64)
-    M.validate_mesh(v, f, require_faces=True)
-    return v, f
-
-
-@pytest.fixture(scope="module")
-def surface(request) -> tuple[np.ndarray, np.ndarray]:
-    """The synthetic head when ``lego.synthetic`` works, else an open sphere.
-
-    Cached on the pytest config so test_mesh and test_sampling build it once.
-    """
-    cached = getattr(request.config, "_lego_test_surface", None)
-    if cached is None:
-        try:
-            cached = _head()
-        except Exception:
-            cached = _open_sphere()
-        request.config._lego_test_surface = cached
-    return cached
-
-
 @pytest.fixture(scope="module")
 def sphere() -> trimesh.Trimesh:
     return trimesh.creation.icosphere(subdivisions=2)

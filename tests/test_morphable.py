@@ -9,12 +9,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from lego.morphable import MorphableModel, batch_rodrigues
-from lego.synthetic import build_tiny_head, load_tiny_head, tiny_head_path
-
-
-@pytest.fixture(scope="module")
-def head() -> MorphableModel:
-    return load_tiny_head()
+from lego.synthetic import build_tiny_head, tiny_head_path
 
 
 def test_shipped_model_is_regenerated_bit_identically(tmp_path):
