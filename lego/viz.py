@@ -7,8 +7,8 @@ Two backends draw the same picture with the same camera:
 
 * ``pyrender`` (OpenGL; headless through EGL, which ``lego/__init__`` selects when
   there is no display). Fast and smooth-shaded. One offscreen renderer is created
-  per image size and reused, because creating a GL context costs far more than a
-  render.
+  on first use and reused (resized per call), because creating a GL context costs
+  far more than a render.
 * ``matplotlib``: a painter's-algorithm rasteriser (depth-sorted 2D polygons on an
   Agg canvas) with per-face Lambert shading. Slower and flatter, but it needs no GL,
   so ``backend="auto"`` falls back to it when no context can be created.
@@ -26,7 +26,6 @@ import atexit
 import math
 import os
 import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
@@ -55,6 +54,8 @@ __all__ = [
     "show",
     "gl_available",
     "cylindrical_uv",
+    "camera_pose",
+    "vertex_normals",
 ]
 
 DEFAULT_COLOR = (0.75, 0.72, 0.68)
@@ -410,65 +411,82 @@ def _spheres(points: np.ndarray, radius: float, colors: np.ndarray) -> _Geom:
 # --------------------------------------------------------------------------- GL state
 
 _LOCK = threading.RLock()  # one GL context may only be current in one thread at a time
-_RENDERERS: "OrderedDict[int, Any]" = OrderedDict()
-_MAX_RENDERERS = 4
+_renderer: Any = None  # the one pyrender.OffscreenRenderer, resized per call
 _gl_error: str | None = None
 _gl_pid: int | None = None
 
 
 def _forked_reset() -> None:
-    # GL contexts do not survive fork(); a child must build its own and must not
-    # try to free the parent's (that would touch dead driver state).
-    global _gl_pid, _gl_error
+    # GL state does not survive fork(). A child of a process that already made a
+    # context must not use or free the parent's, and creating a fresh one there
+    # hangs with Mesa llvmpipe (its worker threads are gone), so such a child
+    # renders with matplotlib. Use the "spawn" start method to get GL in workers.
+    global _gl_pid, _gl_error, _renderer
     if _gl_pid is not None and _gl_pid != os.getpid():
-        _RENDERERS.clear()
-        _gl_error = None
+        if _renderer is not None:
+            _gl_error = "this process was forked from one holding a GL context"
+        _renderer = None
     _gl_pid = os.getpid()
 
 
+def _release_current(r: Any) -> None:
+    """Detach the EGL context from this thread so another thread can render.
+
+    pyrender's EGL ``make_uncurrent`` is a no-op, and EGL refuses to make a context
+    current in a second thread while the first still holds it (EGL_BAD_ACCESS).
+    """
+    dpy = getattr(getattr(r, "_platform", None), "_egl_display", None)
+    if dpy is not None:
+        from OpenGL.EGL import EGL_NO_CONTEXT, EGL_NO_SURFACE, eglMakeCurrent
+
+        eglMakeCurrent(dpy, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
+
+
 def _get_renderer(size: int) -> Any:
-    """The cached ``pyrender.OffscreenRenderer`` for ``size`` px; RuntimeError if no GL."""
-    global _gl_error
+    """The cached ``pyrender.OffscreenRenderer``, set to ``size`` px; RuntimeError if no GL.
+
+    One renderer serves every size: its framebuffers are reallocated when the size
+    changes (about a millisecond), whereas a context costs ~0.1-0.3 s to create.
+    Several renderers would also be fragile: they share one EGL display, and
+    deleting any of them calls ``eglTerminate``, which kills the others' contexts.
+    """
+    global _gl_error, _renderer
     with _LOCK:
         _forked_reset()
         if _gl_error is not None:
             raise RuntimeError(f"pyrender/OpenGL is not available: {_gl_error}")
-        r = _RENDERERS.get(size)
-        if r is not None:
-            _RENDERERS.move_to_end(size)
-            return r
-        try:
-            import pyrender
+        if _renderer is None:
+            try:
+                import pyrender
 
-            r = pyrender.OffscreenRenderer(size, size)
-        except Exception as exc:  # ImportError, EGL/GLX errors, missing drivers...
-            _gl_error = f"{type(exc).__name__}: {exc}".strip()
-            raise RuntimeError(
-                f"pyrender/OpenGL is not available: {_gl_error}. "
-                "Use backend='matplotlib' (or 'auto') or install an EGL/OSMesa driver."
-            ) from exc
-        _RENDERERS[size] = r
-        while len(_RENDERERS) > _MAX_RENDERERS:
-            _, old = _RENDERERS.popitem(last=False)
-            _delete_renderer(old)
-        return r
+                r = pyrender.OffscreenRenderer(size, size)
+                _release_current(r)
+            except Exception as exc:  # ImportError, EGL/GLX errors, missing drivers...
+                _gl_error = f"{type(exc).__name__}: {exc}".strip()
+                raise RuntimeError(
+                    f"pyrender/OpenGL is not available: {_gl_error}. "
+                    "Use backend='matplotlib' (or 'auto') or install an EGL/OSMesa driver."
+                ) from exc
+            _renderer = r
+        _renderer.viewport_width = size
+        _renderer.viewport_height = size
+        return _renderer
 
 
-def _delete_renderer(r: Any) -> None:
-    try:
-        r.delete()
-    except Exception:  # a half-dead context at exit must not raise
-        pass
-
-
-@atexit.register
-def _close_renderers() -> None:
-    # Freeing contexts before interpreter teardown avoids EGL errors printed (or
-    # crashes) when the driver is unloaded with contexts still alive.
+def _drop_renderer() -> None:
+    global _renderer
     with _LOCK:
-        if _gl_pid == os.getpid():
-            while _RENDERERS:
-                _delete_renderer(_RENDERERS.popitem()[1])
+        r, _renderer = _renderer, None
+        if r is not None and _gl_pid == os.getpid():
+            try:
+                r.delete()
+            except Exception:  # a half-dead context (or one at exit) must not raise
+                pass
+
+
+# Freeing the context before interpreter teardown avoids EGL errors printed (or
+# crashes) when the driver is unloaded with a context still alive.
+atexit.register(_drop_renderer)
 
 
 def gl_available() -> bool:
@@ -511,6 +529,7 @@ def _pyrender_primitive(
     offset: float = 0.0,
     cam_pos: np.ndarray | None = None,
     two_sided: bool = True,
+    alpha: float = 1.0,
 ) -> Any:
     """A pyrender primitive for ``g``: shaded triangles, or its edges when ``wire``.
 
@@ -535,9 +554,10 @@ def _pyrender_primitive(
         to_cam = cam_pos[None] - g.positions
         to_cam /= np.maximum(np.linalg.norm(to_cam, axis=1, keepdims=True), 1e-12)
         mat = pyrender.MetallicRoughnessMaterial(
-            baseColorFactor=(*_srgb_to_linear(np.array(_WIRE_COLOR)), 1.0),
+            baseColorFactor=(*_srgb_to_linear(np.array(_WIRE_COLOR)), alpha),
             metallicFactor=0.0,
             roughnessFactor=1.0,
+            alphaMode="BLEND" if alpha < 1.0 else "OPAQUE",
         )
         # No normals: pyrender then lights the lines as if they faced the camera,
         # so they come out the same dark tone everywhere.
@@ -581,6 +601,20 @@ def _pyrender_primitive(
     )
 
 
+def _wire_alpha(view: _View, positions: np.ndarray, faces: np.ndarray) -> float:
+    """Line opacity from how far apart edges land on screen.
+
+    Dense meshes (a Loop-subdivided head at 256 px has edges ~1 px apart) would
+    otherwise turn solid black; fading their lines keeps the surface (and its
+    checker) readable while the density still shows which topology it is.
+    Edges 10+ px long get fully opaque lines, shorter ones proportionally less,
+    down to 20% (edges of 2 px or less).
+    """
+    e = np.linalg.norm(positions[faces[:, 1]] - positions[faces[:, 0]], axis=1)
+    px = float(np.median(e)) / (2 * view.distance * math.tan(view.fov / 2)) * view.size
+    return float(np.clip(px / 10.0, 0.2, 1.0))
+
+
 def _wire_offset(view: _View) -> float:
     # Pull the lines toward the camera by 0.2% of its distance: enough to beat the
     # depth of the surface they lie on except at grazing angles, far too little to
@@ -589,9 +623,9 @@ def _wire_offset(view: _View) -> float:
 
 
 def _render_pyrender(view: _View, geoms: list[_Geom], wire: _Geom | None, wire_offset: float) -> np.ndarray:
+    _get_renderer(view.size)  # first, so a missing GL is a RuntimeError, not an ImportError
     import pyrender
 
-    renderer = _get_renderer(view.size)
     scene = pyrender.Scene(
         bg_color=(*view.background.astype(np.float64), 1.0),  # floats: ints would be /255
         ambient_light=(_AMBIENT, _AMBIENT, _AMBIENT),
@@ -599,15 +633,27 @@ def _render_pyrender(view: _View, geoms: list[_Geom], wire: _Geom | None, wire_o
     for g in geoms:
         scene.add(pyrender.Mesh([_pyrender_primitive(g, two_sided=g.two_sided)]))
     if wire is not None:
-        prim = _pyrender_primitive(wire, wire=True, offset=wire_offset, cam_pos=view.pose[:3, 3])
+        prim = _pyrender_primitive(
+            wire,
+            wire=True,
+            offset=wire_offset,
+            cam_pos=view.pose[:3, 3],
+            alpha=_wire_alpha(view, wire.positions, wire.faces),
+        )
         scene.add(pyrender.Mesh([prim]))
     cam = pyrender.PerspectiveCamera(yfov=view.fov, znear=view.znear, zfar=view.zfar, aspectRatio=1.0)
     scene.add(cam, pose=view.pose)
     for direction, intensity in _LIGHTS_CAM:
         scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=intensity),
                   pose=_light_pose(view.pose, direction))
+    # Held across lookup and render so another thread cannot evict (delete) the
+    # renderer in between, and a context is current in one thread at a time.
     with _LOCK:
-        color, _ = renderer.render(scene)
+        r = _get_renderer(view.size)
+        try:
+            color, _ = r.render(scene)
+        finally:
+            _release_current(r)
     return np.ascontiguousarray(color[:, :, :3], dtype=np.uint8)
 
 
@@ -687,13 +733,14 @@ def _render_matplotlib(
         depth.append(fz.mean(1)[keep])
         fcol.append(cols[keep])
         if wireframe:
-            ecol.append(np.broadcast_to(np.array(_WIRE_COLOR), (int(keep.sum()), 3)))
+            a = _wire_alpha(view, geom.positions, geom.faces)
+            ecol.append(a * np.array(_WIRE_COLOR) + (1 - a) * cols[keep])
             lw.append(np.full(int(keep.sum()), 0.6 * px_to_pt))
         else:
             # Edges in the face colour hide the hairline cracks Agg leaves between
             # abutting antialiased triangles.
             ecol.append(cols[keep])
-            lw.append(np.full(int(keep.sum()), 0.5 * px_to_pt))
+            lw.append(np.full(int(keep.sum()), 1.0 * px_to_pt))
     if points is not None and len(points):
         pix, zc = _project(view, points)
         keep = zc < -view.znear * 0.5
@@ -737,6 +784,38 @@ def _render_matplotlib(
     return np.ascontiguousarray(img, dtype=np.uint8)
 
 
+def _wire_geom(verts: Any, faces: Any) -> _Geom:
+    v = _check_verts(verts)
+    f = _check_faces(faces, v.shape[0])
+    return _Geom(v, vertex_normals(v, f), f, np.ones(3), None, None)
+
+
+def _render_gl_or_fallback(backend: str, gl: Any, mpl: Any) -> np.ndarray:
+    """Run the GL render; under ``backend="auto"`` fall back to matplotlib if it fails.
+
+    Some drivers create a context fine and only fail at the first draw (shader
+    compile, missing extension). Under "auto" that marks GL as unavailable for the
+    rest of the process (so the failure is paid once) and warns; an explicit
+    ``backend="pyrender"`` surfaces the error instead.
+    """
+    global _gl_error
+    if backend != "auto":
+        return gl()
+    try:
+        return gl()
+    except Exception as exc:
+        import warnings
+
+        with _LOCK:
+            first = _gl_error is None
+            if first:
+                _gl_error = f"render failed: {type(exc).__name__}: {exc}"
+                _drop_renderer()
+        if first:  # threads that raced past the check stay quiet
+            warnings.warn(f"pyrender failed ({_gl_error}); using the matplotlib renderer", RuntimeWarning, stacklevel=3)
+        return mpl()
+
+
 # --------------------------------------------------------------------------- public API
 
 
@@ -777,7 +856,9 @@ def render_mesh(
         checker_squares: squares around the circumference (cylindrical UVs) or per
             unit of ``uv``; use an even number for a clean wrap at the back seam.
         uv: optional (N, 2) texture coordinates for the checker.
-        wireframe: overlay the mesh edges as dark lines.
+        wireframe: overlay the mesh edges as dark lines. Lines fade (down to 20%
+            opacity) when edges are under ~10 px on screen, so dense meshes
+            (Loop subdivision) do not turn solid black.
         backend: ``"auto"`` (pyrender, else matplotlib), ``"pyrender"`` (raise
             RuntimeError without GL) or ``"matplotlib"``. ``LEGO_VIZ_BACKEND`` in the
             environment overrides ``"auto"``.
@@ -796,13 +877,13 @@ def render_mesh(
     view = _make_view(g.positions, size, azimuth, elevation, distance, fov, background)
     if be == "matplotlib":
         return _render_matplotlib(view, g, wireframe)
-    wire = None
-    if wireframe:
-        # The unsplit mesh: seam duplicates would add nothing but doubled lines.
-        v = _check_verts(verts)
-        f = _check_faces(faces, v.shape[0])
-        wire = _Geom(v, vertex_normals(v, f), f, np.ones(3), None, None)
-    return _render_pyrender(view, [g], wire, _wire_offset(view))
+    # The unsplit mesh for the lines: seam duplicates would only double edges.
+    wire = _wire_geom(verts, faces) if wireframe else None
+    return _render_gl_or_fallback(
+        backend,
+        lambda: _render_pyrender(view, [g], wire, _wire_offset(view)),
+        lambda: _render_matplotlib(view, g, wireframe),
+    )
 
 
 def _points_and_colors(points: Any, color: Any, name: str = "points") -> tuple[np.ndarray, np.ndarray]:
@@ -855,7 +936,11 @@ def render_points(
     view = _make_view(p, size, azimuth, elevation, distance, fov, background)
     if be == "matplotlib":
         return _render_matplotlib(view, None, False, p, cols, px)
-    return _render_pyrender(view, [_spheres(p, _world_radius(view, px), cols)], None, 0.0)
+    return _render_gl_or_fallback(
+        backend,
+        lambda: _render_pyrender(view, [_spheres(p, _world_radius(view, px), cols)], None, 0.0),
+        lambda: _render_matplotlib(view, None, False, p, cols, px),
+    )
 
 
 def render_mesh_with_points(
@@ -901,12 +986,12 @@ def render_mesh_with_points(
     view = _make_view(g.positions, size, azimuth, elevation, distance, fov, background)
     if be == "matplotlib":
         return _render_matplotlib(view, g, wireframe, p, cols, px)
-    wire = None
-    if wireframe:
-        v = _check_verts(verts)
-        f = _check_faces(faces, v.shape[0])
-        wire = _Geom(v, vertex_normals(v, f), f, np.ones(3), None, None)
-    return _render_pyrender(view, [g, _spheres(p, _world_radius(view, px), cols)], wire, _wire_offset(view))
+    wire = _wire_geom(verts, faces) if wireframe else None
+    return _render_gl_or_fallback(
+        backend,
+        lambda: _render_pyrender(view, [g, _spheres(p, _world_radius(view, px), cols)], wire, _wire_offset(view)),
+        lambda: _render_matplotlib(view, g, wireframe, p, cols, px),
+    )
 
 
 def turntable(verts: ArrayLike, faces: ArrayLike, n_frames: int = 12, **render_kwargs: Any) -> list[np.ndarray]:
@@ -1048,10 +1133,10 @@ def image_grid(
     font = None
     lh = 0
     if labels is not None:
-        from PIL import ImageDraw, ImageFont
+        from PIL import Image, ImageDraw, ImageFont
 
         font = ImageFont.load_default()
-        probe = ImageDraw.Draw(_pil_new((8, 8)))
+        probe = ImageDraw.Draw(Image.new("RGB", (8, 8)))
         box = probe.textbbox((0, 0), "Ag|", font=font)
         lh = int(box[3] - box[1]) + 6
 
@@ -1082,12 +1167,6 @@ def image_grid(
             draw.text((x, y), text, fill=(20, 20, 20), font=font)
         grid = np.asarray(pil).copy()
     return grid
-
-
-def _pil_new(shape: tuple[int, int]) -> Any:
-    from PIL import Image
-
-    return Image.new("RGB", shape, (255, 255, 255))
 
 
 def save_png(path: str | os.PathLike, image: ArrayLike) -> Path:
@@ -1142,7 +1221,7 @@ def save_gif(path: str | os.PathLike, frames: Sequence[ArrayLike], fps: float = 
     return path
 
 
-def show(image: ArrayLike, ax: "matplotlib.axes.Axes | None" = None, title: str | None = None) -> "matplotlib.axes.Axes":
+def show(image: ArrayLike, ax: matplotlib.axes.Axes | None = None, title: str | None = None) -> matplotlib.axes.Axes:
     """Show an image in a notebook (imshow, no axes); returns the Axes.
 
     A new figure sized to the image's pixels (at 100 dpi, capped at 8 inches) is
