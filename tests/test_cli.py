@@ -1,0 +1,54 @@
+"""The lego command: build-data reproduces the shipped data, demo writes a complete folder or nothing."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from lego.cli import main
+from lego.synthetic import tiny_head_path
+
+
+def test_build_data_reproduces_the_shipped_file(tmp_path, capsys):
+    assert main(["build-data", "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "tiny_head.npz").read_bytes() == tiny_head_path().read_bytes()
+    assert "tiny_head.npz" in capsys.readouterr().out
+
+
+def test_demo_writes_pictures_meshes_and_summary(tmp_path):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--size", "96"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["vertices"] == 2289 and summary["identity_components"] >= 20
+    for name in summary["files"]:
+        assert (out / name).stat().st_size > 0, name
+    names = set(summary["files"])
+    assert {"template.obj", "identities.png", "expressions.png", "topologies.png", "topology_loop2.obj"} <= names
+    assert summary["topologies"]["loop1"]["faces"] == 4 * summary["faces"]
+    from lego.mesh import load_mesh
+
+    assert load_mesh(out / "identity_0.obj").verts.shape == (2289, 3)
+
+
+def test_failed_demo_leaves_nothing_behind(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("LEGO_DATA", str(tmp_path / "no-data-here"))
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out)]) == 2
+    assert "build-data" in capsys.readouterr().err
+    assert not out.exists()
+    assert [p.name for p in tmp_path.iterdir()] == []  # no staging folder left either
+
+
+def test_failed_demo_keeps_an_earlier_result(tmp_path, monkeypatch):
+    out = tmp_path / "demo"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")
+    monkeypatch.setenv("LEGO_DATA", str(tmp_path / "no-data-here"))
+    assert main(["demo", "--out", str(out)]) == 2
+    assert (out / "summary.json").read_text() == "{}"
+
+
+def test_unknown_command_is_an_argparse_error():
+    with pytest.raises(SystemExit):
+        main(["frobnicate"])
