@@ -835,6 +835,9 @@ def render_mesh(
     wireframe: bool = False,
     backend: str = "auto",
     background: Any = (1.0, 1.0, 1.0),
+    points: ArrayLike | None = None,
+    point_color: Any = None,
+    point_size: float = 4.0,
 ) -> np.ndarray:
     """Render a shaded triangle mesh to an RGB image.
 
@@ -863,6 +866,10 @@ def render_mesh(
             RuntimeError without GL) or ``"matplotlib"``. ``LEGO_VIZ_BACKEND`` in the
             environment overrides ``"auto"``.
         background: sRGB background colour in [0, 1].
+        points: optional (P, 3) positions in metres drawn as small spheres on the
+            mesh (hidden where the surface hides them); the camera frames the mesh alone.
+        point_color: one sRGB colour or (P, 3) per-point colours in [0, 1].
+        point_size: dot diameter in pixels at the look-at distance.
 
     Returns:
         (size, size, 3) uint8 image.
@@ -874,15 +881,21 @@ def render_mesh(
     size = _check_size(size)
     be = _resolve_backend(backend)
     g = _prepare_mesh(verts, faces, color, checkerboard, checker_squares, uv)
+    p = cols = None
+    if points is not None:
+        p, cols = _points_and_colors(points, DEFAULT_POINT_COLOR if point_color is None else point_color)
+        px = _check_point_size(point_size)
     view = _make_view(g.positions, size, azimuth, elevation, distance, fov, background)
     if be == "matplotlib":
-        return _render_matplotlib(view, g, wireframe)
+        return _render_matplotlib(view, g, wireframe, p, cols, px) if p is not None else _render_matplotlib(view, g, wireframe)
     # The unsplit mesh for the lines: seam duplicates would only double edges.
     wire = _wire_geom(verts, faces) if wireframe else None
+    geoms = [g] if p is None else [g, _spheres(p, _world_radius(view, px), cols)]
     return _render_gl_or_fallback(
         backend,
-        lambda: _render_pyrender(view, [g], wire, _wire_offset(view)),
-        lambda: _render_matplotlib(view, g, wireframe),
+        lambda: _render_pyrender(view, geoms, wire, _wire_offset(view)),
+        lambda: (_render_matplotlib(view, g, wireframe, p, cols, px) if p is not None
+                 else _render_matplotlib(view, g, wireframe)),
     )
 
 
@@ -948,50 +961,17 @@ def render_mesh_with_points(
     faces: ArrayLike,
     points: ArrayLike,
     point_color: Any = DEFAULT_POINT_COLOR,
-    *,
-    point_size: float = 4.0,
-    size: int = 256,
-    azimuth: float = 0.0,
-    elevation: float = 0.0,
-    distance: float | None = None,
-    fov: float = 30.0,
-    color: Any = DEFAULT_COLOR,
-    checkerboard: bool = False,
-    checker_squares: int = 16,
-    uv: ArrayLike | None = None,
-    wireframe: bool = False,
-    backend: str = "auto",
-    background: Any = (1.0, 1.0, 1.0),
+    **render_kwargs: Any,
 ) -> np.ndarray:
-    """Render a shaded mesh with sample points drawn as small spheres on it.
+    """A shaded mesh with sample points on it (e.g. SIMS vs vertex sampling).
 
-    Used to compare sampling schemes (e.g. SIMS vs plain vertex sampling): points
-    hidden behind the surface are hidden in the picture too. The camera frames the
-    mesh alone, so the picture lines up with :func:`render_mesh` of the same mesh.
-
-    Args:
-        points: (P, 3) positions in metres (typically on the surface).
-        point_color: one sRGB colour or (P, 3) per-point colours in [0, 1].
-        point_size: dot diameter in pixels at the look-at distance.
-        Other arguments as in :func:`render_mesh`.
+    Same as ``render_mesh(verts, faces, points=points, point_color=point_color, ...)``;
+    ``render_kwargs`` are :func:`render_mesh`'s keyword options, ``point_size`` included.
 
     Returns:
         (size, size, 3) uint8 image.
     """
-    size = _check_size(size)
-    be = _resolve_backend(backend)
-    g = _prepare_mesh(verts, faces, color, checkerboard, checker_squares, uv)
-    p, cols = _points_and_colors(points, point_color)
-    px = _check_point_size(point_size)
-    view = _make_view(g.positions, size, azimuth, elevation, distance, fov, background)
-    if be == "matplotlib":
-        return _render_matplotlib(view, g, wireframe, p, cols, px)
-    wire = _wire_geom(verts, faces) if wireframe else None
-    return _render_gl_or_fallback(
-        backend,
-        lambda: _render_pyrender(view, [g, _spheres(p, _world_radius(view, px), cols)], wire, _wire_offset(view)),
-        lambda: _render_matplotlib(view, g, wireframe, p, cols, px),
-    )
+    return render_mesh(verts, faces, points=points, point_color=point_color, **render_kwargs)
 
 
 def turntable(verts: ArrayLike, faces: ArrayLike, n_frames: int = 12, **render_kwargs: Any) -> list[np.ndarray]:
