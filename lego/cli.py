@@ -2,6 +2,7 @@
 
     lego build-data [--out DIR]     regenerate data/synthetic/ (bit-identical)
     lego demo --out DIR             pictures, meshes and a summary of the model
+    lego pretrain --preset tiny     train D_S (default: data/synthetic/ds_tiny.pt)
 
 Every command writes into a staging folder and moves it into place only when
 it succeeds, so a failure leaves nothing half-written.
@@ -97,6 +98,33 @@ def demo(out: Path, *, n_faces: int = 6, seed: int = 0, size: int = 256) -> dict
     return summary
 
 
+def pretrain_ds(out: Path | None, preset: str, sampler: str, steps: int | None, seed: int,
+                resume: bool, conditioning: str) -> dict:
+    """Train D_S on the shipped model; print and return its held-out reconstruction errors."""
+    from lego import seed_everything
+    from lego.metrics import displacement_rms_mm, held_out_coefficients, reconstruction_errors, template_topologies
+    from lego.nets import SurfaceDeformationNetwork
+    from lego.pretrain import PretrainConfig, pretrain
+    from lego.synthetic import load_tiny_head
+    from lego.utils import data_dir
+
+    seed_everything(seed)
+    model = load_tiny_head()
+    overrides = {"sampler": sampler, "seed": seed}
+    if steps is not None:
+        overrides["steps"] = steps
+    config = PretrainConfig.preset(preset, **overrides)
+    net = SurfaceDeformationNetwork.for_model(model, preset=preset, seed=seed, conditioning=conditioning)
+    out = out or data_dir() / f"ds_{preset}.pt"
+    start = time.perf_counter()
+    history = pretrain(model, net, config, checkpoint_path=out, resume=resume)
+    beta, psi = held_out_coefficients(model)
+    errors = reconstruction_errors(net, model, template_topologies(model), beta, psi)
+    return {"checkpoint": str(out), "seconds": round(time.perf_counter() - start, 1),
+            "final_train_rmse_mm": history["rmse_mm"][-1], "held_out": errors,
+            "held_out_displacement_rms_mm": displacement_rms_mm(model, beta, psi)}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="lego", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -106,6 +134,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (replaced atomically)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", type=int, default=256, help="picture size in pixels")
+    p = sub.add_parser("pretrain", help="train the surface deformation network D_S on the synthetic model")
+    p.add_argument("--preset", choices=["tiny", "paper"], default="tiny")
+    p.add_argument("--sampler", choices=["sims", "hybrid", "vertex"], default="sims")
+    p.add_argument("--conditioning", choices=["hyper", "film"], default="hyper")
+    p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None, help="checkpoint path (default data/synthetic/ds_PRESET.pt)")
+    p.add_argument("--resume", action="store_true", help="continue from --out if it exists")
     args = parser.parse_args(argv)
     try:
         if args.command == "build-data":
@@ -115,6 +151,13 @@ def main(argv: list[str] | None = None) -> int:
             summary = demo(args.out, seed=args.seed, size=args.size)
             print(f"wrote {len(summary['files'])} files and summary.json to {args.out} "
                   f"in {summary['seconds']} s ({summary['vertices']} vertices, renderer {summary['renderer']})")
+        elif args.command == "pretrain":
+            report = pretrain_ds(args.out, args.preset, args.sampler, args.steps, args.seed, args.resume,
+                                 args.conditioning)
+            print(f"wrote {report['checkpoint']} in {report['seconds']} s")
+            print(f"held-out faces move {report['held_out_displacement_rms_mm']:.2f} mm RMS from the template")
+            for name, e in report["held_out"].items():
+                print(f"  {name:10s} {e['vertices']:6d} v  MSE {e['mse'] * 1e5:.3f}e-5 m^2  RMSE {e['rmse_mm']:.3f} mm")
     except (ValueError, FileNotFoundError) as exc:
         print(f"lego {args.command}: error: {exc}", file=sys.stderr)
         return 2

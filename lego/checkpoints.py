@@ -1,0 +1,88 @@
+"""Checkpoints: weights with their config, frame and identity; atomic, weights-only.
+
+A checkpoint is a plain dict of tensors, numbers, strings, lists and dicts, so
+``torch.load(weights_only=True)`` reads it and a file cannot run code. Each
+network gets a stable id: a hash of its weights. A fine-tuned D_T records the
+id of the D_S it came from, and loading it against another D_S is an error.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from lego.nets import NetConfig, SurfaceDeformationNetwork
+from lego.utils import atomic_path
+
+FORMAT = "lego-checkpoint-v1"
+
+
+def weights_id(module: torch.nn.Module) -> str:
+    """A stable 16-hex-digit id of a module's weights (same weights, same id)."""
+    h = hashlib.sha256()
+    for key, value in sorted(module.state_dict().items()):
+        h.update(key.encode())
+        h.update(value.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def save_checkpoint(path: str | PathLike, net: SurfaceDeformationNetwork, *, kind: str = "D_S",
+                    extra: dict[str, Any] | None = None) -> Path:
+    """Write ``net`` with its config, frame and id (plus ``extra``) atomically.
+
+    Returns the path. ``extra`` may hold training state (optimizer state dict,
+    step, history, the training config) as long as it is weights-only loadable.
+    """
+    payload = {
+        "format": FORMAT, "kind": kind, "id": weights_id(net), "net_config": net.cfg.to_dict(),
+        "frame": net.frame, "state_dict": net.state_dict(), "extra": dict(extra or {}),
+    }
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    return path
+
+
+def read_checkpoint(path: str | PathLike) -> dict[str, Any]:
+    """The raw checkpoint dict (``weights_only=True``); clear errors for foreign files."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(path)
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for garbage; the user needs one message
+        raise ValueError(f"{path} is not a lego checkpoint (torch.load failed: {exc})") from exc
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a lego checkpoint (format {FORMAT!r} expected)")
+    return payload
+
+
+def load_network(path: str | PathLike, *, expect_config: NetConfig | None = None,
+                 expect_source_id: str | None = None) -> tuple[SurfaceDeformationNetwork, dict[str, Any]]:
+    """Rebuild the network of a checkpoint; return it with the checkpoint dict.
+
+    Args:
+        expect_config: if given, the stored config must equal it (ValueError otherwise,
+            naming the fields that differ).
+        expect_source_id: for a D_T, the id of the D_S it must have come from.
+    """
+    payload = read_checkpoint(path)
+    cfg = NetConfig.from_dict(payload["net_config"])
+    if expect_config is not None and cfg != expect_config:
+        a, b = cfg.to_dict(), expect_config.to_dict()
+        diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
+        raise ValueError(f"{path}: network config differs from the expected one (stored, expected): {diff}")
+    if expect_source_id is not None:
+        source = payload["extra"].get("source_id")
+        if source != expect_source_id:
+            raise ValueError(f"{path} was fine-tuned from D_S {source!r}, not from this D_S {expect_source_id!r}")
+    frame = payload["frame"]
+    net = SurfaceDeformationNetwork(cfg, torch.tensor(frame["centre"]), frame["scale"])
+    net.load_state_dict(payload["state_dict"])
+    if weights_id(net) != payload["id"]:
+        raise ValueError(f"{path}: weights do not match the stored id (file corrupted?)")
+    return net, payload

@@ -1,0 +1,80 @@
+"""Evaluation: reconstruction error of D_S on held-out faces in several topologies."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from lego.mesh import remesh_template
+from lego.morphable import MorphableModel
+from lego.nets import SurfaceDeformationNetwork
+
+#: The four topologies of the paper's Table 2, all lying on the template surface.
+TABLE2_TOPOLOGIES = ("original", "simplified", "loop1", "loop2")
+
+#: Seed of the held-out (beta, psi) draws; training draws use other seeds.
+HELD_OUT_SEED = 20240617
+
+
+@dataclass(frozen=True)
+class Topology:
+    """A mesh on the template surface: its vertices, faces and where each vertex sits."""
+
+    name: str
+    verts: torch.Tensor  # (V, 3) meters, on the template surface
+    faces: torch.Tensor  # (F, 3)
+    face_id: torch.Tensor  # (V,) template face of each vertex
+    bary: torch.Tensor  # (V, 3) barycentric coordinates in that face
+
+    def on(self, template_verts: torch.Tensor, template_faces: torch.Tensor) -> torch.Tensor:
+        """This topology's vertices on a deformed template ``(B, N, 3) -> (B, V, 3)``."""
+        tri = template_verts[..., template_faces[self.face_id], :]  # (B, V, 3, 3)
+        return (tri * self.bary[:, :, None]).sum(-2)
+
+
+def template_topologies(model: MorphableModel, names: tuple[str, ...] = TABLE2_TOPOLOGIES) -> dict[str, Topology]:
+    """The template written in each named topology (see ``lego.mesh.remesh_template``)."""
+    out = {}
+    for name in names:
+        v, f, fid, bary = remesh_template(model.v_template.numpy(), model.faces.numpy(), name)
+        out[name] = Topology(name, torch.as_tensor(v, dtype=torch.float32), torch.as_tensor(f),
+                             torch.as_tensor(fid), torch.as_tensor(bary, dtype=torch.float32))
+    return out
+
+
+def held_out_coefficients(model: MorphableModel, n: int = 32, seed: int = HELD_OUT_SEED,
+                          expression_std: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fixed evaluation faces: ``(beta (n,S), psi (n,E))`` never drawn in training."""
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(n, model.n_shape, generator=g), torch.randn(n, model.n_expr, generator=g) * expression_std
+
+
+@torch.no_grad()
+def reconstruction_errors(net: SurfaceDeformationNetwork, model: MorphableModel, topologies: dict[str, Topology],
+                          shape: torch.Tensor, expression: torch.Tensor, batch: int = 8) -> dict[str, dict[str, float]]:
+    """MSE (m^2, per coordinate as the paper reports it) and RMSE (mm, per vertex) of
+    ``D_S(topology verts; M(beta, psi))`` against FLAME(beta, psi) at the same surface points."""
+    sq = {name: [] for name in topologies}
+    for i in range(0, len(shape), batch):
+        beta, psi = shape[i:i + batch], expression[i:i + batch]
+        target = model(beta, psi)
+        z = net.encode(beta, psi)
+        for name, topo in topologies.items():
+            pred = net.deform_mesh(topo.verts, z)
+            sq[name].append((pred - topo.on(target, model.faces)).square().sum(-1).flatten())
+    out = {}
+    for name, chunks in sq.items():
+        per_vertex = torch.cat(chunks)  # squared distances, m^2
+        out[name] = {"mse": float(per_vertex.mean() / 3), "rmse_mm": math.sqrt(float(per_vertex.mean())) * 1000,
+                     "vertices": int(len(topologies[name].verts))}
+    return out
+
+
+def displacement_rms_mm(model: MorphableModel, shape: torch.Tensor, expression: torch.Tensor) -> float:
+    """RMS distance of the held-out faces from the template, mm: the scale errors compare to."""
+    with torch.no_grad():
+        d = model(shape, expression) - model.v_template
+    return float(np.sqrt(d.square().sum(-1).mean().item())) * 1000
