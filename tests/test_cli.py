@@ -52,3 +52,16 @@ def test_failed_demo_keeps_an_earlier_result(tmp_path, monkeypatch):
 def test_unknown_command_is_an_argparse_error():
     with pytest.raises(SystemExit):
         main(["frobnicate"])
+
+
+def test_pretrain_command_writes_a_loadable_checkpoint(tmp_path, capsys):
+    from lego.checkpoints import load_network
+
+    out = tmp_path / "ds.pt"
+    assert main(["pretrain", "--preset", "tiny", "--steps", "3", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "loop2" in printed and "RMSE" in printed
+    _, payload = load_network(out)
+    assert payload["extra"]["step"] == 3
+    assert main(["pretrain", "--steps", "0", "--out", str(tmp_path / "bad.pt")]) == 2
+    assert "steps" in capsys.readouterr().err and not (tmp_path / "bad.pt").exists()
