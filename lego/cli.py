@@ -1,6 +1,6 @@
 """The ``lego`` command.
 
-    lego build-data [--out DIR]     regenerate data/synthetic/ (bit-identical)
+    lego build-data [--out DIR]     regenerate data/synthetic/ (head and exemplar pairs, bit-identical)
     lego demo --out DIR             pictures, meshes and a summary of the model
     lego pretrain --preset tiny     train D_S (default: data/synthetic/ds_tiny.pt)
 
@@ -22,12 +22,15 @@ import torch
 
 def build_data(out: Path | None = None) -> list[Path]:
     """Write the shipped synthetic data into ``out`` (default ``data/synthetic``)."""
+    from lego.exemplar import exemplar_dir, write_exemplars
+    from lego.morphable import MorphableModel
     from lego.synthetic import build_tiny_head, tiny_head_path
 
     target = tiny_head_path() if out is None else Path(out) / "tiny_head.npz"
-    model = build_tiny_head()
-    model.save(target)
-    return [target]
+    build_tiny_head().save(target)
+    # Exemplars from the saved model, exactly what users load: in-memory strides can round differently.
+    model = MorphableModel.load(target)
+    return [target, *write_exemplars(model, exemplar_dir() if out is None else Path(out) / "exemplars")]
 
 
 def demo(out: Path, *, n_faces: int = 6, seed: int = 0, size: int = 256) -> dict:

@@ -1,0 +1,115 @@
+"""Exemplar pairs (M_S, M_T, Phi_ref): the one example LeGO fine-tunes from.
+
+The shipped pairs are the exemplar identity of the tiny head and its
+procedural stylizations (``lego.styles``), written by ``lego build-data`` to
+``data/synthetic/exemplars/``. A user's own pair is two OBJ files in template
+topology (for example sculpted in Blender from ``identity.obj``); its
+coefficients are then unknown and come from ``lego.pretrain.fit_latent``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from os import PathLike
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from lego.mesh import load_mesh, save_mesh
+from lego.morphable import MorphableModel, write_npz_deterministic
+from lego.styles import STYLES, apply_style
+from lego.utils import atomic_path, data_dir
+
+#: The exemplar identity: beta drawn with this seed, scaled toward the mean.
+EXEMPLAR_SEED, EXEMPLAR_SCALE = 7, 0.8
+
+
+@dataclass(frozen=True)
+class Exemplar:
+    """One paired example in template topology.
+
+    Attributes:
+        source: ``(N, 3)`` M_S, the identity exemplar, meters.
+        target: ``(N, 3)`` M_T, its stylized version.
+        shape, expression: ``(1, S)``, ``(1, E)`` Phi_ref when known (procedural pairs), else None.
+        style: the style name, or a label for a user's pair.
+    """
+
+    source: Tensor
+    target: Tensor
+    shape: Tensor | None
+    expression: Tensor | None
+    style: str
+
+
+def exemplar_coefficients(model: MorphableModel) -> tuple[Tensor, Tensor]:
+    """Phi_ref of the shipped pairs: a fixed identity, neutral expression."""
+    g = torch.Generator().manual_seed(EXEMPLAR_SEED)
+    beta = torch.randn(1, model.n_shape, generator=g) * EXEMPLAR_SCALE
+    return beta, torch.zeros(1, model.n_expr)
+
+
+def make_exemplar(model: MorphableModel, style: str) -> Exemplar:
+    """The procedural pair for a named style."""
+    beta, psi = exemplar_coefficients(model)
+    with torch.no_grad():
+        source = model(beta, psi)[0]
+    return Exemplar(source, apply_style(style, model, source), beta, psi, style)
+
+
+def exemplar_dir() -> Path:
+    return data_dir() / "exemplars"
+
+
+def write_exemplars(model: MorphableModel, out: str | PathLike | None = None) -> list[Path]:
+    """Write ``identity.obj``, ``STYLE.obj`` and ``STYLE.npz`` for every style (deterministic bytes)."""
+    out = Path(out) if out is not None else exemplar_dir()
+    out.mkdir(parents=True, exist_ok=True)
+    faces = model.faces.numpy()
+    written = []
+    for style in STYLES:
+        ex = make_exemplar(model, style)
+        if not written:
+            written.append(save_mesh(out / "identity.obj", ex.source.numpy(), faces))
+        written.append(save_mesh(out / f"{style}.obj", ex.target.numpy(), faces))
+        path = out / f"{style}.npz"
+        with atomic_path(path) as tmp:
+            write_npz_deterministic(tmp, {
+                "source": ex.source.numpy(), "target": ex.target.numpy(), "shape": ex.shape.numpy(),
+                "expression": ex.expression.numpy(), "style": np.frombuffer(style.encode(), dtype=np.uint8)})
+        written.append(path)
+    return written
+
+
+def load_exemplar(style: str, folder: str | PathLike | None = None) -> Exemplar:
+    """A shipped procedural pair by style name."""
+    folder = Path(folder) if folder is not None else exemplar_dir()
+    path = folder / f"{style}.npz"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing; styles: {sorted(STYLES)}; run `lego build-data` to regenerate")
+    with np.load(path, allow_pickle=False) as d:
+        return Exemplar(torch.as_tensor(d["source"]), torch.as_tensor(d["target"]), torch.as_tensor(d["shape"]),
+                        torch.as_tensor(d["expression"]), d["style"].tobytes().decode())
+
+
+def load_exemplar_pair(model: MorphableModel, identity_path: str | PathLike, style_path: str | PathLike,
+                       label: str | None = None) -> Exemplar:
+    """A user's pair: two meshes in the model's template topology (same vertex count, same faces).
+
+    Raises ``ValueError`` naming the file and what does not match.
+    """
+    meshes = []
+    for path in (identity_path, style_path):
+        mesh = load_mesh(path)
+        if mesh.faces is None:
+            raise ValueError(f"{path}: a point cloud; an exemplar needs the template's faces")
+        if mesh.verts.shape[0] != model.n_verts:
+            raise ValueError(f"{path}: {mesh.verts.shape[0]} vertices, the template has {model.n_verts}; "
+                             "exemplars must be in template topology (start from data/synthetic/exemplars/identity.obj)")
+        if mesh.faces.shape != tuple(model.faces.shape) or not np.array_equal(mesh.faces, model.faces.numpy()):
+            raise ValueError(f"{path}: faces differ from the template's; exemplars must keep the template's "
+                             "triangles and vertex order")
+        meshes.append(torch.as_tensor(mesh.verts, dtype=torch.float32))
+    return Exemplar(meshes[0], meshes[1], None, None, label or Path(style_path).stem)

@@ -1,0 +1,68 @@
+"""Procedural styles: ground truth for any face, beyond the 3DMM, no folds; exemplar pairs and their IO."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from lego.exemplar import load_exemplar, load_exemplar_pair, make_exemplar
+from lego.mesh import face_normals, save_mesh
+from lego.styles import STYLES, apply_style, linear_fit_residual
+
+
+def test_at_least_five_named_styles():
+    assert len(STYLES) >= 5 and all(s.description for s in STYLES.values())
+
+
+@pytest.mark.parametrize("style", sorted(STYLES))
+def test_style_is_beyond_the_3dmm_on_any_identity(head, style):
+    g = torch.Generator().manual_seed(11)
+    beta, psi = head.sample_coefficients(4, generator=g)
+    faces = torch.cat([make_exemplar(head, style).source[None], head(beta, psi * 0.5)])
+    for source in faces:
+        stylized = apply_style(style, head, source)
+        moved = (stylized - source).norm(dim=-1)
+        assert moved.square().mean().sqrt() > 0.002  # a visible style: > 2 mm RMS
+        assert linear_fit_residual(head, source, stylized) >= 0.5
+        flipped = ((face_normals(source, head.faces) * face_normals(stylized, head.faces)).sum(-1) < 0).sum()
+        assert flipped == 0  # a smooth warp: no folded triangle
+
+
+def test_style_follows_the_identity_and_batches(head):
+    g = torch.Generator().manual_seed(3)
+    beta, _ = head.sample_coefficients(2, generator=g)
+    faces = head(beta * 2)
+    batch = apply_style("goblin", head, faces)
+    assert torch.allclose(batch[1], apply_style("goblin", head, faces[1]), atol=1e-6)
+    tip = head.landmarks["nose_tip"]
+    # The nose grows from each face's own nose: the displacement is anchored, not fixed in space.
+    assert (batch[:, tip] - faces[:, tip]).norm(dim=-1).min() > 0.01
+    with pytest.raises(ValueError, match="unknown style"):
+        apply_style("gargoyle", head, faces)
+    with pytest.raises(ValueError, match="template topology"):
+        apply_style("elf", head, faces[:, :100])
+
+
+def test_shipped_exemplars_match_the_procedure(head):
+    for style in STYLES:
+        shipped, made = load_exemplar(style), make_exemplar(head, style)
+        assert shipped.style == style and torch.equal(shipped.target, made.target)
+        assert torch.equal(shipped.shape, made.shape)
+
+
+def test_user_pair_loads_and_bad_pairs_are_rejected(head, tmp_path):
+    ex = make_exemplar(head, "ogre")
+    faces = head.faces.numpy()
+    save_mesh(tmp_path / "me.obj", ex.source.numpy(), faces)
+    save_mesh(tmp_path / "me_ogre.obj", ex.target.numpy(), faces)
+    pair = load_exemplar_pair(head, tmp_path / "me.obj", tmp_path / "me_ogre.obj")
+    assert pair.shape is None and pair.style == "me_ogre"
+    assert torch.allclose(pair.target, ex.target, atol=1e-6)
+    save_mesh(tmp_path / "small.obj", ex.source.numpy()[:500], faces[(faces < 500).all(1)])
+    with pytest.raises(ValueError, match="vertices"):
+        load_exemplar_pair(head, tmp_path / "small.obj", tmp_path / "me_ogre.obj")
+    save_mesh(tmp_path / "flipped.obj", ex.target.numpy(), faces[:, ::-1].copy())
+    with pytest.raises(ValueError, match="faces differ"):
+        load_exemplar_pair(head, tmp_path / "me.obj", tmp_path / "flipped.obj")
+    with pytest.raises(FileNotFoundError):
+        load_exemplar("gargoyle")
