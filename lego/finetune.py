@@ -1,0 +1,191 @@
+"""One-shot fine-tuning: D_S -> D_T from one exemplar pair (M_S, M_T).
+
+D_T starts as a copy of D_S. D_S and both mapping networks stay frozen, so a
+latent keeps its meaning in D_T: the same ``z_e`` still opens the jaw, now on
+the stylized face. Each step samples Phi_sample, draws the rig's jitter, and
+descends the five losses of ``lego.losses``. Ablations of the paper's Table 1:
+``style="none"`` (w/o L_style), ``style="direct"`` (L_style against
+D_T(z^samp)), ``hierarchical=False`` (one canonical view).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass, field
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm.auto import tqdm
+
+from lego.checkpoints import load_network, save_checkpoint, weights_id
+from lego.exemplar import Exemplar
+from lego.losses import STYLE_MODES, LossWeights, compute_losses
+from lego.morphable import MorphableModel
+from lego.nets import SurfaceDeformationNetwork
+
+TRAINABLE = ("hyper", "hyper_last", "deform")
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    """Fine-tuning schedule, loss weights and ablation switches. ``preset("tiny" | "paper")``."""
+
+    steps: int = 300
+    samples_per_step: int = 2
+    lr: float = 1e-4
+    shape_std: float = 1.0
+    expression_std: float = 1.0
+    train: str = "hyper"  # which part of D_T trains: the hypernetwork (official), its last layers, or all of Delta
+    style: str = "reference"  # "reference" (paper), "direct" (ablation), "none" (w/o L_style)
+    hierarchical: bool = True  # False: the single canonical view of the ablation
+    seed: int = 0
+    log_every: int = 5
+    weights: LossWeights = field(default_factory=LossWeights)
+
+    def __post_init__(self) -> None:
+        if self.style not in STYLE_MODES:
+            raise ValueError(f"style must be one of {STYLE_MODES}, got {self.style!r}")
+        if self.train not in TRAINABLE:
+            raise ValueError(f"train must be one of {TRAINABLE}, got {self.train!r}")
+        if self.steps < 1 or self.samples_per_step < 1 or not self.lr > 0:
+            raise ValueError("steps and samples_per_step must be >= 1 and lr > 0")
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> "FinetuneConfig":
+        presets = {
+            "tiny": dict(),
+            # The official code's schedule for real CLIP on FLAME; its weights are LossWeights' defaults.
+            "paper": dict(steps=2000, samples_per_step=4, lr=5e-5, log_every=20),
+        }
+        if name not in presets:
+            raise ValueError(f"unknown preset {name!r}; choose from {sorted(presets)}")
+        return cls(**{**presets[name], **overrides})
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["weights"] = self.weights.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "FinetuneConfig":
+        d = dict(d)
+        d["weights"] = LossWeights(**d.get("weights", {}))
+        return cls(**d)
+
+
+def trainable_parameters(dt: SurfaceDeformationNetwork, which: str) -> list[torch.nn.Parameter]:
+    """The parameters of D_T that fine-tuning updates; everything else is frozen."""
+    if which == "deform":
+        return list(dt.deform.parameters())
+    if not hasattr(dt.deform, "hyper"):
+        raise ValueError(f"train={which!r} needs the hypernetwork conditioning; use train='deform' for FiLM")
+    if which == "hyper":
+        return list(dt.deform.hyper.parameters())
+    return [p for net in dt.deform.hyper for p in net[-1].parameters()]  # "hyper_last"
+
+
+def reference_latent(ds: SurfaceDeformationNetwork, model: MorphableModel, exemplar: Exemplar,
+                     fit_steps: int = 300) -> torch.Tensor:
+    """z_ref: from Phi_ref through the frozen mapping networks, or fitted through frozen D_S."""
+    if exemplar.shape is not None and exemplar.expression is not None:
+        with torch.no_grad():
+            return ds.encode(exemplar.shape.to(ds.centre.device), exemplar.expression.to(ds.centre.device))
+    from lego.pretrain import fit_latent
+
+    return fit_latent(ds, model, exemplar.source, steps=fit_steps).z
+
+
+def finetune(
+    ds: SurfaceDeformationNetwork,
+    exemplar: Exemplar,
+    rig,
+    encoder,
+    config: FinetuneConfig = FinetuneConfig(),
+    *,
+    model: MorphableModel,
+    out: str | PathLike | None = None,
+    progress: bool = True,
+) -> tuple[SurfaceDeformationNetwork, dict[str, list[float]]]:
+    """Fine-tune a copy of ``ds`` into the exemplar's style.
+
+    Args:
+        ds: the pretrained D_S (not modified: a test checks it stays bit-identical).
+        exemplar: the pair (M_S, M_T) and, when known, Phi_ref.
+        rig: a ``HierarchicalRig`` (replaced by its single view when ``config.hierarchical`` is False).
+        encoder: an ``ImageEncoder``; frozen here.
+        out: where to save D_T (atomic, with the D_S id it came from).
+    Returns:
+        ``(dt, history)``; history has ``step`` and every raw and weighted loss term.
+    """
+    device = ds.centre.device
+    model = model.to(device)
+    if not config.hierarchical:
+        from lego.render import HierarchicalRig
+
+        rig = HierarchicalRig.single_view(model, image_size=rig.image_size)
+    source, target = exemplar.source.to(device), exemplar.target.to(device)
+    for p in ds.parameters():
+        p.requires_grad_(False)
+    if isinstance(encoder, torch.nn.Module):
+        encoder.eval()
+        for p in encoder.parameters():
+            p.requires_grad_(False)
+    dt = copy.deepcopy(ds)
+    params = trainable_parameters(dt, config.train)
+    for p in dt.parameters():
+        p.requires_grad_(False)
+    for p in params:
+        p.requires_grad_(True)
+    source_id = weights_id(ds)
+    z_ref = reference_latent(ds, model, exemplar)
+    # A fresh optimizer: never a pretraining optimizer's state or learning rate.
+    optimizer = torch.optim.Adam(params, lr=config.lr)
+    history: dict[str, list[float]] = {"step": []}
+    for step in tqdm(range(config.steps), desc=f"fine-tune D_T ({exemplar.style})", disable=not progress, leave=False):
+        # Per-step seeds from (seed, step): no epoch replays the same samples, and reruns repeat exactly.
+        g = torch.Generator().manual_seed(config.seed * 1_000_003 + step + 1)
+        beta = (torch.randn(config.samples_per_step, model.n_shape, generator=g) * config.shape_std).to(device)
+        psi = (torch.randn(config.samples_per_step, model.n_expr, generator=g) * config.expression_std).to(device)
+        with torch.no_grad():
+            z_samp = ds.encode(beta, psi)
+        losses = compute_losses(ds, dt, z_ref, z_samp, source, target, model, rig, encoder, config.weights,
+                                style_mode=config.style, generator=g)
+        optimizer.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        optimizer.step()
+        if step % config.log_every == 0 or step == config.steps - 1:
+            history["step"].append(step)
+            for name, value in losses.items():
+                history.setdefault(name, []).append(float(value.detach()))
+    for p in dt.parameters():
+        p.requires_grad_(False)
+    dt.eval()
+    if out is not None:
+        save_finetuned(out, dt, source_id=source_id, config=config, style=exemplar.style, history=history,
+                       z_ref=z_ref)
+    return dt, history
+
+
+def save_finetuned(path: str | PathLike, dt: SurfaceDeformationNetwork, *, source_id: str, config: FinetuneConfig,
+                   style: str, history: dict[str, list[float]], z_ref: torch.Tensor) -> Path:
+    """Save D_T with the id of its D_S, so it cannot be loaded against another D_S."""
+    return save_checkpoint(path, dt, kind="D_T", extra={
+        "source_id": source_id, "finetune_config": config.to_dict(), "style": style, "history": history,
+        "z_ref": z_ref.detach().cpu()})
+
+
+def load_finetuned(path: str | PathLike, ds: SurfaceDeformationNetwork) -> tuple[SurfaceDeformationNetwork, dict]:
+    """Load a D_T checked against the D_S it must have come from."""
+    dt, payload = load_network(path, expect_config=ds.cfg, expect_source_id=weights_id(ds))
+    if payload["kind"] != "D_T":
+        raise ValueError(f"{path} holds a {payload['kind']}, not a fine-tuned D_T")
+    return dt.to(ds.centre.device), payload
+
+
+def finetuned_path(style: str, preset: str = "tiny") -> Path:
+    from lego.utils import data_dir
+
+    return data_dir() / "styles" / f"dt_{style}_{preset}.pt"
+
