@@ -78,3 +78,39 @@ def displacement_rms_mm(model: MorphableModel, shape: torch.Tensor, expression: 
     with torch.no_grad():
         d = model(shape, expression) - model.v_template
     return float(np.sqrt(d.square().sum(-1).mean().item())) * 1000
+
+
+@torch.no_grad()
+def stylization_errors(net: SurfaceDeformationNetwork, model: MorphableModel, style: str, *, n: int = 10,
+                       seed: int = HELD_OUT_SEED + 1, expression_std: float = 1.0) -> dict[str, float]:
+    """Ground-truth error of a stylizing network on held-out identities (procedural styles only).
+
+    Returns millimetre RMS figures over ``n`` unseen identities:
+    ``neutral_mm`` / ``expressive_mm``: ``|net(z) - style(FLAME(beta, psi))|`` with psi = 0 / random;
+    ``style_rms_mm``: the style's own displacement ``|style(M) - M|`` (what doing nothing costs);
+    ``neutral_frac`` / ``expressive_frac``: the errors as fractions of it;
+    ``expression_mm``: error of the expression displacement ``net(z_s, z_e(psi)) - net(z_s, z_e(0))``
+    against the ground truth's ``style(FLAME(beta, psi)) - style(FLAME(beta, 0))``, and
+    ``expression_rms_mm`` the ground truth displacement's own size.
+    """
+    from lego.styles import apply_style
+
+    g = torch.Generator().manual_seed(seed)
+    beta = torch.randn(n, model.n_shape, generator=g)
+    psi = torch.randn(n, model.n_expr, generator=g) * expression_std
+    zero = torch.zeros_like(psi)
+    rms = lambda d: float(d.square().sum(-1).mean().sqrt()) * 1000  # noqa: E731
+    gt_neutral = apply_style(style, model, model(beta, zero))
+    gt_expr = apply_style(style, model, model(beta, psi))
+    pred_neutral = net.deform_template(model, net.encode(beta, zero))
+    pred_expr = net.deform_template(model, net.encode(beta, psi))
+    style_rms = rms(gt_neutral - model(beta, zero))
+    out = {
+        "neutral_mm": rms(pred_neutral - gt_neutral), "expressive_mm": rms(pred_expr - gt_expr),
+        "style_rms_mm": style_rms,
+        "expression_mm": rms((pred_expr - pred_neutral) - (gt_expr - gt_neutral)),
+        "expression_rms_mm": rms(gt_expr - gt_neutral),
+    }
+    out["neutral_frac"] = out["neutral_mm"] / style_rms
+    out["expressive_frac"] = out["expressive_mm"] / style_rms
+    return out
