@@ -22,6 +22,11 @@ at most 4 per view for ``L_CLIP``), which keeps one set of weights usable for
 the tiny encoder and for CLIP. ``L_style`` is averaged over faces rather
 than summed so that it does not scale with the mesh's resolution; the paper's
 sum is ``F`` times it.
+
+Note: in this squared-L2 form ``L_in`` and ``L_across`` are the same number,
+both are ``|| E(M_S^samp) - E(M_T^samp) - E(M_S) + E(M_T) ||^2``. They differ
+only under a direction (cosine) distance, as in StyleGAN-NADA-like losses.
+Both are kept, as written, with their own weights; their weights simply add.
 """
 
 from __future__ import annotations
