@@ -8,5 +8,6 @@ dependencies:
   - python=3.11
   - pip
   - pip:
-      - torch==2.13.0
-      - -e .[test]
+      - torch==2.14.1
+      - torchvision==0.29.1
+      - -e .[test,clip]

@@ -3,6 +3,7 @@
     lego build-data [--out DIR]     regenerate data/synthetic/ (head and exemplar pairs, bit-identical)
     lego demo --out DIR             pictures, meshes and a summary of the model
     lego pretrain --preset tiny     train D_S (default: data/synthetic/ds_tiny.pt)
+    lego train-encoder              train the tiny image encoder (data/synthetic/tiny_encoder.pt)
 
 Every command writes into a staging folder and moves it into place only when
 it succeeds, so a failure leaves nothing half-written.
@@ -128,6 +129,23 @@ def pretrain_ds(out: Path | None, preset: str, sampler: str, steps: int | None, 
             "held_out_displacement_rms_mm": displacement_rms_mm(model, beta, psi)}
 
 
+def train_encoder(out: Path | None, steps: int | None, seed: int) -> dict:
+    """Train the tiny image encoder on rig renders of the shipped model."""
+    from lego import seed_everything
+    from lego.encoders import TinyEncoderConfig, tiny_encoder_path, train_tiny_encoder
+    from lego.render import HierarchicalRig
+    from lego.synthetic import load_tiny_head
+
+    seed_everything(seed)
+    model = load_tiny_head()
+    overrides = {"seed": seed} if steps is None else {"seed": seed, "steps": steps}
+    config = TinyEncoderConfig.preset("tiny", **overrides)
+    out = out or tiny_encoder_path()
+    start = time.perf_counter()
+    history = train_tiny_encoder(model, HierarchicalRig.default(model, image_size=config.arch.image_size), config, out)
+    return {"path": str(out), "seconds": round(time.perf_counter() - start, 1), "history": history}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="lego", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -145,6 +163,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None, help="checkpoint path (default data/synthetic/ds_PRESET.pt)")
     p.add_argument("--resume", action="store_true", help="continue from --out if it exists")
+    p = sub.add_parser("train-encoder", help="train the tiny image encoder on renders of the synthetic model")
+    p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None, help="weights path (default data/synthetic/tiny_encoder.pt)")
     args = parser.parse_args(argv)
     try:
         if args.command == "build-data":
@@ -161,6 +183,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"held-out faces move {report['held_out_displacement_rms_mm']:.2f} mm RMS from the template")
             for name, e in report["held_out"].items():
                 print(f"  {name:10s} {e['vertices']:6d} v  MSE {e['mse'] * 1e5:.3f}e-5 m^2  RMSE {e['rmse_mm']:.3f} mm")
+        elif args.command == "train-encoder":
+            report = train_encoder(args.out, args.steps, args.seed)
+            print(f"wrote {report['path']} in {report['seconds']} s")
     except (ValueError, FileNotFoundError) as exc:
         print(f"lego {args.command}: error: {exc}", file=sys.stderr)
         return 2

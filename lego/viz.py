@@ -442,6 +442,19 @@ def _release_current(r: Any) -> None:
         eglMakeCurrent(dpy, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
 
 
+def _import_torch_compiler_first() -> None:
+    """Import torch's compiler stack before the first GL context exists.
+
+    With a torch build that ships triton, importing triton after a Mesa GL
+    context was created segfaults the process, and ``torch.optim`` imports it
+    lazily on its first step. Importing it here, before the context, is safe.
+    """
+    try:
+        import torch._dynamo  # noqa: F401
+    except Exception:  # a torch without the compiler stack has nothing to protect
+        pass
+
+
 def _get_renderer(size: int) -> Any:
     """The cached ``pyrender.OffscreenRenderer``, set to ``size`` px; RuntimeError if no GL.
 
@@ -456,6 +469,7 @@ def _get_renderer(size: int) -> Any:
         if _gl_error is not None:
             raise RuntimeError(f"pyrender/OpenGL is not available: {_gl_error}")
         if _renderer is None:
+            _import_torch_compiler_first()
             try:
                 import pyrender
 

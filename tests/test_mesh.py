@@ -221,7 +221,7 @@ def test_load_missing_file(tmp_path):
         ("empty.ply", b"", "empty"),
         ("empty.obj", b"", "empty"),
         ("comments.obj", b"# nothing here\n", "no vertices"),
-        ("garbage.obj", bytes(np.random.default_rng(0).integers(0, 256, 2000, dtype=np.uint8)), "could not parse"),
+        ("garbage.obj", bytes(np.random.default_rng(0).integers(0, 256, 2000, dtype=np.uint8)), "could not parse|no vertices"),  # trimesh decodes garbage when charset_normalizer is installed
         ("garbage.ply", bytes(np.random.default_rng(1).integers(0, 256, 2000, dtype=np.uint8)), "could not parse"),
         ("garbage.glb", bytes(np.random.default_rng(2).integers(0, 256, 2000, dtype=np.uint8)), "could not parse"),
         ("nan.obj", b"v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n", "non-finite"),
