@@ -1,6 +1,6 @@
 """Speed of the image encoders on this machine: forward, and forward + backward to the images.
 
-    python benchmarks/encoder_speed.py [--batch 40] [--clip MODEL_NAME]
+    python benchmarks/encoder_speed.py [--batch 40] [--repeats 7] [--clip MODEL_NAME]
 
 Times the tiny encoder (the architecture of the shipped file) on ``batch``
 images of 128x128 (the rig's renders: 4 meshes x 10 views is 40), in eval mode
@@ -9,7 +9,8 @@ backward of a scalar loss to the *images* (the gradient fine-tuning sends into
 the mesh). Also prints the convolution FLOP count, the achieved GFLOP/s and a
 dense matmul's GFLOP/s on the same CPU as the roof. ``--clip NAME`` adds an
 ``OpenCLIPEncoder`` with random weights of that open_clip architecture (needs
-open_clip; nothing is downloaded).
+open_clip; nothing is downloaded). Each figure is the best of ``repeats`` runs:
+on a shared machine raise it so that one run falls in a quiet moment.
 """
 
 from __future__ import annotations
@@ -23,10 +24,13 @@ from torch import nn
 from lego.encoders import TinyImageEncoder, tiny_encoder_path
 
 
-def best_of(fn, repeats: int = 7) -> float:
+REPEATS = 7
+
+
+def best_of(fn, repeats: int | None = None) -> float:
     fn()  # warm-up (allocator, oneDNN primitive cache)
     times = []
-    for _ in range(repeats):
+    for _ in range(REPEATS if repeats is None else repeats):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
@@ -59,8 +63,11 @@ def time_encoder(enc, images: torch.Tensor) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=40)
+    ap.add_argument("--repeats", type=int, default=7, help="best of this many runs per figure")
     ap.add_argument("--clip", default=None, help="also time this open_clip architecture (random weights)")
     args = ap.parse_args()
+    global REPEATS
+    REPEATS = max(1, args.repeats)
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     a = torch.randn(2048, 2048)

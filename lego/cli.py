@@ -4,6 +4,8 @@
     lego demo --out DIR             pictures, meshes and a summary of the model
     lego pretrain --preset tiny     train D_S (default: data/synthetic/ds_tiny.pt)
     lego train-encoder              train the tiny image encoder (data/synthetic/tiny_encoder.pt)
+    lego finetune --style NAME | --exemplar IDENTITY.obj STYLE.obj
+                                    one-shot fine-tuning of D_S into D_T
 
 Every command writes into a staging folder and moves it into place only when
 it succeeds, so a failure leaves nothing half-written.
@@ -146,6 +148,39 @@ def train_encoder(out: Path | None, steps: int | None, seed: int) -> dict:
     return {"path": str(out), "seconds": round(time.perf_counter() - start, 1), "history": history}
 
 
+def finetune_style(style: str | None, exemplar: list[Path] | None, preset: str, steps: int | None, seed: int,
+                   out: Path | None, image_size: int) -> dict:
+    """Fine-tune the shipped D_S on a procedural style or a user's OBJ pair; report ground truth when known."""
+    from lego import seed_everything
+    from lego.checkpoints import load_network
+    from lego.encoders import load_tiny_encoder
+    from lego.exemplar import load_exemplar, load_exemplar_pair
+    from lego.finetune import FinetuneConfig, finetune, finetuned_path
+    from lego.metrics import stylization_errors
+    from lego.render import HierarchicalRig
+    from lego.styles import STYLES
+    from lego.synthetic import load_tiny_head
+    from lego.utils import data_dir
+
+    if (style is None) == (exemplar is None):
+        raise ValueError("give exactly one of --style NAME or --exemplar IDENTITY.obj STYLE.obj")
+    seed_everything(seed)
+    model = load_tiny_head()
+    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    pair = load_exemplar(style) if style is not None else load_exemplar_pair(model, exemplar[0], exemplar[1])
+    config = FinetuneConfig.preset(preset, seed=seed, **({} if steps is None else {"steps": steps}))
+    out = out or finetuned_path(pair.style, preset)
+    start = time.perf_counter()
+    dt, history = finetune(ds, pair, HierarchicalRig.default(model, image_size=image_size), load_tiny_encoder(),
+                           config, model=model, out=out)
+    report = {"checkpoint": str(out), "seconds": round(time.perf_counter() - start, 1),
+              "final_losses": {k: history[k][-1] for k in history if k.startswith("raw_")}}
+    if pair.style in STYLES:
+        report["ground_truth"] = stylization_errors(dt, model, pair.style)
+        report["ground_truth_ds"] = stylization_errors(ds, model, pair.style)
+    return report
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="lego", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -167,6 +202,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None, help="weights path (default data/synthetic/tiny_encoder.pt)")
+    p = sub.add_parser("finetune", help="one-shot fine-tuning of D_S into a style (D_T)")
+    p.add_argument("--style", default=None, help="a procedural style: cartoon, goblin, ogre, alien, elf")
+    p.add_argument("--exemplar", nargs=2, type=Path, default=None, metavar=("IDENTITY.obj", "STYLE.obj"),
+                   help="your own pair, both in template topology")
+    p.add_argument("--preset", choices=["tiny", "paper"], default="tiny")
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--out", type=Path, default=None, help="D_T path (default data/synthetic/styles/dt_STYLE_PRESET.pt)")
     args = parser.parse_args(argv)
     try:
         if args.command == "build-data":
@@ -183,6 +227,16 @@ def main(argv: list[str] | None = None) -> int:
             print(f"held-out faces move {report['held_out_displacement_rms_mm']:.2f} mm RMS from the template")
             for name, e in report["held_out"].items():
                 print(f"  {name:10s} {e['vertices']:6d} v  MSE {e['mse'] * 1e5:.3f}e-5 m^2  RMSE {e['rmse_mm']:.3f} mm")
+        elif args.command == "finetune":
+            report = finetune_style(args.style, args.exemplar, args.preset, args.steps, args.seed, args.out,
+                                    args.image_size)
+            print(f"wrote {report['checkpoint']} in {report['seconds']} s")
+            if "ground_truth" in report:
+                gt, floor = report["ground_truth"], report["ground_truth_ds"]
+                print(f"ground truth on 10 unseen identities: D_T {gt['neutral_mm']:.2f} mm neutral "
+                      f"({gt['neutral_frac']:.0%} of the style's {gt['style_rms_mm']:.2f} mm), "
+                      f"{gt['expressive_mm']:.2f} mm with expressions; untouched D_S {floor['neutral_mm']:.2f} mm; "
+                      f"expression displacement error {gt['expression_mm']:.2f} mm of {gt['expression_rms_mm']:.2f} mm")
         elif args.command == "train-encoder":
             report = train_encoder(args.out, args.steps, args.seed)
             print(f"wrote {report['path']} in {report['seconds']} s")

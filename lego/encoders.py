@@ -700,7 +700,10 @@ def train_tiny_encoder(model, rig, config: TinyEncoderConfig = TinyEncoderConfig
                        encoder: TinyImageEncoder | None = None) -> dict[str, Any]:
     """Train a ``TinyImageEncoder`` on rig renders of the morphable model; write it to ``out_path``.
 
-    Seeded and reproducible on CPU (every random draw comes from per-step generators).
+    Seeded and reproducible: every random draw comes from per-step generators, so
+    two runs with one config, torch build and ``lego.render`` give the same
+    weights on CPU. About 5 minutes on 2 CPU cores for the ``tiny`` preset
+    (bank rendering 30-60 s, 240 steps of about 1 s).
 
     Args:
         model: the ``MorphableModel`` whose random faces (and random warps of them) are rendered.

@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
-from lego.checkpoints import load_network, save_checkpoint, weights_id
+from lego.checkpoints import load_network, read_checkpoint, save_checkpoint, weights_id
 from lego.exemplar import Exemplar
 from lego.losses import STYLE_MODES, LossWeights, compute_losses
 from lego.morphable import MorphableModel
@@ -178,9 +178,10 @@ def save_finetuned(path: str | PathLike, dt: SurfaceDeformationNetwork, *, sourc
 
 def load_finetuned(path: str | PathLike, ds: SurfaceDeformationNetwork) -> tuple[SurfaceDeformationNetwork, dict]:
     """Load a D_T checked against the D_S it must have come from."""
+    kind = read_checkpoint(path)["kind"]
+    if kind != "D_T":
+        raise ValueError(f"{path} holds a {kind}, not a fine-tuned D_T")
     dt, payload = load_network(path, expect_config=ds.cfg, expect_source_id=weights_id(ds))
-    if payload["kind"] != "D_T":
-        raise ValueError(f"{path} holds a {payload['kind']}, not a fine-tuned D_T")
     return dt.to(ds.centre.device), payload
 
 

@@ -70,3 +70,21 @@ def test_pretrain_command_writes_a_loadable_checkpoint(tmp_path, capsys):
     assert payload["extra"]["step"] == 3
     assert main(["pretrain", "--steps", "0", "--out", str(tmp_path / "bad.pt")]) == 2
     assert "steps" in capsys.readouterr().err and not (tmp_path / "bad.pt").exists()
+
+
+def test_finetune_command(tmp_path, capsys):
+    from lego.exemplar import make_exemplar
+    from lego.mesh import save_mesh
+    from lego.synthetic import load_tiny_head
+
+    out = tmp_path / "dt.pt"
+    assert main(["finetune", "--style", "ogre", "--steps", "2", "--image-size", "48", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert out.exists() and "ground truth" in printed and "untouched D_S" in printed
+    head = load_tiny_head()
+    ex = make_exemplar(head, "elf")
+    save_mesh(tmp_path / "a.obj", ex.source.numpy(), head.faces.numpy())
+    save_mesh(tmp_path / "b.obj", ex.target.numpy()[:100], None)
+    assert main(["finetune", "--exemplar", str(tmp_path / "a.obj"), str(tmp_path / "b.obj"), "--steps", "1"]) == 2
+    assert "point cloud" in capsys.readouterr().err
+    assert main(["finetune", "--steps", "1"]) == 2

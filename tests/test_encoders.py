@@ -269,6 +269,19 @@ def test_shipped_encoder_loads_small_and_frozen() -> None:
     assert enc.extra["train_config"] == TinyEncoderConfig.preset("tiny").to_dict()
 
 
+def test_shipped_encoder_backpropagates_through_the_rig_into_vertices(head) -> None:
+    from lego.render import HierarchicalRig
+
+    enc = load_tiny_encoder()
+    rig = HierarchicalRig.default(head, image_size=enc.arch.image_size)
+    verts = head.v_template[None].clone().requires_grad_()
+    images = rig.render(verts, head.faces, generator=torch.Generator().manual_seed(0))  # (1, V, H, W, 3)
+    target = enc.encode(rig.render(head.v_template[None] * 1.05, head.faces)[0]).detach()
+    loss = (enc.encode(images[0]) - target).square().sum()
+    loss.backward()
+    assert verts.grad is not None and torch.isfinite(verts.grad).all() and verts.grad.abs().sum() > 0
+
+
 # The shipped file gives same_mesh 0.93, other_identity 0.25, warp_vs_own 0.77, style_vs_own
 # 0.70, retrieval 0.79 (per view) and 1.0 (all views) here; the margins leave room for a retrain.
 
