@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from lego.utils import atomic_path, data_dir, default_device
+from lego.utils import atomic_path, data_dir, default_device, warmup_cosine_lr
 
 TINY_ENCODER_FORMAT = "lego-tiny-encoder-v1"
 TINY_ENCODER_FILE = "tiny_encoder.pt"
@@ -593,10 +593,7 @@ class TinyEncoderConfig:
 
     def lr_at(self, step: int) -> float:
         """Linear warm-up, then cosine decay from ``lr`` to ``lr_final``."""
-        if step < self.warmup_steps:
-            return self.lr * (step + 1) / self.warmup_steps
-        t = (step - self.warmup_steps) / max(1, self.steps - self.warmup_steps)
-        return self.lr_final + 0.5 * (self.lr - self.lr_final) * (1 + math.cos(math.pi * min(t, 1.0)))
+        return warmup_cosine_lr(step, self.steps, self.warmup_steps, self.lr, self.lr_final)
 
 
 def sample_meshes(model, identities: int, warps: int, generator: torch.Generator, *, shape_std: float = 1.0,

@@ -24,6 +24,7 @@ from lego.exemplar import Exemplar
 from lego.losses import STYLE_MODES, LossWeights, compute_losses
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
+from lego.pretrain import step_generator
 
 TRAINABLE = ("hyper", "hyper_last", "deform")
 
@@ -145,7 +146,7 @@ def finetune(
     history: dict[str, list[float]] = {"step": []}
     for step in tqdm(range(config.steps), desc=f"fine-tune D_T ({exemplar.style})", disable=not progress, leave=False):
         # Per-step seeds from (seed, step): no epoch replays the same samples, and reruns repeat exactly.
-        g = torch.Generator().manual_seed(config.seed * 1_000_003 + step + 1)
+        g = step_generator(config.seed, step + 1)
         beta = (torch.randn(config.samples_per_step, model.n_shape, generator=g) * config.shape_std).to(device)
         psi = (torch.randn(config.samples_per_step, model.n_expr, generator=g) * config.expression_std).to(device)
         with torch.no_grad():

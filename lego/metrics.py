@@ -11,6 +11,7 @@ import torch
 from lego.mesh import remesh_template
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
+from lego.sampling import SurfaceSamples
 
 #: The four topologies of the paper's Table 2, all lying on the template surface.
 TABLE2_TOPOLOGIES = ("original", "simplified", "loop1", "loop2")
@@ -31,8 +32,7 @@ class Topology:
 
     def on(self, template_verts: torch.Tensor, template_faces: torch.Tensor) -> torch.Tensor:
         """This topology's vertices on a deformed template ``(B, N, 3) -> (B, V, 3)``."""
-        tri = template_verts[..., template_faces[self.face_id], :]  # (B, V, 3, 3)
-        return (tri * self.bary[:, :, None]).sum(-2)
+        return SurfaceSamples(self.face_id, self.bary, kind=self.name).evaluate(template_verts, template_faces)
 
 
 def template_topologies(model: MorphableModel, names: tuple[str, ...] = TABLE2_TOPOLOGIES) -> dict[str, Topology]:

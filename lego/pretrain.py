@@ -26,6 +26,7 @@ from lego.checkpoints import load_network, read_checkpoint, save_checkpoint
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 from lego.sampling import make_sampler
+from lego.utils import warmup_cosine_lr
 
 
 @dataclass(frozen=True)
@@ -69,10 +70,7 @@ class PretrainConfig:
 
     def lr_at(self, step: int) -> float:
         """Linear warm-up, then cosine decay from ``lr`` to ``lr_final``."""
-        if step < self.warmup_steps:
-            return self.lr * (step + 1) / self.warmup_steps
-        t = (step - self.warmup_steps) / max(1, self.steps - self.warmup_steps)
-        return self.lr_final + 0.5 * (self.lr - self.lr_final) * (1 + math.cos(math.pi * min(t, 1.0)))
+        return warmup_cosine_lr(step, self.steps, self.warmup_steps, self.lr, self.lr_final)
 
 
 def step_generator(seed: int, step: int) -> torch.Generator:
