@@ -104,7 +104,8 @@ def compute_losses(
         z_samp: ``(K, Z)`` sampled latents.
         source, target: ``(N, 3)`` the exemplar pair M_S, M_T in template topology, meters.
         model: the MorphableModel (template vertices and faces).
-        rig: renders ``(B, N, 3)`` meshes to ``(B, V, H, W, 3)`` (``rig.render(verts, faces, generator=)``).
+        rig: renders ``(B, N, 3)`` meshes to ``(B, V, H, W, 3)`` (``rig.render(verts, faces, generator=,
+            shared_jitter=True)``: every mesh of a step is seen from the same jittered views).
         encoder: ``encode((B, H, W, 3)) -> (B, D)``.
         style_mode: ``"reference"`` (the paper: D_T([z_s^samp; z_e^ref])), ``"direct"``
             (the ablation: D_T(z_samp)) or ``"none"`` (w/o L_style).
@@ -128,7 +129,9 @@ def compute_losses(
 
     # One rasterization for every mesh: [M_S, M_T, D_T(z_ref), M_S^samp, M_T^samp].
     meshes = torch.cat([source[None], target[None], mt_ref, ms_samp, mt_samp], 0)
-    emb = _embed(encoder, rig.render(meshes, faces, generator=generator), weights.normalize_embeddings)
+    # One jitter for all of them: the differences compare meshes, not cameras.
+    emb = _embed(encoder, rig.render(meshes, faces, generator=generator, shared_jitter=True),
+                 weights.normalize_embeddings)
     e_s, e_t, e_tref = emb[0:1], emb[1:2], emb[2:3]
     e_ssamp, e_tsamp = emb[3:3 + k], emb[3 + k:3 + 2 * k]
 

@@ -1502,8 +1502,12 @@ class HierarchicalRig:
         """Number of views V."""
         return len(self.views)
 
-    def _draws(self, bsz: int, generator: torch.Generator | None) -> tuple[Tensor, Tensor, Tensor] | None:
-        """Uniform [-1, 1] draws (azimuth, elevation, light (B, V, 3)) or None for canonical views."""
+    def _draws(self, bsz: int, generator: torch.Generator | None,
+               shared: bool = False) -> tuple[Tensor, Tensor, Tensor] | None:
+        """Uniform [-1, 1] draws (azimuth, elevation, light (B, V, 3)) or None for canonical views.
+
+        ``shared``: one draw for the whole batch, so every mesh is seen from the same cameras.
+        """
         j = self.jitter
         if j is None:
             return None
@@ -1511,8 +1515,9 @@ class HierarchicalRig:
             if j.fixed_seed is None:
                 return None
             generator = torch.Generator().manual_seed(int(j.fixed_seed))
-        u = torch.rand(bsz, self.n_views, 5, generator=generator, dtype=torch.float64,
+        u = torch.rand(1 if shared else bsz, self.n_views, 5, generator=generator, dtype=torch.float64,
                        device=generator.device) * 2 - 1
+        u = u.expand(bsz, -1, -1)
         return u[..., 0], u[..., 1], u[..., 2:]
 
     def _check(self, verts: Tensor) -> Tensor:
@@ -1521,7 +1526,8 @@ class HierarchicalRig:
             raise ValueError(f"this rig's anchors index {self.n_verts} vertices; verts have {verts.shape[1]}")
         return verts
 
-    def cameras(self, verts: Tensor, generator: torch.Generator | None = None) -> Cameras:
+    def cameras(self, verts: Tensor, generator: torch.Generator | None = None, *,
+                shared_jitter: bool = False) -> Cameras:
         """The rig's cameras for each mesh: batch shape ``(B, V)``.
 
         Args:
@@ -1529,12 +1535,15 @@ class HierarchicalRig:
                 centroids on them; differentiable).
             generator: source of the jitter; ``None`` gives the canonical views
                 (or the ``fixed_seed`` ones).
+            shared_jitter: draw one jitter for the whole batch (every mesh from the
+                same cameras and light) instead of one per mesh.
         """
         verts = self._check(verts)
-        cams, _ = self._cameras_and_light(verts, generator)
+        cams, _ = self._cameras_and_light(verts, generator, shared_jitter)
         return cams
 
-    def _cameras_and_light(self, verts: Tensor, generator: torch.Generator | None) -> tuple[Cameras, Light]:
+    def _cameras_and_light(self, verts: Tensor, generator: torch.Generator | None,
+                           shared_jitter: bool = False) -> tuple[Cameras, Light]:
         bsz = verts.shape[0]
         dev, dt = verts.device, verts.dtype
         targets = torch.einsum("vn,bnd->bvd", self._weights.to(device=dev, dtype=dt), verts)  # (B, V, 3)
@@ -1542,7 +1551,7 @@ class HierarchicalRig:
         el = self._el.expand(bsz, -1).clone()
         ldir = _as_float_tensor(self.light.direction, "Light.direction", dtype=torch.float64)
         ldir = (ldir / ldir.norm()).expand(bsz, self.n_views, 3)
-        draws = self._draws(bsz, generator)
+        draws = self._draws(bsz, generator, shared_jitter)
         if draws is not None:
             ua, ue, ul = (d.cpu() for d in draws)
             az = az + ua * self.jitter.azimuth_deg
@@ -1556,21 +1565,28 @@ class HierarchicalRig:
         return cams, light
 
     def render_full(
-        self, verts: Tensor, faces: Tensor, generator: torch.Generator | None = None, **render_kwargs: Any
+        self, verts: Tensor, faces: Tensor, generator: torch.Generator | None = None, *,
+        shared_jitter: bool = False, **render_kwargs: Any
     ) -> RenderOutput:
         """All ``B x V`` renders in one batched rasterization, as a :class:`RenderOutput`.
 
+        ``shared_jitter``: one jitter draw for every mesh of the batch (what losses that
+        compare renders of different meshes need); by default each mesh draws its own.
         ``render_kwargs`` go to :func:`render` (``soft_edges``, ``albedo``, ``background``).
         """
         verts = self._check(verts)
-        cams, light = self._cameras_and_light(verts, generator)
+        cams, light = self._cameras_and_light(verts, generator, shared_jitter)
         return render(verts, faces, cams, light=light, **render_kwargs)
 
     def render(
-        self, verts: Tensor, faces: Tensor, generator: torch.Generator | None = None, **render_kwargs: Any
+        self, verts: Tensor, faces: Tensor, generator: torch.Generator | None = None, *,
+        shared_jitter: bool = False, **render_kwargs: Any
     ) -> Tensor:
-        """Images ``(B, V, H, W, 3)`` in [0, 1] of every mesh from every view (one rasterization)."""
-        return self.render_full(verts, faces, generator, **render_kwargs).image
+        """Images ``(B, V, H, W, 3)`` in [0, 1] of every mesh from every view (one rasterization).
+
+        ``shared_jitter``: see :meth:`render_full`.
+        """
+        return self.render_full(verts, faces, generator, shared_jitter=shared_jitter, **render_kwargs).image
 
     @property
     def levels(self) -> list[str]:

@@ -464,6 +464,12 @@ def test_jitter_is_reproducible(head):
     assert torch.equal(c1.R, c2.R) and torch.equal(c1.T, c2.T)
     assert not torch.allclose(c1.R, c3.R)
     assert not torch.allclose(c1.R[0], c1.R[1])  # each mesh gets its own draw
+    # shared_jitter: one draw for the batch, so two meshes are compared under the same cameras and light.
+    shared = rig.cameras(verts, torch.Generator().manual_seed(3), shared_jitter=True)
+    assert torch.equal(shared.R[0], shared.R[1])
+    assert not torch.allclose(shared.R[0], HierarchicalRig.default(head, jitter=None).cameras(verts).R[0])
+    two = rig.render(verts, head.faces, torch.Generator().manual_seed(5), shared_jitter=True)
+    assert torch.equal(two[0], two[1])
     # No generator: the canonical cameras, identical to a rig without jitter.
     canon = HierarchicalRig.default(head, jitter=None).cameras(verts)
     assert torch.equal(rig.cameras(verts).R, canon.R)
