@@ -17,16 +17,7 @@ import torch
 from lego.nets import SurfaceDeformationNetwork
 from lego.pretrain import PretrainConfig, pretrain
 from lego.synthetic import load_tiny_head
-
-
-def best_of(fn, repeats: int = 5) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+from timing import best_of  # benchmarks/timing.py, beside this script
 
 
 def mlp_flops(net: SurfaceDeformationNetwork, n_points: int, n_codes: int) -> tuple[float, float]:

@@ -16,25 +16,15 @@ on a shared machine raise it so that one run falls in a quiet moment.
 from __future__ import annotations
 
 import argparse
-import time
 
 import torch
 from torch import nn
 
 from lego.encoders import TinyImageEncoder, tiny_encoder_path
+from timing import best_of  # benchmarks/timing.py, beside this script
 
 
 REPEATS = 7
-
-
-def best_of(fn, repeats: int | None = None) -> float:
-    fn()  # warm-up (allocator, oneDNN primitive cache)
-    times = []
-    for _ in range(REPEATS if repeats is None else repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def conv_flops(enc: nn.Module, image_size: int, batch: int) -> float:
@@ -51,13 +41,13 @@ def conv_flops(enc: nn.Module, image_size: int, batch: int) -> float:
 
 def time_encoder(enc, images: torch.Tensor) -> tuple[float, float]:
     with torch.no_grad():
-        fwd = best_of(lambda: enc.encode(images))
+        fwd = best_of(lambda: enc.encode(images), REPEATS)
 
     def fwd_bwd() -> None:
         x = images.detach().requires_grad_()
         enc.encode(x).square().sum().backward()
 
-    return fwd, best_of(fwd_bwd)
+    return fwd, best_of(fwd_bwd, REPEATS)
 
 
 def main() -> None:
@@ -71,7 +61,7 @@ def main() -> None:
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     a = torch.randn(2048, 2048)
-    t = best_of(lambda: a @ a)
+    t = best_of(lambda: a @ a, REPEATS)
     roof = 2 * 2048**3 / t / 1e9
     print(f"dense 2048^2 matmul: {roof:.1f} GFLOP/s (the roof)")
 

@@ -169,7 +169,8 @@ def finetune_style(style: str | None, exemplar: list[Path] | None, preset: str, 
     ds, _ = load_network(data_dir() / "ds_tiny.pt")
     pair = load_exemplar(style) if style is not None else load_exemplar_pair(model, exemplar[0], exemplar[1])
     config = FinetuneConfig.preset(preset, seed=seed, **({} if steps is None else {"steps": steps}))
-    out = out or finetuned_path(pair.style, preset)
+    # Shipped styles go next to the shipped D_S; a user's pair into the working folder.
+    out = out or (finetuned_path(pair.style, preset) if style is not None else Path(f"dt_{pair.style}_{preset}.pt"))
     start = time.perf_counter()
     dt, history = finetune(ds, pair, HierarchicalRig.default(model, image_size=image_size), load_tiny_encoder(),
                            config, model=model, out=out)
@@ -209,8 +210,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", choices=["tiny", "paper"], default="tiny")
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--image-size", type=int, default=128)
-    p.add_argument("--out", type=Path, default=None, help="D_T path (default data/synthetic/styles/dt_STYLE_PRESET.pt)")
+    p.add_argument("--image-size", type=int, default=64, help="rig render size in pixels")
+    p.add_argument("--out", type=Path, default=None,
+                   help="D_T path (default data/synthetic/styles/dt_STYLE_PRESET.pt, or ./dt_LABEL_PRESET.pt for --exemplar)")
     args = parser.parse_args(argv)
     try:
         if args.command == "build-data":

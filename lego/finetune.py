@@ -26,24 +26,39 @@ from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 from lego.pretrain import step_generator
 
-TRAINABLE = ("hyper", "hyper_last", "deform")
+TRAINABLE = ("hyper", "hyper_bias", "hyper_last", "deform")
+
+#: The paper's Table 1 ablations as ``FinetuneConfig`` overrides.
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "w/o L_style": {"style": "none"},
+    "direct L_style": {"style": "direct"},
+    "w/o hierarchical": {"hierarchical": False},
+}
 
 
 @dataclass(frozen=True)
 class FinetuneConfig:
-    """Fine-tuning schedule, loss weights and ablation switches. ``preset("tiny" | "paper")``."""
+    """Fine-tuning schedule, loss weights and ablation switches. ``preset("tiny" | "paper")``.
+
+    The defaults are the ``tiny`` preset (CPU, tiny encoder, about two minutes):
+    only the hypernetworks' output biases train (``train="hyper_bias"``), the part of
+    every generated SIREN weight that is the same for all latents, and the image and
+    normal losses weigh a tenth of the official values (``LossWeights.tiny``). The
+    ``paper`` preset is the official recipe for CLIP on FLAME: the whole hypernetwork,
+    the official weights.
+    """
 
     steps: int = 300
     samples_per_step: int = 2
-    lr: float = 1e-4
+    lr: float = 3e-5
     shape_std: float = 1.0
     expression_std: float = 1.0
-    train: str = "hyper"  # which part of D_T trains: the hypernetwork (official), its last layers, or all of Delta
+    train: str = "hyper_bias"  # which part of D_T trains (TRAINABLE); the official code trains "hyper"
     style: str = "reference"  # "reference" (paper), "direct" (ablation), "none" (w/o L_style)
     hierarchical: bool = True  # False: the single canonical view of the ablation
     seed: int = 0
     log_every: int = 5
-    weights: LossWeights = field(default_factory=LossWeights)
+    weights: LossWeights = field(default_factory=LossWeights.tiny)
 
     def __post_init__(self) -> None:
         if self.style not in STYLE_MODES:
@@ -57,8 +72,9 @@ class FinetuneConfig:
     def preset(cls, name: str, **overrides: Any) -> "FinetuneConfig":
         presets = {
             "tiny": dict(),
-            # The official code's schedule for real CLIP on FLAME; its weights are LossWeights' defaults.
-            "paper": dict(steps=2000, samples_per_step=4, lr=5e-5, log_every=20),
+            # The official recipe for real CLIP on FLAME: the whole hypernetwork, the official weights.
+            "paper": dict(steps=2000, samples_per_step=4, lr=5e-5, log_every=20, train="hyper",
+                          weights=LossWeights.official()),
         }
         if name not in presets:
             raise ValueError(f"unknown preset {name!r}; choose from {sorted(presets)}")
@@ -84,6 +100,10 @@ def trainable_parameters(dt: SurfaceDeformationNetwork, which: str) -> list[torc
         raise ValueError(f"train={which!r} needs the hypernetwork conditioning; use train='deform' for FiLM")
     if which == "hyper":
         return list(dt.deform.hyper.parameters())
+    if which == "hyper_bias":
+        # The output biases of the hypernetworks: the part of every generated SIREN weight
+        # that does not depend on z, so one exemplar changes all faces alike.
+        return [net[-1].bias for net in dt.deform.hyper]
     return [p for net in dt.deform.hyper for p in net[-1].parameters()]  # "hyper_last"
 
 
@@ -139,7 +159,6 @@ def finetune(
         p.requires_grad_(False)
     for p in params:
         p.requires_grad_(True)
-    source_id = weights_id(ds)
     z_ref = reference_latent(ds, model, exemplar)
     # A fresh optimizer: never a pretraining optimizer's state or learning rate.
     optimizer = torch.optim.Adam(params, lr=config.lr)
@@ -164,16 +183,15 @@ def finetune(
         p.requires_grad_(False)
     dt.eval()
     if out is not None:
-        save_finetuned(out, dt, source_id=source_id, config=config, style=exemplar.style, history=history,
-                       z_ref=z_ref)
+        save_finetuned(out, dt, ds, config=config, style=exemplar.style, history=history, z_ref=z_ref)
     return dt, history
 
 
-def save_finetuned(path: str | PathLike, dt: SurfaceDeformationNetwork, *, source_id: str, config: FinetuneConfig,
-                   style: str, history: dict[str, list[float]], z_ref: torch.Tensor) -> Path:
-    """Save D_T with the id of its D_S, so it cannot be loaded against another D_S."""
-    return save_checkpoint(path, dt, kind="D_T", extra={
-        "source_id": source_id, "finetune_config": config.to_dict(), "style": style, "history": history,
+def save_finetuned(path: str | PathLike, dt: SurfaceDeformationNetwork, ds: SurfaceDeformationNetwork, *,
+                   config: FinetuneConfig, style: str, history: dict[str, list[float]], z_ref: torch.Tensor) -> Path:
+    """Save D_T as its difference from D_S, with D_S's id: it cannot be loaded against another D_S."""
+    return save_checkpoint(path, dt, kind="D_T", base=ds, extra={
+        "source_id": weights_id(ds), "finetune_config": config.to_dict(), "style": style, "history": history,
         "z_ref": z_ref.detach().cpu()})
 
 
@@ -182,7 +200,7 @@ def load_finetuned(path: str | PathLike, ds: SurfaceDeformationNetwork) -> tuple
     kind = read_checkpoint(path)["kind"]
     if kind != "D_T":
         raise ValueError(f"{path} holds a {kind}, not a fine-tuned D_T")
-    dt, payload = load_network(path, expect_config=ds.cfg, expect_source_id=weights_id(ds))
+    dt, payload = load_network(path, expect_config=ds.cfg, expect_source_id=weights_id(ds), base=ds)
     return dt.to(ds.centre.device), payload
 
 

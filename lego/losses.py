@@ -21,7 +21,8 @@ no meaning, and on the unit sphere the image losses are bounded (each term
 at most 4 per view for ``L_CLIP``), which keeps one set of weights usable for
 the tiny encoder and for CLIP. ``L_style`` is averaged over faces rather
 than summed so that it does not scale with the mesh's resolution; the paper's
-sum is ``F`` times it.
+sum is ``F`` times it, and ``LossWeights.official()`` scales the official weight
+by FLAME's face count accordingly.
 
 Note: in this squared-L2 form ``L_in`` and ``L_across`` are the same number,
 both are ``|| E(M_S^samp) - E(M_T^samp) - E(M_S) + E(M_T) ||^2``. They differ
@@ -42,22 +43,43 @@ from lego.nets import SurfaceDeformationNetwork
 
 STYLE_MODES = ("reference", "direct", "none")
 
+#: FLAME's face count: the official L_style is a sum over these faces, ours a mean.
+FLAME_FACES = 9976
+
 
 @dataclass(frozen=True)
 class LossWeights:
     """Weights of the five losses; the defaults (``official()``) are the official code's
-    values, the starting point for CLIP-scale embeddings (retune them for the tiny encoder)."""
+    values, the starting point for CLIP-scale embeddings (retune them for the tiny encoder).
+
+    ``style`` weighs the *mean* over faces; the official 0.004 weighs a sum over FLAME's
+    9,976 faces, so the same pull on FLAME is ``0.004 * FLAME_FACES`` here (about 39.9).
+    """
 
     vert: float = 80.0
     clip: float = 0.002
     within: float = 0.006
     across: float = 0.006
-    style: float = 0.004
+    style: float = 0.004 * FLAME_FACES
     normalize_embeddings: bool = True
 
     @classmethod
     def official(cls) -> "LossWeights":
         return cls()
+
+    @classmethod
+    def tiny(cls) -> "LossWeights":
+        """The course's weights for the tiny encoder on the tiny head, chosen by measuring the
+        ground-truth error of unseen faces (goblin, 300 steps, ``hyper_bias``, lr 3e-5):
+
+        - image terms at a tenth of the official values: with the official ones the image
+          losses pull D_T(z_samp) toward renders the tiny CNN scores like the style but that
+          are not the style, and the error rises (0.41 -> 0.44 of the style displacement);
+        - ``style`` 0.0004 on the mean: the normals of one exemplar identity are the wrong
+          target for other identities; with L_vert alone, weights up to 0.004 change nothing
+          measurable, 0.04 adds 0.04 and 0.4 adds 0.29 to the error.
+        """
+        return cls(vert=80.0, clip=0.0002, within=0.0006, across=0.0006, style=0.0004)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -8,10 +8,11 @@ import torch
 from lego.checkpoints import load_network, weights_id
 from lego.encoders import load_tiny_encoder
 from lego.exemplar import load_exemplar
-from lego.finetune import FinetuneConfig, finetune, load_finetuned
-from lego.metrics import stylization_errors
+from lego.finetune import FinetuneConfig, finetune, finetuned_path, load_finetuned
+from lego.metrics import ExemplarOffset, stylization_errors
 from lego.nets import SurfaceDeformationNetwork
 from lego.render import HierarchicalRig
+from lego.styles import STYLES
 from lego.utils import data_dir
 
 
@@ -59,3 +60,51 @@ def test_bad_configs_are_rejected():
         FinetuneConfig(train="everything")
     with pytest.raises(ValueError, match="preset"):
         FinetuneConfig.preset("huge")
+
+
+def test_d_t_is_stored_as_its_difference_from_d_s(run, head, tmp_path):
+    ds, _, dt, _, out = run
+    payload = torch.load(out, weights_only=True)
+    stored = sum(v.numel() for v in payload["state_dict"].values())
+    assert 0 < stored < sum(v.numel() for v in dt.state_dict().values()) / 10  # hyper_bias: a few biases
+    assert payload["base_id"] == weights_id(ds)
+    with pytest.raises(ValueError, match="base="):
+        load_network(out)  # without the D_S it was saved against, a delta cannot be rebuilt
+    with pytest.raises(ValueError, match="same config"):
+        from lego.checkpoints import save_checkpoint
+        from lego.nets import NetConfig
+        other = SurfaceDeformationNetwork(NetConfig.preset("tiny", head.n_shape, head.n_expr, siren_width=32),
+                                          ds.centre, float(ds.scale))
+        save_checkpoint(tmp_path / "x.pt", dt, base=other)
+
+
+def test_only_the_chosen_part_trains(run):
+    ds, _, dt, _, _ = run
+    changed = {k for k, v in dt.state_dict().items() if not torch.equal(v, ds.state_dict()[k])}
+    assert changed and all(k.startswith("deform.hyper.") and k.endswith(".bias") for k in changed), changed
+
+
+@pytest.mark.parametrize("style", sorted(STYLES))
+def test_shipped_d_t_loads_against_the_shipped_d_s_and_stylizes_unseen_faces(head, style):
+    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    dt, payload = load_finetuned(finetuned_path(style), ds)
+    assert payload["extra"]["style"] == style
+    assert FinetuneConfig.from_dict(payload["extra"]["finetune_config"]) == FinetuneConfig.preset("tiny")
+    floor, ours = stylization_errors(ds, head, style, n=4), stylization_errors(dt, head, style, n=4)
+    # The untouched D_S misses the whole style (fraction ~1); the shipped D_T removes more than half of it.
+    assert floor["neutral_frac"] > 0.95 and ours["neutral_frac"] < 0.5, (floor, ours)
+    assert ours["expressive_frac"] < 0.6
+    # Animation survives: the expression displacement's error stays under 40% of its size
+    # (a D_T that ignored z_e would score 100%; the untouched D_S scores 13-20% against the stylized truth).
+    assert ours["expression_mm"] < 0.4 * ours["expression_rms_mm"]
+
+
+def test_exemplar_offset_reference_reproduces_the_exemplar(head):
+    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    ex = load_exemplar("cartoon")
+    offset = ExemplarOffset(ds, ex)
+    with torch.no_grad():
+        z = ds.encode(ex.shape, ex.expression)
+        err = (offset.deform_template(head, z)[0] - ex.target).norm(dim=-1).square().mean().sqrt()
+        rec = (ds.deform_template(head, z)[0] - ex.source).norm(dim=-1).square().mean().sqrt()
+    assert torch.allclose(err, rec, atol=1e-6)  # exactly D_S's reconstruction error, moved by the style
