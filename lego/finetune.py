@@ -42,8 +42,8 @@ class FinetuneConfig:
 
     The defaults are the ``tiny`` preset (CPU, tiny encoder, about two minutes):
     only the hypernetworks' output biases train (``train="hyper_bias"``), the part of
-    every generated SIREN weight that is the same for all latents, and the image and
-    normal losses weigh a tenth of the official values (``LossWeights.tiny``). The
+    every generated SIREN weight that is the same for all latents, and the image
+    losses weigh a tenth of the official values, L_style far less (``LossWeights.tiny``). The
     ``paper`` preset is the official recipe for CLIP on FLAME: the whole hypernetwork,
     the official weights.
     """
