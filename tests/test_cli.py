@@ -88,3 +88,24 @@ def test_finetune_command(tmp_path, capsys):
     assert main(["finetune", "--exemplar", str(tmp_path / "a.obj"), str(tmp_path / "b.obj"), "--steps", "1"]) == 2
     assert "point cloud" in capsys.readouterr().err
     assert main(["finetune", "--steps", "1"]) == 2
+
+
+def test_finetune_command_on_a_user_pair_writes_into_the_working_folder(tmp_path, capsys, monkeypatch):
+    from lego.exemplar import make_exemplar
+    from lego.finetune import load_finetuned
+    from lego.checkpoints import load_network
+    from lego.mesh import save_mesh
+    from lego.synthetic import load_tiny_head
+    from lego.utils import data_dir
+
+    head = load_tiny_head()
+    ex = make_exemplar(head, "ogre")
+    save_mesh(tmp_path / "me.obj", ex.source.numpy(), head.faces.numpy())
+    save_mesh(tmp_path / "me_ogre.obj", ex.target.numpy(), head.faces.numpy())
+    monkeypatch.chdir(tmp_path)
+    assert main(["finetune", "--exemplar", "me.obj", "me_ogre.obj", "--steps", "2", "--image-size", "48"]) == 0
+    printed = capsys.readouterr().out
+    # No procedural ground truth for a user's pair: only where the checkpoint went.
+    assert "dt_me_ogre_tiny.pt" in printed and "ground truth" not in printed
+    _, payload = load_finetuned(tmp_path / "dt_me_ogre_tiny.pt", load_network(data_dir() / "ds_tiny.pt")[0])
+    assert payload["extra"]["style"] == "me_ogre" and payload["extra"]["z_ref"].shape[0] == 1
