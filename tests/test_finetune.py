@@ -9,6 +9,7 @@ from lego.checkpoints import load_network, weights_id
 from lego.encoders import load_tiny_encoder
 from lego.exemplar import load_exemplar
 from lego.finetune import FinetuneConfig, finetune, finetuned_path, load_finetuned
+from lego.losses import LossWeights
 from lego.metrics import ExemplarOffset, stylization_errors
 from lego.nets import SurfaceDeformationNetwork
 from lego.render import HierarchicalRig
@@ -108,3 +109,15 @@ def test_exemplar_offset_reference_reproduces_the_exemplar(head):
         err = (offset.deform_template(head, z)[0] - ex.target).norm(dim=-1).square().mean().sqrt()
         rec = (ds.deform_template(head, z)[0] - ex.source).norm(dim=-1).square().mean().sqrt()
     assert torch.allclose(err, rec, atol=1e-6)  # exactly D_S's reconstruction error, moved by the style
+
+
+def test_paper_preset_runs_at_the_paper_size(head):
+    # The official recipe on a paper-size network (about 35 M parameters), two steps on CPU.
+    ds = SurfaceDeformationNetwork.for_model(head, preset="paper")
+    config = FinetuneConfig.preset("paper", steps=2, log_every=1)
+    assert config.train == "hyper" and config.weights == LossWeights.official()
+    dt, history = finetune(ds, load_exemplar("elf"), HierarchicalRig.default(head, image_size=48), load_tiny_encoder(),
+                           config, model=head, progress=False)
+    assert all(torch.isfinite(torch.tensor(v)).all() for v in history.values())
+    changed = {k.split(".")[0] for k, v in dt.state_dict().items() if not torch.equal(v, ds.state_dict()[k])}
+    assert changed == {"deform"}  # the mapping networks stay frozen
