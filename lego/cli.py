@@ -149,8 +149,13 @@ def train_encoder(out: Path | None, steps: int | None, seed: int) -> dict:
 
 
 def finetune_style(style: str | None, exemplar: list[Path] | None, preset: str, steps: int | None, seed: int,
-                   out: Path | None, image_size: int) -> dict:
-    """Fine-tune the shipped D_S on a procedural style or a user's OBJ pair; report ground truth when known."""
+                   out: Path | None, image_size: int, *, ds_path: Path | None = None, clip_model: str | None = None,
+                   clip_weights: Path | None = None, clip_config: Path | None = None, device: str = "cpu") -> dict:
+    """Fine-tune a D_S (the shipped one by default) on a procedural style or a user's OBJ pair.
+
+    The image encoder is the shipped tiny one, or a CLIP from ``clip_model`` with local
+    ``clip_weights`` (never downloaded). Reports the ground truth when the style has one.
+    """
     from lego import seed_everything
     from lego.checkpoints import load_network
     from lego.encoders import load_tiny_encoder
@@ -164,19 +169,34 @@ def finetune_style(style: str | None, exemplar: list[Path] | None, preset: str, 
 
     if (style is None) == (exemplar is None):
         raise ValueError("give exactly one of --style NAME or --exemplar IDENTITY.obj STYLE.obj")
+    if (clip_weights is not None or clip_config is not None) and clip_model is None:
+        raise ValueError("--clip-weights/--clip-config need --clip-model NAME (e.g. ViT-B-32-quickgelu)")
+    if clip_model is not None and clip_weights is None:
+        raise ValueError("--clip-model needs --clip-weights FILE: a CLIP with random weights stylizes nothing")
     seed_everything(seed)
     model = load_tiny_head()
-    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    ds, _ = load_network(ds_path or data_dir() / "ds_tiny.pt")
+    if (ds.cfg.n_shape, ds.cfg.n_expr) != (model.n_shape, model.n_expr):
+        raise ValueError(f"{ds_path}: D_S takes {ds.cfg.n_shape}/{ds.cfg.n_expr} coefficients, the synthetic head "
+                         f"has {model.n_shape}/{model.n_expr}")
+    ds = ds.to(device)
+    if clip_model is not None:
+        from lego.encoders import OpenCLIPEncoder
+
+        encoder = OpenCLIPEncoder(clip_model, pretrained=clip_weights, model_config=clip_config, device=device)
+    else:
+        encoder = load_tiny_encoder().to(device)
     pair = load_exemplar(style) if style is not None else load_exemplar_pair(model, exemplar[0], exemplar[1])
     config = FinetuneConfig.preset(preset, seed=seed, **({} if steps is None else {"steps": steps}))
     # Shipped styles go next to the shipped D_S; a user's pair into the working folder.
     out = out or (finetuned_path(pair.style, preset) if style is not None else Path(f"dt_{pair.style}_{preset}.pt"))
     start = time.perf_counter()
-    dt, history = finetune(ds, pair, HierarchicalRig.default(model, image_size=image_size), load_tiny_encoder(),
+    dt, history = finetune(ds, pair, HierarchicalRig.default(model, image_size=image_size), encoder,
                            config, model=model, out=out)
     report = {"checkpoint": str(out), "seconds": round(time.perf_counter() - start, 1),
               "final_losses": {k: history[k][-1] for k in history if k.startswith("raw_")}}
     if pair.style in STYLES:
+        dt, ds, model = dt.cpu(), ds.cpu(), model.cpu()
         report["ground_truth"] = stylization_errors(dt, model, pair.style)
         report["ground_truth_ds"] = stylization_errors(ds, model, pair.style)
     return report
@@ -213,6 +233,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--image-size", type=int, default=64, help="rig render size in pixels")
     p.add_argument("--out", type=Path, default=None,
                    help="D_T path (default data/synthetic/styles/dt_STYLE_PRESET.pt, or ./dt_LABEL_PRESET.pt for --exemplar)")
+    p.add_argument("--ds", type=Path, default=None, help="the D_S checkpoint (default data/synthetic/ds_tiny.pt)")
+    p.add_argument("--clip-model", default=None, help="use a real CLIP image tower of this open_clip architecture")
+    p.add_argument("--clip-weights", type=Path, default=None, help="local CLIP checkpoint file (never downloaded)")
+    p.add_argument("--clip-config", type=Path, default=None, help="open_clip model config JSON for --clip-model")
+    p.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
     args = parser.parse_args(argv)
     try:
         if args.command == "build-data":
@@ -231,7 +256,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {name:10s} {e['vertices']:6d} v  MSE {e['mse'] * 1e5:.3f}e-5 m^2  RMSE {e['rmse_mm']:.3f} mm")
         elif args.command == "finetune":
             report = finetune_style(args.style, args.exemplar, args.preset, args.steps, args.seed, args.out,
-                                    args.image_size)
+                                    args.image_size, ds_path=args.ds, clip_model=args.clip_model,
+                                    clip_weights=args.clip_weights, clip_config=args.clip_config, device=args.device)
             print(f"wrote {report['checkpoint']} in {report['seconds']} s")
             if "ground_truth" in report:
                 gt, floor = report["ground_truth"], report["ground_truth_ds"]
@@ -242,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "train-encoder":
             report = train_encoder(args.out, args.steps, args.seed)
             print(f"wrote {report['path']} in {report['seconds']} s")
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, FileNotFoundError, ImportError) as exc:
         print(f"lego {args.command}: error: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -88,6 +88,9 @@ def test_finetune_command(tmp_path, capsys):
     assert main(["finetune", "--exemplar", str(tmp_path / "a.obj"), str(tmp_path / "b.obj"), "--steps", "1"]) == 2
     assert "point cloud" in capsys.readouterr().err
     assert main(["finetune", "--steps", "1"]) == 2
+    (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint")
+    assert main(["finetune", "--style", "elf", "--steps", "1", "--ds", str(tmp_path / "garbage.pt")]) == 2
+    assert "not a lego checkpoint" in capsys.readouterr().err
 
 
 def test_finetune_command_on_a_user_pair_writes_into_the_working_folder(tmp_path, capsys, monkeypatch):
@@ -109,3 +112,18 @@ def test_finetune_command_on_a_user_pair_writes_into_the_working_folder(tmp_path
     assert "dt_me_ogre_tiny.pt" in printed and "ground truth" not in printed
     _, payload = load_finetuned(tmp_path / "dt_me_ogre_tiny.pt", load_network(data_dir() / "ds_tiny.pt")[0])
     assert payload["extra"]["style"] == "me_ogre" and payload["extra"]["z_ref"].shape[0] == 1
+
+
+def test_finetune_command_with_a_local_clip(tiny_clip, tmp_path, capsys):
+    name, ckpt, folder = tiny_clip
+    out = tmp_path / "dt_clip.pt"
+    args = ["finetune", "--style", "elf", "--steps", "1", "--image-size", "48", "--out", str(out)]
+    assert main(args + ["--clip-model", name, "--clip-weights", str(ckpt),
+                        "--clip-config", str(folder / f"{name}.json")]) == 0
+    assert out.exists() and "ground truth" in capsys.readouterr().out
+    assert main(args + ["--clip-model", name]) == 2
+    assert "random weights" in capsys.readouterr().err
+    assert main(args + ["--clip-weights", str(ckpt)]) == 2
+    assert "need --clip-model" in capsys.readouterr().err
+    assert main(args + ["--clip-model", name, "--clip-weights", str(tmp_path / "missing.pt")]) == 2
+    assert "does not exist" in capsys.readouterr().err

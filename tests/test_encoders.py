@@ -5,12 +5,12 @@ random CLIP written to a local checkpoint: no network)."""
 from __future__ import annotations
 
 import json
-import os
 import sys
 
 import numpy as np
 import pytest
 import torch
+from conftest import TINY_CLIP  # the tiny open_clip config the fixtures register
 
 from lego.encoders import (
     EncoderModule,
@@ -307,41 +307,6 @@ def test_shipped_encoder_notices_style_warps(shipped_report) -> None:
 
 
 # -- open_clip ------------------------------------------------------------------------------------
-
-TINY_CLIP = {
-    "embed_dim": 16,
-    "vision_cfg": {"image_size": 64, "layers": 2, "width": 32, "head_width": 16, "patch_size": 16},
-    # the real tokenizer's vocabulary, so that encode_text works; the tower itself is tiny
-    "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 32, "heads": 2, "layers": 1},
-}
-
-
-@pytest.fixture(scope="module")
-def open_clip():
-    """open_clip, or a failure saying how to install it (skip only with LEGO_SKIP_CLIP=1)."""
-    if os.environ.get("LEGO_SKIP_CLIP") == "1":
-        pytest.skip("LEGO_SKIP_CLIP=1")
-    try:
-        import open_clip
-    except ImportError as exc:
-        pytest.fail("open_clip is not importable; install `torch==2.14.1 torchvision==0.29.1` then "
-                    f"`pip install -e '.[clip]'`, or set LEGO_SKIP_CLIP=1 to skip these tests ({exc})")
-    return open_clip
-
-
-@pytest.fixture(scope="module")
-def tiny_clip(open_clip, tmp_path_factory):
-    """A registered tiny CLIP config and a local checkpoint of random weights."""
-    folder = tmp_path_factory.mktemp("clip")
-    name = "lego-test-tiny-vit"
-    (folder / f"{name}.json").write_text(json.dumps(TINY_CLIP))
-    open_clip.add_model_config(folder / f"{name}.json")
-    torch.manual_seed(0)
-    model = open_clip.create_model(name, pretrained=None)
-    ckpt = folder / "tiny_clip.pt"
-    torch.save(model.state_dict(), ckpt)
-    return name, ckpt, folder
-
 
 def test_open_clip_local_checkpoint_round_trip(tiny_clip) -> None:
     name, ckpt, _ = tiny_clip
