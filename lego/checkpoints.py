@@ -19,7 +19,7 @@ from typing import Any
 import torch
 
 from lego.nets import NetConfig, SurfaceDeformationNetwork
-from lego.utils import atomic_path
+from lego.utils import atomic_path, read_format_file
 
 FORMAT = "lego-checkpoint-v1"
 
@@ -62,16 +62,7 @@ def save_checkpoint(path: str | PathLike, net: SurfaceDeformationNetwork, *, kin
 
 def read_checkpoint(path: str | PathLike) -> dict[str, Any]:
     """The raw checkpoint dict (``weights_only=True``); clear errors for foreign files."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(path)
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for garbage; the user needs one message
-        raise ValueError(f"{path} is not a lego checkpoint (torch.load failed: {exc})") from exc
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a lego checkpoint (format {FORMAT!r} expected)")
-    return payload
+    return read_format_file(path, FORMAT, "a lego checkpoint")
 
 
 def load_network(path: str | PathLike, *, expect_config: NetConfig | None = None,

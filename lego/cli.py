@@ -175,7 +175,8 @@ def finetune_style(style: str | None, exemplar: list[Path] | None, preset: str, 
         raise ValueError("--clip-model needs --clip-weights FILE: a CLIP with random weights stylizes nothing")
     seed_everything(seed)
     model = load_tiny_head()
-    ds, _ = load_network(ds_path or data_dir() / "ds_tiny.pt")
+    ds_path = ds_path or data_dir() / "ds_tiny.pt"
+    ds, _ = load_network(ds_path)
     if (ds.cfg.n_shape, ds.cfg.n_expr) != (model.n_shape, model.n_expr):
         raise ValueError(f"{ds_path}: D_S takes {ds.cfg.n_shape}/{ds.cfg.n_expr} coefficients, the synthetic head "
                          f"has {model.n_shape}/{model.n_expr}")

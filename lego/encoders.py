@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from lego.utils import atomic_path, data_dir, default_device, warmup_cosine_lr
+from lego.utils import atomic_path, data_dir, default_device, read_format_file, warmup_cosine_lr
 
 TINY_ENCODER_FORMAT = "lego-tiny-encoder-v1"
 TINY_ENCODER_FILE = "tiny_encoder.pt"
@@ -326,16 +326,7 @@ class TinyImageEncoder(EncoderModule):
     @classmethod
     def read(cls, path: str | PathLike) -> dict[str, Any]:
         """The raw file dict (``weights_only=True``), with clear errors for foreign files."""
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"no tiny-encoder file at {path}")
-        try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as exc:  # torch raises many types for garbage; the user needs one message
-            raise ValueError(f"{path} is not a tiny-encoder file (torch.load failed: {exc})") from exc
-        if not isinstance(payload, dict) or payload.get("format") != TINY_ENCODER_FORMAT:
-            raise ValueError(f"{path} is not a tiny-encoder file (format {TINY_ENCODER_FORMAT!r} expected)")
-        return payload
+        return read_format_file(path, TINY_ENCODER_FORMAT, "a tiny-encoder file")
 
     @classmethod
     def load(cls, path: str | PathLike, *, expect_arch: TinyEncoderArch | None = None,

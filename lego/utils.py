@@ -90,3 +90,22 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     finally:
         if stage.exists():
             shutil.rmtree(stage)
+
+
+def read_format_file(path: str | os.PathLike, file_format: str, what: str) -> dict:
+    """A ``torch.save``d dict read with ``weights_only=True`` (a file cannot run code),
+    checked to carry ``"format": file_format``.
+
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming ``what`` the
+    file should have been ("a lego checkpoint") for anything else torch or the format rejects.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist ({what} expected)")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for garbage; the user needs one message
+        raise ValueError(f"{path} is not {what} (torch.load failed: {exc})") from exc
+    if not isinstance(payload, dict) or payload.get("format") != file_format:
+        raise ValueError(f"{path} is not {what} (format {file_format!r} expected)")
+    return payload
