@@ -1,7 +1,7 @@
 """lego: one-shot, animatable, stylized 3D face generation (LeGO, CVPR 2024).
 
-A small, real toolkit and the package behind the notebook course. See
-``DESIGN.md`` in the course materials for the map of modules.
+A small, real toolkit and the package behind the notebook course. The README's
+module table is the map of the package.
 """
 
 from __future__ import annotations
@@ -14,7 +14,11 @@ import sys as _sys
 if not _os.environ.get("DISPLAY") and not _sys.platform.startswith(("darwin", "win")):
     _os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+from lego.utils import apply_thread_setting as _apply_thread_setting  # noqa: E402
 from lego.utils import data_dir, default_device, seed_everything  # noqa: E402
+
+# LEGO_THREADS=1 on a busy or shared machine (see README "Busy machines").
+_apply_thread_setting()
 
 __all__ = ["seed_everything", "default_device", "data_dir"]
 __version__ = "0.1.0"

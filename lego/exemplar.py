@@ -9,6 +9,7 @@ coefficients are then unknown and come from ``lego.pretrain.fit_latent``.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
@@ -84,7 +85,12 @@ def write_exemplars(model: MorphableModel, out: str | PathLike | None = None) ->
 
 
 def load_exemplar(style: str, folder: str | PathLike | None = None) -> Exemplar:
-    """A shipped procedural pair by style name."""
+    """A shipped procedural pair by style name (one of ``STYLES``; any plain name with ``folder``)."""
+    if not isinstance(style, str) or not re.fullmatch(r"[A-Za-z0-9_-]+", style):
+        raise ValueError(f"style must be a plain name such as {sorted(STYLES)[0]!r}, got {style!r}; "
+                         "for your own pair of meshes use --exemplar IDENTITY.obj STYLE.obj")
+    if folder is None and style not in STYLES:
+        raise ValueError(f"unknown style {style!r}; shipped styles: {sorted(STYLES)}")
     folder = Path(folder) if folder is not None else exemplar_dir()
     path = folder / f"{style}.npz"
     if not path.exists():
@@ -112,4 +118,32 @@ def load_exemplar_pair(model: MorphableModel, identity_path: str | PathLike, sty
             raise ValueError(f"{path}: faces differ from the template's; exemplars must keep the template's "
                              "triangles and vertex order")
         meshes.append(torch.as_tensor(mesh.verts, dtype=torch.float32))
-    return Exemplar(meshes[0], meshes[1], None, None, label or Path(style_path).stem)
+    pair = Exemplar(meshes[0], meshes[1], None, None, label or Path(style_path).stem)
+    check_exemplar_scale(model, pair, names=(str(identity_path), str(style_path)))
+    return pair
+
+
+def check_exemplar_scale(model: MorphableModel, exemplar: Exemplar,
+                         names: tuple[str, str] = ("the identity mesh", "the stylized mesh")) -> None:
+    """Refuse a pair that is not in the template's frame and units.
+
+    The identity must span 1/2x to 2x the template's bounding-box diagonal and
+    sit within one diagonal of it; the stylized mesh, being a style, may span
+    1/4x to 4x. Anything else is almost surely other units (mm, cm) or a
+    collapsed mesh, and would train a D_T on nonsense without a warning.
+    """
+    ref = model.v_template.detach().double().cpu()
+    ref_diag = float((ref.amax(0) - ref.amin(0)).norm())
+    ref_centre = ref.mean(0)
+    for verts, name, (lo, hi) in ((exemplar.source, names[0], (0.5, 2.0)), (exemplar.target, names[1], (0.25, 4.0))):
+        v = verts.detach().double().cpu()
+        if not torch.isfinite(v).all():
+            raise ValueError(f"{name}: non-finite vertices")
+        diag = float((v.amax(0) - v.amin(0)).norm())
+        offset = float((v.mean(0) - ref_centre).norm())
+        if not lo * ref_diag <= diag <= hi * ref_diag:
+            raise ValueError(f"{name}: its bounding box spans {diag:.3g} m, the template's {ref_diag:.3g} m; "
+                             "exemplars must be in the template's frame and in meters (other units? collapsed?)")
+        if offset > ref_diag:
+            raise ValueError(f"{name}: its centre is {offset:.3g} m from the template's; exemplars must be "
+                             "in the template's frame (start from data/synthetic/exemplars/identity.obj)")

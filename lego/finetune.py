@@ -20,11 +20,12 @@ import torch
 from tqdm.auto import tqdm
 
 from lego.checkpoints import load_network, read_checkpoint, save_checkpoint, weights_id
-from lego.exemplar import Exemplar
+from lego.exemplar import Exemplar, check_exemplar_scale
 from lego.losses import STYLE_MODES, LossWeights, compute_losses
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 from lego.pretrain import step_generator
+from lego.utils import check_writable
 
 TRAINABLE = ("hyper", "hyper_bias", "hyper_last", "deform")
 
@@ -97,7 +98,8 @@ def trainable_parameters(dt: SurfaceDeformationNetwork, which: str) -> list[torc
     if which == "deform":
         return list(dt.deform.parameters())
     if not hasattr(dt.deform, "hyper"):
-        raise ValueError(f"train={which!r} needs the hypernetwork conditioning; use train='deform' for FiLM")
+        raise ValueError(f"train={which!r} needs a D_S with hypernetwork conditioning; this one uses FiLM: "
+                         "fine-tune its deformation network instead (--train deform, FinetuneConfig(train='deform'))")
     if which == "hyper":
         return list(dt.deform.hyper.parameters())
     if which == "hyper_bias":
@@ -140,6 +142,9 @@ def finetune(
     Returns:
         ``(dt, history)``; history has ``step`` and every raw and weighted loss term.
     """
+    if out is not None:  # fail now, not after the last step
+        check_writable(out, what="D_T")
+    check_exemplar_scale(model, exemplar)
     device = ds.centre.device
     model = model.to(device)
     if not config.hierarchical:

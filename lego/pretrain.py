@@ -26,7 +26,7 @@ from lego.checkpoints import load_network, read_checkpoint, save_checkpoint
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 from lego.sampling import make_sampler
-from lego.utils import warmup_cosine_lr
+from lego.utils import TrainingInterrupted, check_writable, deferred_interrupts, warmup_cosine_lr
 
 
 @dataclass(frozen=True)
@@ -94,14 +94,18 @@ def pretrain(
         checkpoint_path: where to write the periodic and final checkpoints
             (atomic; each carries the config, frame, id, optimizer state and history).
         resume: continue from ``checkpoint_path`` if it exists; the continued run
-            is bit-identical to an uninterrupted one on CPU.
+            is bit-identical to an uninterrupted one on the same machine (CPU).
         stop_after: run at most this many steps in this call, then checkpoint
             (train in chunks; call again with ``resume=True`` to go on).
         progress: show a ``tqdm.auto`` bar.
+    Raises:
+        TrainingInterrupted: on SIGINT/SIGTERM, after checkpointing the steps done.
     Returns:
         ``{"step", "loss", "rmse_mm", "lr"}`` lists; ``loss`` is the MSE in the
         normalized frame, ``rmse_mm`` the same error in millimetres.
     """
+    if checkpoint_path is not None:  # fail now, not after the last step
+        check_writable(checkpoint_path, what="checkpoint")
     device = next(net.parameters()).device
     model = model.to(device)
     pool = make_sampler(config.sampler)(model.v_template, model.faces, generator=config.seed).to(device)
@@ -112,7 +116,7 @@ def pretrain(
     if resume and checkpoint_path is not None and Path(checkpoint_path).exists():
         payload = read_checkpoint(checkpoint_path)
         stored = payload["extra"].get("pretrain_config")
-        if stored != config.to_dict():
+        if not _same_schedule(stored, config):
             raise ValueError(f"{checkpoint_path} was written with another PretrainConfig: {stored}")
         loaded, _ = load_network(checkpoint_path, expect_config=net.cfg)
         net.load_state_dict(loaded.state_dict())
@@ -135,36 +139,58 @@ def pretrain(
     end = config.steps if stop_after is None else min(config.steps, start + int(stop_after))
     bar = tqdm(range(start, end), desc=f"pretrain D_S ({config.sampler})", disable=not progress,
                initial=start, total=config.steps, leave=False)
-    for step in bar:
-        g = step_generator(config.seed, step)
-        beta = (torch.randn(config.batch_size, model.n_shape, generator=g) * config.shape_std).to(device)
-        psi = (torch.randn(config.batch_size, model.n_expr, generator=g) * config.expression_std).to(device)
-        k = min(config.points_per_face, len(pool))
-        idx = torch.argsort(torch.rand(config.batch_size, len(pool), generator=g), dim=1)[:, :k].to(device)
-        with torch.no_grad():
-            target = pool.evaluate(model(beta, psi), model.faces)  # (B, P, 3)
-        gather = idx.unsqueeze(-1).expand(-1, -1, 3)
-        target = target.gather(1, gather)
-        x = template_points.unsqueeze(0).expand(config.batch_size, -1, -1).gather(1, gather)
-        pred = net.deform_points(x, net.encode(beta, psi))
-        loss = ((pred - target) / scale).square().sum(-1).mean()
-        for group in optimizer.param_groups:
-            group["lr"] = config.lr_at(step)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        if step % config.log_every == 0 or step == config.steps - 1:
-            value = float(loss.detach())
-            history["step"].append(step)
-            history["loss"].append(value)
-            history["rmse_mm"].append(math.sqrt(value) * scale * 1000)
-            history["lr"].append(config.lr_at(step))
-            bar.set_postfix(rmse_mm=f"{history['rmse_mm'][-1]:.3f}")
-        if config.checkpoint_every and (step + 1) % config.checkpoint_every == 0 and step + 1 < end:
-            checkpoint(step + 1)
+    with deferred_interrupts() as stop_requested:
+        for step in bar:
+            _pretrain_step(step, config, model, net, pool, template_points, optimizer, history, scale, device, bar)
+            if stop_requested():  # Ctrl-C or SIGTERM: keep the work done so far
+                bar.close()
+                checkpoint(step + 1)
+                net.eval()
+                raise TrainingInterrupted(step + 1, None if checkpoint_path is None else Path(checkpoint_path))
+            if config.checkpoint_every and (step + 1) % config.checkpoint_every == 0 and step + 1 < end:
+                checkpoint(step + 1)
     checkpoint(end)
     net.eval()
     return history
+
+
+def _same_schedule(stored: dict[str, Any] | None, config: PretrainConfig) -> bool:
+    """Whether a checkpoint's config trains like ``config`` (how often it saves does not matter)."""
+    if stored is None:
+        return False
+    mine = config.to_dict()
+    return {k: v for k, v in stored.items() if k != "checkpoint_every"} == \
+        {k: v for k, v in mine.items() if k != "checkpoint_every"}
+
+
+def _pretrain_step(step: int, config: PretrainConfig, model: MorphableModel, net: SurfaceDeformationNetwork,
+                   pool, template_points: torch.Tensor, optimizer: torch.optim.Optimizer,
+                   history: dict[str, list[float]], scale: float, device: torch.device, bar) -> None:
+    """One optimizer step of :func:`pretrain` on the draws of ``step``; logs into ``history``."""
+    g = step_generator(config.seed, step)
+    beta = (torch.randn(config.batch_size, model.n_shape, generator=g) * config.shape_std).to(device)
+    psi = (torch.randn(config.batch_size, model.n_expr, generator=g) * config.expression_std).to(device)
+    k = min(config.points_per_face, len(pool))
+    idx = torch.argsort(torch.rand(config.batch_size, len(pool), generator=g), dim=1)[:, :k].to(device)
+    with torch.no_grad():
+        target = pool.evaluate(model(beta, psi), model.faces)  # (B, P, 3)
+    gather = idx.unsqueeze(-1).expand(-1, -1, 3)
+    target = target.gather(1, gather)
+    x = template_points.unsqueeze(0).expand(config.batch_size, -1, -1).gather(1, gather)
+    pred = net.deform_points(x, net.encode(beta, psi))
+    loss = ((pred - target) / scale).square().sum(-1).mean()
+    for group in optimizer.param_groups:
+        group["lr"] = config.lr_at(step)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    if step % config.log_every == 0 or step == config.steps - 1:
+        value = float(loss.detach())
+        history["step"].append(step)
+        history["loss"].append(value)
+        history["rmse_mm"].append(math.sqrt(value) * scale * 1000)
+        history["lr"].append(config.lr_at(step))
+        bar.set_postfix(rmse_mm=f"{history['rmse_mm'][-1]:.3f}")
 
 
 @dataclass

@@ -9,7 +9,7 @@ import random
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 import torch
@@ -33,6 +33,76 @@ def warmup_cosine_lr(step: int, steps: int, warmup_steps: int, lr: float, lr_fin
     return lr_final + 0.5 * (lr - lr_final) * (1 + math.cos(math.pi * min(t, 1.0)))
 
 
+def apply_thread_setting() -> int:
+    """Set torch's intra-op threads from ``LEGO_THREADS`` (unset: what torch picks); return the count.
+
+    On a busy or shared 2-core machine, 2 threads can run slower than 1
+    (measured: 10 fine-tuning steps 37 s with 2 threads against 16 s with 1
+    while another job ran), so such machines should set ``LEGO_THREADS=1``.
+    """
+    value = os.environ.get("LEGO_THREADS", "").strip()
+    if value:
+        if not value.isdigit() or int(value) < 1:
+            raise ValueError(f"LEGO_THREADS must be a positive integer, got {value!r}")
+        torch.set_num_threads(int(value))
+    return torch.get_num_threads()
+
+
+def resolve_device(name: str) -> torch.device:
+    """A torch device from a user's string, or ``ValueError`` saying why it cannot be used."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"unknown device {name!r}: use cpu, cuda or cuda:N") from exc
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            build = "a CPU-only torch build" if torch.version.cuda is None else "no visible NVIDIA GPU"
+            raise ValueError(f"device {name!r} requested but CUDA is not available here ({build}); use --device cpu")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"device {name!r}: only {torch.cuda.device_count()} CUDA device(s) visible")
+    elif device.type not in ("cpu", "mps"):
+        raise ValueError(f"device {name!r} is not supported: use cpu, cuda or cuda:N")
+    elif device.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"device {name!r} requested but MPS is not available here; use --device cpu")
+    return device
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Training stopped by SIGINT/SIGTERM after saving its state (``checkpoint``, or None)."""
+
+    def __init__(self, step: int, checkpoint: Path | None) -> None:
+        super().__init__(f"interrupted after step {step}")
+        self.step, self.checkpoint = step, checkpoint
+
+
+@contextlib.contextmanager
+def deferred_interrupts() -> Iterator[Callable[[], bool]]:
+    """Turn the first SIGINT/SIGTERM into a flag that a training loop checks between steps.
+
+    Yields ``stop_requested()``. A second signal interrupts at once. Outside the
+    main thread (where handlers cannot be installed) the flag is never set.
+    """
+    import signal
+    import threading
+
+    requested = []
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: False
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        if requested:
+            raise KeyboardInterrupt
+        requested.append(signum)
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield lambda: bool(requested)
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
 def default_device() -> torch.device:
     """CUDA when present, CPU otherwise."""
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -46,47 +116,159 @@ def data_dir() -> Path:
     return Path(__file__).resolve().parent.parent / "data" / "synthetic"
 
 
+# Temporary names carry the writer's PID, so a later run can tell a killed
+# writer's leftovers (PID gone) from a concurrent writer's work in progress.
+_TMP_TAG = ".lego-tmp-"
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def clean_stale_temporaries(folder: Path, name: str) -> list[Path]:
+    """Delete the temporaries that killed writers of ``folder/name`` left behind.
+
+    Only entries whose writer PID no longer runs (on this machine) are removed;
+    returns what was removed.
+    """
+    removed = []
+    if not folder.is_dir():
+        return removed
+    for entry in folder.glob(f".{name}{_TMP_TAG}*"):
+        pid = entry.name[len(f".{name}{_TMP_TAG}"):].split("-", 1)[0]
+        if not pid.isdigit() or _pid_alive(int(pid)):
+            continue
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            entry.unlink(missing_ok=True)
+        removed.append(entry)
+    return removed
+
+
+def check_writable(path: str | os.PathLike, *, what: str = "output", overwrite: bool = True) -> Path:
+    """Check, before any work, that ``path`` can be written as a file; return it.
+
+    Raises ``ValueError`` when a parent is a regular file, the folder is not
+    writable, ``path`` is a folder, or (``overwrite=False``) it already exists.
+    Creates nothing.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{what} {path} is a folder; give a file path")
+    if path.exists() and not overwrite:
+        raise ValueError(f"{what} {path} already exists; pass --force to replace it or choose another path")
+    parent = path.parent
+    while not parent.exists():
+        if parent == parent.parent:
+            break
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise ValueError(f"cannot write {what} {path}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"cannot write {what} {path}: no write permission in {parent}")
+    return path
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; move it into place only on success.
 
     The temporary file keeps ``path``'s suffix so that writers which dispatch on
-    the extension (trimesh, PIL, numpy) still do the right thing.
+    the extension (trimesh, PIL, numpy) still do the right thing. Leftovers of
+    killed earlier writes to the same path are removed first.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    clean_stale_temporaries(path.parent, path.name)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}{_TMP_TAG}{os.getpid()}-", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
         yield tmp_path
-        os.chmod(tmp_path, 0o644)  # mkstemp makes 0600; data files are meant to be shared
+        os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; data files are meant to be shared
         os.replace(tmp_path, path)
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
 
 
+# A folder that atomic_dir may replace carries this file (written by the
+# command that made it), so a user's own folder is never taken for an output.
+OUTPUT_MARKER = ".lego-output"
+
+
+def check_output_dir(path: str | os.PathLike, *, owner: str) -> Path:
+    """Check, before any work, that ``path`` may become (or be replaced by) ``owner``'s output folder.
+
+    Allowed: a path that does not exist yet, an empty folder, or a folder an
+    earlier ``owner`` run wrote (it holds :data:`OUTPUT_MARKER` naming ``owner``).
+    Refused with ``ValueError``: a file, the working folder or one of its
+    parents, and any other folder (its contents are the user's).
+    """
+    path = Path(path)
+    resolved = path.resolve()
+    if resolved == Path.cwd().resolve() or resolved in Path.cwd().resolve().parents or resolved == Path.home():
+        raise ValueError(f"--out {path} is the working folder, one of its parents or home; "
+                         "give a new folder name such as demo_out")
+    if path.exists() or path.is_symlink():
+        if not path.is_dir() or path.is_symlink():
+            raise ValueError(f"--out {path} exists and is not a folder; it is left alone: choose another name")
+        marker = path / OUTPUT_MARKER
+        mine = marker.is_file() and marker.read_text(errors="replace").strip() == owner
+        if not mine and any(path.iterdir()):
+            raise ValueError(f"--out {path} is a folder that {owner} did not write; its contents are left alone: "
+                             "choose a new or empty folder")
+    check_writable(path / OUTPUT_MARKER, what="output folder")
+    return path
+
+
 @contextlib.contextmanager
-def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
+def atomic_dir(path: str | os.PathLike, *, owner: str = "lego") -> Iterator[Path]:
     """Yield a staging folder; it replaces ``path`` only if the block succeeds.
 
     A command that fails half-way leaves ``path`` as it was (absent or old).
+    Only a folder that passes :func:`check_output_dir` is replaced (checked
+    again at the commit); the staged folder is marked with ``owner``.
+    Concurrent commits into one folder are serialized by a lock on the parent
+    folder; stale staging folders of killed runs are removed.
     """
+    import fcntl
+
     path = Path(path)
+    check_output_dir(path, owner=owner)
     path.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    clean_stale_temporaries(path.parent, path.name)
+    stage = Path(tempfile.mkdtemp(prefix=f".{path.name}{_TMP_TAG}{os.getpid()}-", dir=path.parent))
+    os.chmod(stage, 0o777 & ~_umask())  # mkdtemp makes 0700; outputs are meant to be shared
     try:
         yield stage
-        if path.exists():
-            old = path.with_name(f".{path.name}.old")
-            if old.exists():
+        (stage / OUTPUT_MARKER).write_text(owner + "\n")
+        lock = os.open(path.parent, os.O_RDONLY)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            check_output_dir(path, owner=owner)  # it may have changed while we worked
+            if path.exists():
+                old = Path(tempfile.mkdtemp(prefix=f".{path.name}{_TMP_TAG}{os.getpid()}-old-", dir=path.parent))
+                os.replace(path, old / path.name)
+                os.replace(stage, path)
                 shutil.rmtree(old)
-            os.replace(path, old)
-            os.replace(stage, path)
-            shutil.rmtree(old)
-        else:
-            os.replace(stage, path)
+            else:
+                os.replace(stage, path)
+        finally:
+            os.close(lock)  # releases the lock
     finally:
         if stage.exists():
             shutil.rmtree(stage)
@@ -98,14 +280,33 @@ def read_format_file(path: str | os.PathLike, file_format: str, what: str) -> di
 
     Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming ``what`` the
     file should have been ("a lego checkpoint") for anything else torch or the format rejects.
+    A file that pickles Python code (say a call to ``os.system``) is refused with a message
+    saying so and naming the call.
     """
+    import pickle  # local: only this function needs them
+    import re
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist ({what} expected)")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        # Weights-only loading refused something. torch's own message advises allow-listing
+        # the global or weights_only=False, exactly what must not be done with an untrusted
+        # file, so it is replaced (and not chained) by a plain one naming the pickled call.
+        found = re.search(r"GLOBAL\s+([A-Za-z_][\w.]*)", re.sub(r"\x1b\[[0-9;]*m", "", str(exc)))
+        if found:
+            module, _, name = found.group(1).rpartition(".")
+            module = {"": "builtins", "posix": "os", "nt": "os"}.get(module, module)  # os.system pickles as posix
+            raise ValueError(f"{path} holds code (a pickled call to {module}.{name}) and was refused: it is not "
+                             f"{what}, which holds only tensors and plain values") from None
+        raise ValueError(f"{path} is not {what} (not a file of tensors and plain values that torch.save "
+                         "writes)") from None
     except Exception as exc:  # torch raises many types for garbage; the user needs one message
-        raise ValueError(f"{path} is not {what} (torch.load failed: {exc})") from exc
+        lines = re.sub(r"\x1b\[[0-9;]*m", "", str(exc)).strip().splitlines()
+        reason = f"{type(exc).__name__}: {lines[0][:200]}" if lines else type(exc).__name__
+        raise ValueError(f"{path} is not {what} (torch.load cannot read it: {reason})") from exc
     if not isinstance(payload, dict) or payload.get("format") != file_format:
         raise ValueError(f"{path} is not {what} (format {file_format!r} expected)")
     return payload

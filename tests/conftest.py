@@ -1,17 +1,59 @@
-"""Shared fixtures: the shipped synthetic head, loaded once per session; a tiny open_clip model."""
+"""Shared fixtures: the shipped synthetic head, loaded once per session; a tiny open_clip model.
+
+Also the one rule for comparing regenerated data with the shipped files: integer
+and text arrays exactly, floats to ``DATA_ATOL`` (meters, or unitless weights
+at most 1). Floating-point results differ in the last bits between CPUs
+(vector widths, FMA, libm), so bytes are never compared across machines.
+"""
 
 from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from lego.mesh import validate_mesh
+from lego.mesh import load_mesh, validate_mesh
 from lego.morphable import MorphableModel
 from lego.synthetic import load_tiny_head
+
+
+DATA_ATOL = 1e-6  # 1 micrometre: far below anything a test or a picture can see
+
+
+def pytest_report_header(config) -> str:
+    """Name the vector extensions this run computed with, so a failure can be matched to a CPU."""
+    simd = np.__config__.CONFIG.get("SIMD Extensions", {}) if hasattr(np.__config__, "CONFIG") else {}
+    return (f"lego: torch {torch.__version__} CPU capability {torch.backends.cpu.get_cpu_capability()}, "
+            f"numpy {np.__version__} SIMD baseline {simd.get('baseline', '?')}, "
+            f"{torch.get_num_threads()} torch threads")
+
+
+def assert_same_data(regenerated: Path, shipped: Path, atol: float = DATA_ATOL) -> None:
+    """Assert a regenerated ``.npz`` or mesh file holds the shipped file's data.
+
+    Integer and byte arrays (faces, region indices, metadata) must be equal;
+    float arrays may differ by ``atol``.
+    """
+    if regenerated.suffix == ".npz":
+        with np.load(regenerated, allow_pickle=False) as a, np.load(shipped, allow_pickle=False) as b:
+            assert sorted(a.files) == sorted(b.files), regenerated.name
+            for key in a.files:
+                x, y = a[key], b[key]
+                assert x.shape == y.shape and x.dtype == y.dtype, f"{regenerated.name}:{key}"
+                if np.issubdtype(x.dtype, np.floating):
+                    err = float(np.abs(x.astype(np.float64) - y).max(initial=0.0))
+                    assert err <= atol, f"{regenerated.name}:{key} differs by {err:.3g} > {atol}"
+                else:
+                    assert np.array_equal(x, y), f"{regenerated.name}:{key} (exact) differs"
+    else:
+        a, b = load_mesh(regenerated), load_mesh(shipped)
+        assert (a.faces is None) == (b.faces is None) and (a.faces is None or np.array_equal(a.faces, b.faces))
+        err = float(np.abs(a.verts.astype(np.float64) - b.verts).max())
+        assert a.verts.shape == b.verts.shape and err <= atol, f"{regenerated.name} differs by {err:.3g}"
 
 
 @pytest.fixture(scope="session")

@@ -6,19 +6,21 @@ import json
 
 import pytest
 
+from conftest import assert_same_data
 from lego.cli import main
 from lego.synthetic import tiny_head_path
 
 
 def test_build_data_reproduces_the_shipped_file(tmp_path, capsys):
+    # To DATA_ATOL, not bit for bit: another CPU rounds the last bits differently.
     assert main(["build-data", "--out", str(tmp_path)]) == 0
-    assert (tmp_path / "tiny_head.npz").read_bytes() == tiny_head_path().read_bytes()
+    assert_same_data(tmp_path / "tiny_head.npz", tiny_head_path())
     assert "tiny_head.npz" in capsys.readouterr().out
     shipped = tiny_head_path().parent / "exemplars"
     names = sorted(p.name for p in (tmp_path / "exemplars").iterdir())
     assert names == sorted(p.name for p in shipped.iterdir()) and "identity.obj" in names and len(names) == 11
     for name in names:
-        assert (tmp_path / "exemplars" / name).read_bytes() == (shipped / name).read_bytes(), name
+        assert_same_data(tmp_path / "exemplars" / name, shipped / name)
 
 
 def test_demo_writes_pictures_meshes_and_summary(tmp_path):

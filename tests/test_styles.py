@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from conftest import DATA_ATOL
 from lego.exemplar import load_exemplar, load_exemplar_pair, make_exemplar
 from lego.mesh import face_normals, save_mesh
 from lego.styles import STYLES, apply_style, linear_fit_residual
@@ -46,8 +47,9 @@ def test_style_follows_the_identity_and_batches(head):
 def test_shipped_exemplars_match_the_procedure(head):
     for style in STYLES:
         shipped, made = load_exemplar(style), make_exemplar(head, style)
-        assert shipped.style == style and torch.equal(shipped.target, made.target)
-        assert torch.equal(shipped.shape, made.shape)
+        # To a micrometre: the procedure's last bits depend on the CPU's vector width.
+        assert shipped.style == style and torch.allclose(shipped.target, made.target, rtol=0, atol=DATA_ATOL)
+        assert torch.allclose(shipped.shape, made.shape, rtol=0, atol=DATA_ATOL)
 
 
 def test_user_pair_loads_and_bad_pairs_are_rejected(head, tmp_path):

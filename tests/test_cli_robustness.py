@@ -1,0 +1,288 @@
+"""What a bad-input and fault run found: no user work lost to a bad path, a kill or a bad pair.
+
+Every refusal here happens before any training step, exits with code 2 and a
+message saying what is wrong, and leaves the user's files as they were.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from lego.cli import DEMO_OWNER, main
+from lego.exemplar import make_exemplar
+from lego.mesh import save_mesh
+from lego.utils import OUTPUT_MARKER, atomic_dir, atomic_path, check_output_dir, data_dir
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+# ------------------------------------------------------------------ 1. unwritable outputs
+
+
+@pytest.mark.parametrize("command", [["pretrain", "--steps", "2"], ["finetune", "--style", "elf", "--steps", "2"],
+                                     ["train-encoder", "--steps", "2"]])
+def test_an_output_under_a_regular_file_is_refused_before_training(tmp_path, capsys, command):
+    (tmp_path / "notes.txt").write_text("mine")
+    start = time.perf_counter()
+    assert main(command + ["--out", str(tmp_path / "notes.txt" / "out.pt")]) == 2
+    err = capsys.readouterr().err
+    assert "notes.txt is a file, not a folder" in err and "step" not in err
+    assert time.perf_counter() - start < 30  # refused up front, not after training
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_an_output_that_is_a_folder_is_refused(tmp_path, capsys):
+    assert main(["pretrain", "--steps", "2", "--out", str(tmp_path)]) == 2
+    assert "is a folder" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ 2. the demo's folder
+
+
+def test_demo_leaves_a_users_file_and_folder_alone(tmp_path, capsys, monkeypatch):
+    (tmp_path / "notes.txt").write_text("mine")
+    (tmp_path / "work").mkdir()
+    (tmp_path / "work" / "thesis.txt").write_text("years")
+    assert main(["demo", "--out", str(tmp_path / "notes.txt")]) == 2
+    assert "not a folder" in capsys.readouterr().err
+    assert main(["demo", "--out", str(tmp_path / "work")]) == 2
+    assert "did not write" in capsys.readouterr().err
+    monkeypatch.chdir(tmp_path / "work")
+    assert main(["demo", "--out", "."]) == 2
+    assert "working folder" in capsys.readouterr().err
+    assert main(["demo", "--out", ".."]) == 2
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+    assert (tmp_path / "work" / "thesis.txt").read_text() == "years"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt", "work"]  # no staging left
+
+
+def test_only_a_marked_output_folder_is_replaced(tmp_path):
+    out = tmp_path / "out"
+    with atomic_dir(out, owner=DEMO_OWNER) as stage:
+        (stage / "a.txt").write_text("first")
+    assert (out / OUTPUT_MARKER).read_text().strip() == DEMO_OWNER
+    assert oct(out.stat().st_mode & 0o777) == oct(0o777 & ~_umask()), "folders are shared like files"
+    with atomic_dir(out, owner=DEMO_OWNER) as stage:
+        (stage / "b.txt").write_text("second")
+    assert sorted(p.name for p in out.iterdir()) == sorted([OUTPUT_MARKER, "b.txt"])
+    with pytest.raises(ValueError, match="did not write"):
+        check_output_dir(out, owner="lego something-else")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert check_output_dir(empty, owner=DEMO_OWNER) == empty
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "out"]
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def test_concurrent_commits_into_one_folder_both_succeed_and_leave_nothing(tmp_path):
+    out, errors = tmp_path / "same", []
+
+    def work(i: int) -> None:
+        try:
+            with atomic_dir(out, owner=DEMO_OWNER) as stage:
+                for k in range(50):
+                    (stage / f"{i}_{k}.txt").write_text(str(k))
+        except Exception as exc:  # collected: a thread's exception would be lost
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    names = {p.name for p in out.iterdir()} - {OUTPUT_MARKER}
+    assert len(names) == 50 and len({n.split("_")[0] for n in names}) == 1  # one whole run, not a mix
+    assert [p.name for p in tmp_path.iterdir()] == ["same"]
+
+
+# ------------------------------------------------------------------ 3. shipped files and existing outputs
+
+
+def test_pretrain_without_out_keeps_the_shipped_ds(capsys):
+    shipped = data_dir() / "ds_tiny.pt"
+    before = _digest(shipped)
+    assert main(["pretrain", "--steps", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "shipped" in err and "--force" in err and "bound to its weights" in err
+    assert _digest(shipped) == before
+
+
+def test_existing_outputs_need_force(tmp_path, capsys):
+    out = tmp_path / "ds.pt"
+    out.write_bytes(b"an older run")
+    assert main(["pretrain", "--steps", "1", "--out", str(out)]) == 2
+    assert "--force" in capsys.readouterr().err and out.read_bytes() == b"an older run"
+    assert main(["build-data"]) == 2 and "--force" in capsys.readouterr().err
+    assert main(["train-encoder", "--steps", "1"]) == 2 and "--force" in capsys.readouterr().err
+    assert main(["pretrain", "--steps", "1", "--out", str(out), "--force"]) == 0
+    assert out.read_bytes() != b"an older run"
+
+
+# ------------------------------------------------------------------ 4. interrupted training keeps its work
+
+
+def test_resume_says_when_there_is_nothing_to_resume(tmp_path, capsys):
+    assert main(["pretrain", "--steps", "1", "--resume", "--out", str(tmp_path / "new.pt")]) == 0
+    assert "no checkpoint" in capsys.readouterr().err and (tmp_path / "new.pt").exists()
+
+
+def test_sigterm_saves_a_resumable_checkpoint(tmp_path):
+    out = tmp_path / "ds.pt"
+    env = {**os.environ, "LEGO_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "lego.cli", "pretrain", "--steps", "400", "--checkpoint-every",
+                             "1", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
+                            text=True)
+    deadline = time.time() + 240
+    while not out.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "interrupted after step" in err and "--resume" in err
+    from lego.checkpoints import read_checkpoint
+
+    extra = read_checkpoint(out)["extra"]
+    assert 1 <= extra["step"] < 400 and "optimizer" in extra
+    assert not [p for p in tmp_path.iterdir() if p.name != "ds.pt"], "no temporary files left"
+
+
+def test_interrupt_in_the_library_checkpoints_and_resumes_bit_identically(head, tmp_path, monkeypatch):
+    # Within one process (one machine): resume is bit-identical there, not across CPUs.
+    import lego.pretrain as P
+    from lego.nets import SurfaceDeformationNetwork
+    from lego.utils import TrainingInterrupted
+
+    cfg = P.PretrainConfig(steps=8, batch_size=2, points_per_face=64, checkpoint_every=100)
+    straight = SurfaceDeformationNetwork.for_model(head, seed=1)
+    P.pretrain(head, straight, cfg, progress=False)
+    real_step = P._pretrain_step
+
+    def step_then_ctrl_c(step, *args):
+        real_step(step, *args)
+        if step == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(P, "_pretrain_step", step_then_ctrl_c)
+    net = SurfaceDeformationNetwork.for_model(head, seed=1)
+    with pytest.raises(TrainingInterrupted) as stop:
+        P.pretrain(head, net, cfg, checkpoint_path=tmp_path / "ds.pt", progress=False)
+    assert stop.value.step == 3 and stop.value.checkpoint == tmp_path / "ds.pt"
+    monkeypatch.setattr(P, "_pretrain_step", real_step)
+    resumed = SurfaceDeformationNetwork.for_model(head, seed=5)
+    P.pretrain(head, resumed, cfg, checkpoint_path=tmp_path / "ds.pt", resume=True, progress=False)
+    for key, value in straight.state_dict().items():
+        assert torch.equal(value, resumed.state_dict()[key]), key
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+
+
+# ------------------------------------------------------------------ 7. silent wrong results
+
+
+def _user_pair(head, tmp_path: Path, style: str, scale: float = 1.0, names=("me.obj", "me_styled.obj")):
+    ex = make_exemplar(head, style)
+    faces = head.faces.numpy()
+    save_mesh(tmp_path / names[0], ex.source.numpy() * scale, faces)
+    save_mesh(tmp_path / names[1], ex.target.numpy() * scale, faces)
+    return [str(tmp_path / n) for n in names]
+
+
+def test_a_user_pair_named_like_a_shipped_style_gets_no_ground_truth(head, tmp_path, capsys):
+    pair = _user_pair(head, tmp_path, "elf", names=("elf_source.obj", "elf.obj"))
+    out = tmp_path / "dt.pt"
+    assert main(["finetune", "--exemplar", *pair, "--steps", "1", "--image-size", "32", "--out", str(out)]) == 0
+    assert "ground truth" not in capsys.readouterr().out and out.exists()
+
+
+@pytest.mark.parametrize("scale, what", [(1e6, "bounding box"), (1e-3, "bounding box"), (0.0, "bounding box")])
+def test_a_pair_in_other_units_or_collapsed_is_refused(head, tmp_path, capsys, scale, what):
+    pair = _user_pair(head, tmp_path, "ogre", scale=scale)
+    assert main(["finetune", "--exemplar", *pair, "--steps", "1", "--out", str(tmp_path / "dt.pt")]) == 2
+    err = capsys.readouterr().err
+    assert what in err and "meters" in err and not (tmp_path / "dt.pt").exists()
+
+
+def test_a_pair_far_from_the_template_is_refused(head, tmp_path):
+    from lego.exemplar import load_exemplar_pair
+
+    ex = make_exemplar(head, "ogre")
+    save_mesh(tmp_path / "a.obj", ex.source.numpy() + [5.0, 0, 0], head.faces.numpy())
+    save_mesh(tmp_path / "b.obj", ex.target.numpy() + [5.0, 0, 0], head.faces.numpy())
+    with pytest.raises(ValueError, match="template's frame"):
+        load_exemplar_pair(head, tmp_path / "a.obj", tmp_path / "b.obj")
+
+
+# ------------------------------------------------------------------ 8. messages, not tracebacks
+
+
+@pytest.mark.parametrize("device, message", [("cuda", "CUDA is not available"), ("cuda:7", "CUDA"),
+                                             ("tpu9", "unknown device"), ("meta", "not supported")])
+def test_unusable_devices_get_a_message(tmp_path, capsys, device, message):
+    if device.startswith("cuda") and torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    assert main(["finetune", "--style", "elf", "--steps", "1", "--device", device,
+                 "--out", str(tmp_path / "dt.pt")]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_a_path_is_not_a_style(tmp_path, capsys):
+    assert main(["finetune", "--style", "../exemplars/goblin", "--steps", "1", "--out", str(tmp_path / "x.pt")]) == 2
+    assert "plain name" in capsys.readouterr().err
+    assert main(["finetune", "--style", "gargoyle", "--steps", "1", "--out", str(tmp_path / "x.pt")]) == 2
+    assert "unknown style" in capsys.readouterr().err
+
+
+def test_a_film_ds_is_pointed_at_an_option_the_cli_has(head, tmp_path, capsys):
+    from lego.checkpoints import save_checkpoint
+    from lego.nets import SurfaceDeformationNetwork
+
+    film = SurfaceDeformationNetwork.for_model(head, conditioning="film")
+    save_checkpoint(tmp_path / "film.pt", film)
+    args = ["finetune", "--style", "elf", "--steps", "1", "--image-size", "32", "--ds", str(tmp_path / "film.pt")]
+    assert main(args + ["--out", str(tmp_path / "a.pt")]) == 2
+    assert "--train deform" in capsys.readouterr().err
+    assert main(args + ["--out", str(tmp_path / "b.pt"), "--train", "deform"]) == 0
+
+
+# ------------------------------------------------------------------ 9. leftovers of killed runs
+
+
+def test_stale_temporaries_of_killed_writers_are_cleaned(tmp_path):
+    dead, live = _dead_pid(), os.getpid()
+    stale_file = tmp_path / f".ds.pt.lego-tmp-{dead}-abc.pt"
+    stale_dir = tmp_path / f".demo.lego-tmp-{dead}-xyz"
+    busy_file = tmp_path / f".ds.pt.lego-tmp-{live}-busy.pt"  # a writer still at work: kept
+    stale_file.write_bytes(b"half")
+    stale_dir.mkdir()
+    (stale_dir / "a.png").write_bytes(b"half")
+    busy_file.write_bytes(b"busy")
+    with atomic_path(tmp_path / "ds.pt") as tmp:
+        tmp.write_bytes(b"whole")
+    with atomic_dir(tmp_path / "demo", owner=DEMO_OWNER) as stage:
+        (stage / "x.txt").write_text("x")
+    assert not stale_file.exists() and not stale_dir.exists() and busy_file.exists()
+    assert (tmp_path / "ds.pt").read_bytes() == b"whole"
+    assert oct((tmp_path / "ds.pt").stat().st_mode & 0o777) == oct(0o666 & ~_umask())
