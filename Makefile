@@ -39,9 +39,9 @@ notebooks: $(STAMP)
 	$(BIN)/python -m pytest -q notebooks --nbval-lax --nbval-current-env \
 		--nbval-sanitize-with tests/nbval_sanitize.cfg
 
-# Regenerate data/synthetic/ (the shipped files must not change).
+# Regenerate data/synthetic/ (equal to the shipped files to 1e-6 m; --force: it replaces them).
 data: $(STAMP)
-	$(BIN)/lego build-data
+	$(BIN)/lego build-data --force
 
 clean:
 	rm -rf $(VENV) demo_out
