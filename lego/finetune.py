@@ -204,7 +204,8 @@ def load_finetuned(path: str | PathLike, ds: SurfaceDeformationNetwork) -> tuple
     """Load a D_T checked against the D_S it must have come from."""
     kind = read_checkpoint(path)["kind"]
     if kind != "D_T":
-        raise ValueError(f"{path} holds a {kind}, not a fine-tuned D_T")
+        raise ValueError(f"{path} holds a {kind}, not a fine-tuned D_T: load a D_S with "
+                         "lego.checkpoints.load_network, or make a D_T with lego finetune")
     dt, payload = load_network(path, expect_config=ds.cfg, expect_source_id=weights_id(ds), base=ds)
     return dt.to(ds.centre.device), payload
 

@@ -19,12 +19,14 @@ on face ``f`` weights that face's three corners in the order of ``faces[f]``.
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import trimesh
+from scipy.spatial import cKDTree
 
 from lego.utils import atomic_path
 
@@ -47,6 +49,8 @@ __all__ = [
     "remesh_template",
     "REMESH_KINDS",
     "MESH_SUFFIXES",
+    "MAX_SUBDIVIDED_VERTS",
+    "MAX_CLOSEST_POINT_PAIRS",
 ]
 
 #: Small enough not to bias real faces, large enough to keep 1/x finite in float32.
@@ -57,6 +61,14 @@ MESH_SUFFIXES = (".obj", ".ply", ".glb")
 
 #: Valid ``kind`` values of :func:`remesh_template`.
 REMESH_KINDS = ("original", "loop1", "loop2", "simplified")
+
+#: Most vertices :func:`loop_subdivide` may output (loop2 of FLAME makes ~80k;
+#: loop1 of a 202k-vertex scan, ~800k, took 4.4 GB in trimesh and closest_point).
+MAX_SUBDIVIDED_VERTS = 400_000
+
+#: (query point, candidate face) pairs per trimesh closest_point call; it holds
+#: ~330 bytes per pair, so this bounds its memory to about 1.4 GB.
+MAX_CLOSEST_POINT_PAIRS = 2**22
 
 ArrayLike = np.ndarray | torch.Tensor
 
@@ -79,6 +91,12 @@ def _face_cross(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"verts must have shape (N, 3) or (B, N, 3), got {tuple(verts.shape)}")
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise ValueError(f"faces must have shape (F, 3), got {tuple(faces.shape)}")
+    if faces.numel():  # torch would wrap negative indices silently (costs one device sync)
+        lo, hi = (int(x) for x in torch.aminmax(faces))
+        if lo < 0:
+            raise ValueError(f"faces contain negative vertex index {lo}")
+        if hi >= verts.shape[-2]:
+            raise ValueError(f"face index {hi} out of range for {verts.shape[-2]} vertices")
     v0 = verts[..., faces[:, 0], :]
     v1 = verts[..., faces[:, 1], :]
     v2 = verts[..., faces[:, 2], :]
@@ -95,6 +113,10 @@ def face_areas(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     Returns:
         ``(F,)`` or ``(B, F)`` areas in squared length units. Degenerate faces
         give exactly 0 with a finite (zero) gradient.
+
+    Raises:
+        ValueError: bad shapes, or face indices negative or out of range (as
+            in :func:`face_normals` and :func:`vertex_normals`).
     """
     # vector_norm's backward is defined as 0 at the origin, so no eps is needed.
     return 0.5 * torch.linalg.vector_norm(_face_cross(verts, faces), dim=-1)
@@ -161,6 +183,7 @@ def validate_mesh(
     *,
     name: str = "mesh",
     require_faces: bool = False,
+    require_surface: bool = False,
 ) -> None:
     """Raise ``ValueError`` naming the first problem found with a mesh.
 
@@ -169,10 +192,14 @@ def validate_mesh(
         faces: ``(F, 3)`` integer indices, or ``None`` for a point cloud.
         name: what to call the mesh in messages (a file name, "template", ...).
         require_faces: also reject point clouds and meshes with zero faces.
+        require_surface: also reject degenerate surfaces (implies
+            ``require_faces``): all vertices at one point, or zero total area.
+            Proximity queries on them cost (queries x faces) memory.
 
     Raises:
         ValueError: empty, wrong shape, non-finite vertices, non-integer or
-            out-of-range face indices, or missing faces when required.
+            out-of-range face indices, missing faces or a degenerate surface
+            when required.
     """
     v = _to_numpy(verts)
     if v.ndim != 2 or v.shape[1] != 3:
@@ -189,8 +216,9 @@ def validate_mesh(
         )
     f = _to_numpy(faces)
     if f is None or f.size == 0:
-        if require_faces:
-            raise ValueError(f"{name}: no faces where faces are needed (point cloud or zero faces)")
+        if require_faces or require_surface:
+            got = "a point cloud (faces=None)" if f is None else "0 faces"
+            raise ValueError(f"{name}: no faces where faces are needed; got {got}")
         if f is None:
             return
     if f.ndim != 2 or f.shape[1] != 3:
@@ -206,6 +234,17 @@ def validate_mesh(
         raise ValueError(
             f"{name}: face index {hi} out of range for {v.shape[0]} vertices"
         )
+    if require_surface:
+        v = v.astype(np.float64)
+        # Relative to the coordinates' size: float32 cannot resolve less anyway.
+        extent = float(np.ptp(v, axis=0).max())
+        if extent <= 1e-9 * float(np.abs(v).max()):
+            raise ValueError(f"{name}: degenerate mesh: all {len(v)} vertices are at one point "
+                             f"(bounding box extent {extent:.3g}); it has no surface")
+        area = float(trimesh.triangles.area(v[f]).sum())
+        if area <= 1e-10 * extent**2:
+            raise ValueError(f"{name}: degenerate mesh: total area {area:.3g}; all {len(f)} faces "
+                             "are collinear or collapsed, so it has no surface")
 
 
 @dataclass
@@ -265,6 +304,39 @@ def _is_utf8(path: Path) -> bool:
     return True
 
 
+def _check_float32(verts: np.ndarray, name: str) -> None:
+    """Reject coordinates that become inf in float32, the dtype :class:`Mesh` stores."""
+    with np.errstate(over="ignore"):
+        bad = ~np.isfinite(np.asarray(verts, dtype=np.float32)).all(axis=1)
+    if bad.any():
+        raise ValueError(
+            f"{name}: {int(bad.sum())} vertices have coordinates beyond the float32 range "
+            f"(|x| > 3.4e38), first at index {int(np.flatnonzero(bad)[0])}; rescale the mesh"
+        )
+
+
+# A face corner whose vertex index is 0: OBJ counts from 1 (or from -1 backwards).
+_OBJ_ZERO_INDEX = re.compile(rb"^[ \t]*f[ \t][^\n#]*?(?<=[ \t])[-+]?0+(?=[/ \t\r\n#]|$)", re.M)
+
+
+def _check_file_counts(path: Path, suffix: str, n_verts: int, n_faces: int) -> None:
+    """Catch what trimesh reads silently: OBJ index 0, PLY bodies shorter than their header."""
+    if suffix == ".obj":
+        data = path.read_bytes()
+        if m := _OBJ_ZERO_INDEX.search(data):
+            line = data.count(b"\n", 0, m.start()) + 1
+            raise ValueError(f"{path}: line {line}: face index 0 is illegal in OBJ (indices start at 1)")
+    elif suffix == ".ply":
+        with path.open("rb") as fh:
+            header = fh.read(1 << 16).split(b"end_header", 1)[0]
+        declared = {k.decode(): int(n) for k, n in re.findall(rb"^element[ \t]+(\w+)[ \t]+(\d+)", header, re.M)}
+        # trimesh reads only what is there; polygons only add triangles, so fewer means missing.
+        for element, plural, got in (("vertex", "vertices", n_verts), ("face", "faces", n_faces)):
+            if got < declared.get(element, 0):
+                raise ValueError(f"{path}: header declares {declared[element]} {plural}, file holds {got} "
+                                 "(truncated file?)")
+
+
 def load_mesh(path: str | os.PathLike) -> Mesh:
     """Read an OBJ, PLY (mesh or point cloud) or GLB file, keeping vertex order.
 
@@ -274,8 +346,9 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        ValueError: unsupported suffix, unreadable / garbage / empty file, or
-            a mesh that fails :func:`validate_mesh`; the message names the file.
+        ValueError: unsupported suffix, unreadable / garbage / empty /
+            truncated file, an OBJ face index 0, coordinates beyond float32,
+            or a mesh that fails :func:`validate_mesh`; the message names the file.
     """
     path = Path(path)
     if not path.is_file():
@@ -309,7 +382,9 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
         verts, faces = np.concatenate([np.asarray(c.vertices) for c in clouds]), None
     else:
         raise ValueError(f"{path}: no vertices found (empty or unrecognised mesh file)")
+    _check_file_counts(path, suffix, len(verts), 0 if faces is None else len(faces))
     validate_mesh(verts, faces, name=str(path))
+    _check_float32(verts, str(path))
     return Mesh(verts, faces)
 
 
@@ -330,6 +405,7 @@ def save_mesh(path: str | os.PathLike, verts: ArrayLike, faces: ArrayLike | None
     path = Path(path)
     _check_suffix(path)
     validate_mesh(verts, faces, name=str(path))
+    _check_float32(_to_numpy(verts), str(path))
     mesh = Mesh(_to_numpy(verts), _to_numpy(faces))
     with atomic_path(path) as tmp:
         mesh.to_trimesh().export(tmp)
@@ -342,7 +418,7 @@ def save_mesh(path: str | os.PathLike, verts: ArrayLike, faces: ArrayLike | None
 
 
 def _as_mesh_arrays(verts: ArrayLike, faces: ArrayLike, name: str) -> tuple[np.ndarray, np.ndarray]:
-    validate_mesh(verts, faces, name=name, require_faces=True)
+    validate_mesh(verts, faces, name=name, require_surface=True)
     return np.asarray(_to_numpy(verts), dtype=np.float64), np.asarray(_to_numpy(faces), dtype=np.int64)
 
 
@@ -350,20 +426,39 @@ def loop_subdivide(verts: ArrayLike, faces: ArrayLike, levels: int = 1) -> tuple
     """Loop subdivision: each level splits every face in 4 and smooths.
 
     Each level adds one vertex per unique edge (``V' = V + E``, ``F' = 4F``),
-    boundaries included. The original vertices come first, in their order.
-    Smoothing moves vertices slightly off the input surface; see
-    :func:`remesh_template` to put them back.
+    boundaries included. The original vertices come first, in their order;
+    vertices used by no face stay where they are. Smoothing moves vertices
+    slightly off the input surface; see :func:`remesh_template` to put them back.
 
     Returns:
         ``(verts (V', 3) float64, faces (F', 3) int64)``.
+
+    Raises:
+        ValueError: a degenerate mesh, or an output of more than
+            :data:`MAX_SUBDIVIDED_VERTS` vertices.
     """
     if levels < 0:
         raise ValueError(f"levels must be >= 0, got {levels}")
     v, f = _as_mesh_arrays(verts, faces, "loop_subdivide input")
     if levels == 0:
         return v.copy(), f.copy()
-    v, f = trimesh.remesh.subdivide_loop(v, f, iterations=levels)
-    return np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
+    n_v, n_e, n_f = len(v), len(trimesh.Trimesh(v, f, process=False).edges_unique), len(f)
+    for _ in range(levels):  # exact: each edge splits in 2, each face adds 3 inner edges
+        n_v, n_e, n_f = n_v + n_e, 2 * n_e + 3 * n_f, 4 * n_f
+    if n_v > MAX_SUBDIVIDED_VERTS:
+        raise ValueError(
+            f"loop{levels} of {len(v):,} vertices would make {n_v:,} vertices; lego supports at "
+            f"most {MAX_SUBDIVIDED_VERTS:,} (MAX_SUBDIVIDED_VERTS): decimate first or subdivide less"
+        )
+    # trimesh asserts on unreferenced vertices: subdivide the used ones, put the rest back.
+    used = np.unique(f)
+    remap = np.zeros(len(v), dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    sub_v, sub_f = trimesh.remesh.subdivide_loop(v[used], remap[f], iterations=levels)
+    out = np.concatenate([v, sub_v[len(used):]])
+    out[used] = sub_v[: len(used)]
+    index = np.concatenate([used, np.arange(len(v), len(out))])
+    return out.astype(np.float64), index[np.asarray(sub_f, dtype=np.int64)]
 
 
 def _simplify(v: np.ndarray, f: np.ndarray, face_count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -371,6 +466,16 @@ def _simplify(v: np.ndarray, f: np.ndarray, face_count: int) -> tuple[np.ndarray
     out = trimesh.Trimesh(v, f, process=False).simplify_quadric_decimation(face_count=int(face_count))
     out.remove_unreferenced_vertices()
     return np.asarray(out.vertices, dtype=np.float64), np.asarray(out.faces, dtype=np.int64)
+
+
+def _check_decimated(out: tuple[np.ndarray, np.ndarray], target: str) -> tuple[np.ndarray, np.ndarray]:
+    """Refuse a decimation that kept no surface (fast_simplification can keep only slivers)."""
+    v, f = out
+    if len(f) == 0 or not (trimesh.triangles.area(v[f]) > 0).any():
+        what = "no faces" if len(f) == 0 else f"{len(f)} faces, all of zero area"
+        raise ValueError(f"decimate: {target} gave {what}; remove degenerate faces from the input "
+                         "or ask for more")
+    return out
 
 
 def decimate(
@@ -389,6 +494,10 @@ def decimate(
 
     Returns:
         ``(verts (V', 3) float64, faces (F', 3) int64)``; vertex order is new.
+
+    Raises:
+        ValueError: a bad target, a degenerate input, or a result with no
+            faces or only zero-area faces.
     """
     v, f = _as_mesh_arrays(verts, faces, "decimate input")
     if (face_count is None) == (vertex_count is None):
@@ -396,7 +505,7 @@ def decimate(
     if face_count is not None:
         if not 3 < face_count < len(f):
             raise ValueError(f"decimate: face_count must be in (3, {len(f)}), got {face_count}")
-        return _simplify(v, f, face_count)
+        return _check_decimated(_simplify(v, f, face_count), f"face_count={face_count}")
     n_used = len(np.unique(f))
     if not 3 < vertex_count < n_used:
         raise ValueError(f"decimate: vertex_count must be in (3, {n_used}), got {vertex_count}")
@@ -412,7 +521,7 @@ def decimate(
             break
         # The V/F ratio of the result is the best predictor for the next try.
         target_faces = target_faces * vertex_count / max(len(out[0]), 1)
-    return best[1]
+    return _check_decimated(best[1], f"vertex_count={vertex_count}")
 
 
 def crop(
@@ -433,8 +542,8 @@ def crop(
         where ``new_verts == verts[kept_vertex_index]``.
     """
     v = np.asarray(_to_numpy(verts))
+    validate_mesh(v, faces, name="crop input", require_faces=True)
     f = np.asarray(_to_numpy(faces), dtype=np.int64)
-    validate_mesh(v, f, name="crop input", require_faces=True)
     mask = np.asarray(_to_numpy(vertex_mask))
     if mask.dtype != bool:
         idx = mask.astype(np.int64)
@@ -470,7 +579,7 @@ def sample_point_cloud(
     from lego.sampling import sims  # lazy: sampling imports this module
 
     v = np.asarray(_to_numpy(verts))
-    validate_mesh(v, faces, name="sample_point_cloud input", require_faces=True)
+    validate_mesh(v, faces, name="sample_point_cloud input", require_surface=True)
     dtype = v.dtype if np.issubdtype(v.dtype, np.floating) else np.float32
     v = v.astype(np.float64)
     f = np.asarray(_to_numpy(faces), dtype=np.int64)
@@ -516,16 +625,32 @@ def closest_point(
         all float64. ``bary`` is clipped to ``>= 0`` and sums to 1, and
         ``closest`` is recomputed from it, so ``closest`` is exactly the
         barycentric combination of ``verts[faces[face_id]]``.
+
+    Memory stays bounded (see :data:`MAX_CLOSEST_POINT_PAIRS`) however far the
+    queries are; queries far from the surface are slower.
     """
     v, f = _as_mesh_arrays(verts, faces, "closest_point surface")
     p = np.asarray(_to_numpy(points), dtype=np.float64).reshape(-1, 3)
+    if not np.isfinite(p).all():
+        raise ValueError(f"closest_point: {int((~np.isfinite(p)).any(axis=1).sum())} query points are NaN/inf")
     if len(p) == 0:
         return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
     mesh = trimesh.Trimesh(v, f, process=False)
-    near, _, face_id = trimesh.proximity.closest_point(mesh, p)
-    face_id = np.asarray(face_id, dtype=np.int64)
+    # trimesh tests every face whose box meets a box around the query reaching its
+    # nearest vertex: ~10 faces on average (so 64 is safe) if that vertex is within
+    # its longest edge of the query, but up to all F for a far query. Chunk by that.
+    reach = np.zeros(len(v))
+    np.maximum.at(reach, mesh.edges_unique.reshape(-1), np.repeat(mesh.edges_unique_length, 2))
+    used = np.unique(f)
+    dist, nearest = cKDTree(v[used]).query(p)
+    is_near = dist <= reach[used[nearest]]
+    on, face_id = np.empty_like(p), np.empty(len(p), dtype=np.int64)
+    for idx, per_query in ((np.flatnonzero(is_near), min(len(f), 64)), (np.flatnonzero(~is_near), len(f))):
+        step = max(1, MAX_CLOSEST_POINT_PAIRS // per_query)
+        for sel in (idx[i : i + step] for i in range(0, len(idx), step)):
+            on[sel], _, face_id[sel] = trimesh.proximity.closest_point(mesh, p[sel])
     tri = v[f[face_id]]
-    bary = _barycentric(tri, near)
+    bary = _barycentric(tri, on)
     closest = np.einsum("pk,pkd->pd", bary, tri)
     return closest, face_id, bary, np.linalg.norm(p - closest, axis=1)
 
@@ -558,6 +683,8 @@ def vertex_face_barycentrics(faces: ArrayLike, n_verts: int) -> tuple[np.ndarray
     Raises:
         ValueError: some vertex is used by no face.
     """
+    if faces is None:
+        raise ValueError("vertex_face_barycentrics needs faces; got a point cloud (faces=None)")
     f = np.asarray(_to_numpy(faces), dtype=np.int64).reshape(-1, 3)
     flat = f.reshape(-1)
     if flat.size and (flat.min() < 0 or flat.max() >= n_verts):

@@ -15,11 +15,28 @@ the public methods take and return meters.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+import numbers
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import torch
 from torch import Tensor, nn
+
+#: Upper bounds of one NetConfig size (a width, a code size) and of one layer count: far above
+#: anything useful (the paper's widest layer is 512), low enough that shapes stay in int64.
+MAX_SIZE = 1 << 20
+MAX_LAYERS = 256
+
+
+def _checked_int(name: str, value: Any, lo: int, hi: int) -> int:
+    """``value`` as an ``int`` in ``[lo, hi]``, or ``ValueError`` naming the field.
+
+    Booleans and floats are refused (``True`` or ``64.0`` in a config is a mistake, not a size).
+    """
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not lo <= int(value) <= hi:
+        raise ValueError(f"{name} must be an integer from {lo} to {hi}, got {value!r}")
+    return int(value)
 
 
 @dataclass(frozen=True)
@@ -40,11 +57,28 @@ class NetConfig:
     conditioning: str = "hyper"  # "hyper" (reference) or "film"
 
     def __post_init__(self) -> None:
-        if self.conditioning not in ("hyper", "film"):
+        # Configs also come from files (checkpoints), so every field is type- and range-checked
+        # here: a string or a float where a size belongs would otherwise surface much later as
+        # an obscure torch error, and an absurd size as an attempt to allocate it.
+        if not isinstance(self.conditioning, str) or self.conditioning not in ("hyper", "film"):
             raise ValueError(f"conditioning must be 'hyper' or 'film', got {self.conditioning!r}")
-        for name in ("n_shape", "n_expr", "z_shape", "z_expr", "siren_width", "siren_hidden_layers", "hyper_hidden"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        sizes = ("n_shape", "n_expr", "z_shape", "z_expr", "siren_width", "hyper_hidden")
+        for name in sizes:
+            object.__setattr__(self, name, _checked_int(name, getattr(self, name), 1, MAX_SIZE))
+        object.__setattr__(self, "siren_hidden_layers",
+                           _checked_int("siren_hidden_layers", self.siren_hidden_layers, 1, MAX_LAYERS))
+        object.__setattr__(self, "hyper_hidden_layers",
+                           _checked_int("hyper_hidden_layers", self.hyper_hidden_layers, 0, MAX_LAYERS))
+        for name in ("shape_hidden", "expr_hidden"):
+            value = getattr(self, name)
+            if isinstance(value, (str, bytes)) or not isinstance(value, (tuple, list)) or len(value) > MAX_LAYERS:
+                raise ValueError(f"{name} must be a list of at most {MAX_LAYERS} layer sizes, got {value!r}")
+            object.__setattr__(self, name, tuple(_checked_int(f"{name}[{i}]", v, 1, MAX_SIZE)
+                                                 for i, v in enumerate(value)))
+        omega = self.omega
+        if isinstance(omega, bool) or not isinstance(omega, numbers.Real) or not (0 < float(omega) < math.inf):
+            raise ValueError(f"omega must be a positive finite number, got {omega!r}")
+        object.__setattr__(self, "omega", float(omega))
 
     @property
     def z_dim(self) -> int:
@@ -70,12 +104,18 @@ class NetConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "NetConfig":
-        known = {f for f in cls.__dataclass_fields__}
-        unknown = set(d) - known
+        """The inverse of ``to_dict``; ``ValueError`` naming the field for unknown, missing
+        (``n_shape``, ``n_expr``; the others have defaults) or invalid fields."""
+        if not isinstance(d, Mapping):
+            raise ValueError(f"a NetConfig must be given as a dict, got {type(d).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(str(k) for k in d if k not in known)
         if unknown:
-            raise ValueError(f"unknown NetConfig fields {sorted(unknown)}")
-        d = dict(d)
-        d["shape_hidden"], d["expr_hidden"] = tuple(d.get("shape_hidden", ())), tuple(d.get("expr_hidden", ()))
+            raise ValueError(f"unknown NetConfig fields {unknown}")
+        missing = [name for name in ("n_shape", "n_expr") if name not in d]
+        if missing:
+            raise ValueError(f"missing NetConfig fields {missing}")
+        # Missing list fields keep their defaults; __post_init__ turns lists into tuples.
         return cls(**d)
 
 

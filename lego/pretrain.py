@@ -116,6 +116,9 @@ def pretrain(
     if resume and checkpoint_path is not None and Path(checkpoint_path).exists():
         payload = read_checkpoint(checkpoint_path)
         stored = payload["extra"].get("pretrain_config")
+        if payload.get("kind") != "D_S" or stored is None or "step" not in payload["extra"]:
+            raise ValueError(f"{checkpoint_path} holds no pretraining state to resume from (a {payload.get('kind')}); "
+                             "resume only a checkpoint that lego pretrain wrote, or use --force to start over")
         if not _same_schedule(stored, config):
             raise ValueError(f"{checkpoint_path} was written with another PretrainConfig: {stored}")
         loaded, _ = load_network(checkpoint_path, expect_config=net.cfg)

@@ -286,3 +286,13 @@ def test_stale_temporaries_of_killed_writers_are_cleaned(tmp_path):
     assert not stale_file.exists() and not stale_dir.exists() and busy_file.exists()
     assert (tmp_path / "ds.pt").read_bytes() == b"whole"
     assert oct((tmp_path / "ds.pt").stat().st_mode & 0o777) == oct(0o666 & ~_umask())
+
+
+def test_resume_refuses_a_file_without_pretraining_state(tmp_path, capsys):
+    import shutil
+
+    copy = tmp_path / "dt.pt"
+    shutil.copy(data_dir() / "styles" / "dt_elf_tiny.pt", copy)
+    before = _digest(copy)
+    assert main(["pretrain", "--steps", "2", "--resume", "--out", str(copy)]) == 2
+    assert "no pretraining state" in capsys.readouterr().err and _digest(copy) == before

@@ -1,0 +1,349 @@
+"""Bad checkpoint files get a ValueError naming the file and the problem, never a traceback.
+
+Each bad file is crafted in ``tmp_path`` from a shipped checkpoint (read with
+``read_checkpoint``, modified, ``torch.save``d): configs that contradict the
+weights (refused before anything is allocated), missing or malformed fields,
+pickled code (refused, and never run), delta checkpoints without their D_S,
+and bad ``--clip-weights`` files for ``OpenCLIPEncoder``.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import pytest
+import torch
+
+import lego.checkpoints as checkpoints
+from lego.checkpoints import expected_shapes, load_network, read_checkpoint
+from lego.encoders import OpenCLIPEncoder, TinyImageEncoder, load_tiny_encoder
+from lego.finetune import load_finetuned
+from lego.nets import MAX_SIZE, NetConfig, SurfaceDeformationNetwork, count_parameters
+from lego.utils import data_dir
+
+DS = data_dir() / "ds_tiny.pt"
+DT = data_dir() / "styles" / "dt_ogre_tiny.pt"
+
+
+@pytest.fixture(scope="module")
+def ds_payload() -> dict[str, Any]:
+    return read_checkpoint(DS)
+
+
+@pytest.fixture(scope="module")
+def dt_payload() -> dict[str, Any]:
+    return read_checkpoint(DT)
+
+
+@pytest.fixture(scope="module")
+def ds() -> SurfaceDeformationNetwork:
+    return load_network(DS)[0]
+
+
+def crafted(tmp_path: Path, payload: dict[str, Any], edit: Callable[[dict[str, Any]], Any],
+            name: str = "bad.pt") -> Path:
+    """A copy of ``payload`` changed by ``edit`` and saved as a format-valid checkpoint."""
+    payload = copy.deepcopy(payload)
+    edit(payload)
+    path = tmp_path / name
+    torch.save(payload, path)
+    return path
+
+
+def refused(call: Callable[[], Any], path: Path, pattern: str) -> str:
+    """Assert ``call`` raises a ValueError that names ``path`` and matches ``pattern``; return its message."""
+    with pytest.raises(ValueError, match=pattern) as info:
+        call()
+    message = str(info.value)
+    assert str(path) in message, message
+    return message
+
+
+class _NotAllowed:
+    """Stands in for the network class: building a network at all before the check is the bug."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        raise AssertionError("a network was built before the checkpoint was checked")
+
+
+# -- 1: the config is checked against the weights before anything is allocated ----------------
+
+
+@pytest.mark.parametrize("width", [1024, 100_000, MAX_SIZE])
+def test_config_contradicting_the_weights_is_refused_before_allocation(ds_payload, tmp_path, monkeypatch, width):
+    # 1024 asked for 4.8 GB before the fix, 100000 for terabytes: neither may be built, even on the way.
+    path = crafted(tmp_path, ds_payload, lambda p: p["net_config"].update(siren_width=width))
+    monkeypatch.setattr(checkpoints, "SurfaceDeformationNetwork", _NotAllowed)
+    start = time.perf_counter()
+    refused(lambda: load_network(path), path, r"stored tensor '.*' has shape \(.*net_config implies")
+    assert time.perf_counter() - start < 5.0
+
+
+def test_conditioning_swapped_in_the_config_is_refused(ds_payload, tmp_path, monkeypatch):
+    path = crafted(tmp_path, ds_payload, lambda p: p["net_config"].update(conditioning="film"))
+    monkeypatch.setattr(checkpoints, "SurfaceDeformationNetwork", _NotAllowed)
+    refused(lambda: load_network(path), path, r"stored tensor 'deform\.hyper\..*' is not part of the network")
+
+
+def test_too_large_network_is_refused(ds_payload, tmp_path, monkeypatch):
+    # A consistent file is as large as its network, so the bound is exercised with a lower limit.
+    path = crafted(tmp_path, ds_payload, lambda p: None)
+    monkeypatch.setattr(checkpoints, "MAX_PARAMETERS", 1000)
+    monkeypatch.setattr(checkpoints, "SurfaceDeformationNetwork", _NotAllowed)
+    refused(lambda: load_network(path), path, r"587,283 parameters, more than the 1,000")
+
+
+def test_paper_preset_is_under_the_parameter_bound():
+    shapes = expected_shapes(NetConfig.preset("paper", 300, 100))
+    n = sum(math.prod(s) for k, s in shapes.items() if k not in ("centre", "scale"))
+    assert 30e6 < n < checkpoints.MAX_PARAMETERS
+
+
+@pytest.mark.parametrize("overrides", [
+    {}, {"conditioning": "film"}, {"hyper_hidden_layers": 0, "shape_hidden": (), "siren_hidden_layers": 1},
+    {"conditioning": "film", "hyper_hidden_layers": 2, "expr_hidden": [5, 6, 7], "siren_width": 16},
+])
+def test_expected_shapes_match_real_networks(overrides):
+    cfg = NetConfig.preset("tiny", 24, 12, **overrides)
+    net = SurfaceDeformationNetwork(cfg, torch.zeros(3), 0.1)
+    assert expected_shapes(cfg) == {k: tuple(v.shape) for k, v in net.state_dict().items()}
+    assert sum(math.prod(s) for k, s in expected_shapes(cfg).items()) - 4 == count_parameters(net)
+
+
+def test_delta_tensor_of_the_wrong_shape_is_refused(dt_payload, ds, tmp_path):
+    def edit(p: dict[str, Any]) -> None:
+        p["state_dict"]["deform.hyper.0.2.bias"] = torch.zeros(7)
+
+    path = crafted(tmp_path, dt_payload, edit)
+    refused(lambda: load_finetuned(path, ds), path, r"'deform\.hyper\.0\.2\.bias' has shape \(7,\).*implies \(256,\)")
+    path = crafted(tmp_path, dt_payload, lambda p: p["state_dict"].update(extra_layer=torch.zeros(3)))
+    refused(lambda: load_finetuned(path, ds), path, "'extra_layer' is not part of the network")
+
+
+# -- 2: missing and malformed fields ------------------------------------------------------------
+
+
+def _pop(*keys: str) -> Callable[[dict[str, Any]], None]:
+    def edit(p: dict[str, Any]) -> None:
+        d = p
+        for k in keys[:-1]:
+            d = d[k]
+        del d[keys[-1]]
+    return edit
+
+
+def _set(*keys: str, value: Any) -> Callable[[dict[str, Any]], None]:
+    def edit(p: dict[str, Any]) -> None:
+        d = p
+        for k in keys[:-1]:
+            d = d[k]
+        d[keys[-1]] = value
+    return edit
+
+
+BAD_FIELDS = {
+    "no frame": (_pop("frame"), r"no 'frame' entry"),
+    "frame a list": (_set("frame", value=[0.0, 0.0, 0.0]), r"'frame' should be a dict"),
+    "no centre": (_pop("frame", "centre"), r"frame has no 'centre'"),
+    "centre of 2": (_set("frame", "centre", value=[0.0, 0.0]), r"frame centre must be 3 finite numbers"),
+    "centre text": (_set("frame", "centre", value=["a", 0.0, 0.0]), r"frame centre must be 3 finite numbers"),
+    "centre NaN": (_set("frame", "centre", value=[float("nan"), 0.0, 0.0]), r"frame centre"),
+    "no scale": (_pop("frame", "scale"), r"frame has no 'scale'"),
+    "scale negative": (_set("frame", "scale", value=-0.1), r"frame scale must be a positive finite number"),
+    "scale zero": (_set("frame", "scale", value=0), r"frame scale"),
+    "scale infinite": (_set("frame", "scale", value=float("inf")), r"frame scale"),
+    "scale text": (_set("frame", "scale", value="0.15"), r"frame scale"),
+    "no state_dict": (_pop("state_dict"), r"no 'state_dict' entry"),
+    "state_dict a list": (_set("state_dict", value=[torch.zeros(3)]), r"'state_dict' should be a dict"),
+    "no net_config": (_pop("net_config"), r"no 'net_config' entry"),
+    "net_config text": (_set("net_config", value="tiny"), r"'net_config' should be a dict"),
+    "no id": (_pop("id"), r"no 'id' entry"),
+    "kind a number": (_set("kind", value=3), r"'kind' should be a string"),
+    "base_id a number": (_set("base_id", value=7), r"'base_id' should be a string or None"),
+    "extra a list": (_set("extra", value=[]), r"'extra' should be a dict"),
+    "width as text": (_set("net_config", "siren_width", value="64"), r"siren_width must be an integer"),
+    "width as float": (_set("net_config", "siren_width", value=64.0), r"siren_width must be an integer"),
+    "width as bool": (_set("net_config", "siren_width", value=True), r"siren_width must be an integer"),
+    "width zero": (_set("net_config", "siren_width", value=0), r"siren_width must be an integer from 1"),
+    "layers negative": (_set("net_config", "hyper_hidden_layers", value=-1), r"hyper_hidden_layers"),
+    "hidden as text": (_set("net_config", "shape_hidden", value="64"), r"shape_hidden must be a list"),
+    "hidden entry bad": (_set("net_config", "expr_hidden", value=[32, -1]), r"expr_hidden\[1\]"),
+    "omega as text": (_set("net_config", "omega", value="30"), r"omega must be a positive finite number"),
+    "omega NaN": (_set("net_config", "omega", value=float("nan")), r"omega"),
+    "conditioning a number": (_set("net_config", "conditioning", value=1), r"conditioning must be"),
+    "unknown field": (_set("net_config", "depth", value=3), r"unknown NetConfig fields \['depth'\]"),
+    "missing field": (_pop("net_config", "omega"), r"net_config lacks the fields \['omega'\]"),
+    "missing n_shape": (_pop("net_config", "n_shape"), r"lacks the fields \['n_shape'\]"),
+    "tensor not a tensor": (_set("state_dict", "scale", value=0.15), r"'scale' is a float, not a tensor"),
+    "tensor missing": (_pop("state_dict", "map_expr.net.0.weight"), r"lack tensor 'map_expr\.net\.0\.weight'"),
+    "integer tensor": (_set("state_dict", "centre", value=torch.zeros(3, dtype=torch.int64)), r"not floating"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_FIELDS))
+def test_malformed_checkpoint_gives_a_value_error_naming_file_and_field(ds_payload, tmp_path, case):
+    edit, pattern = BAD_FIELDS[case]
+    path = crafted(tmp_path, ds_payload, edit)
+    refused(lambda: load_network(path), path, pattern)
+
+
+def test_read_checkpoint_checks_fields_and_fills_defaults(ds_payload, tmp_path):
+    path = crafted(tmp_path, ds_payload, _pop("frame"))
+    refused(lambda: read_checkpoint(path), path, "no 'frame' entry")
+    path = crafted(tmp_path, ds_payload, lambda p: (p.pop("extra"), p.pop("base_id")), name="old.pt")
+    payload = read_checkpoint(path)
+    assert payload["extra"] == {} and payload["base_id"] is None
+    load_network(path)  # still loads: both entries are optional
+    read_checkpoint(crafted(tmp_path, ds_payload, _pop("extra"), name="a.pt"))["extra"]["x"] = 1
+    assert read_checkpoint(crafted(tmp_path, ds_payload, _pop("extra"), name="b.pt"))["extra"] == {}
+
+
+def test_net_config_bounds_and_types():
+    with pytest.raises(ValueError, match="n_shape"):
+        NetConfig(0, 10)
+    with pytest.raises(ValueError, match="siren_width"):
+        NetConfig(10, 10, siren_width=MAX_SIZE + 1)
+    with pytest.raises(ValueError, match="siren_hidden_layers"):
+        NetConfig(10, 10, siren_hidden_layers=10_000)
+    with pytest.raises(ValueError, match="dict"):
+        NetConfig.from_dict([("n_shape", 10)])  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"missing NetConfig fields \['n_expr'\]"):
+        NetConfig.from_dict({"n_shape": 10})
+    cfg = NetConfig(10, 10, shape_hidden=[64], omega=30)  # lists become tuples, an integer omega a float
+    assert cfg.shape_hidden == (64,) and isinstance(cfg.omega, float)
+    assert NetConfig.from_dict(cfg.to_dict()) == cfg
+    # Absent list fields keep their defaults (they once became empty, silently changing the network).
+    assert NetConfig.from_dict({"n_shape": 10, "n_expr": 10}) == NetConfig(10, 10)
+
+
+# -- 3: pickled code is refused, not run, and the message says so plainly -----------------------
+
+
+class _Evil:
+    """Unpickling this calls ``func(*args)``: what a malicious checkpoint does."""
+
+    def __init__(self, func: Callable[..., Any], *args: Any) -> None:
+        self.func, self.args = func, args
+
+    def __reduce__(self):
+        return (self.func, self.args)
+
+
+def _evil_file(path: Path, marker: Path, func: Callable[..., Any] = os.system) -> Path:
+    args = (f"echo pwned > {marker}",) if func is os.system else (f"open({str(marker)!r}, 'w')",)
+    torch.save({"format": "lego-checkpoint-v1", "state_dict": {}, "x": _Evil(func, *args)}, path)
+    return path
+
+
+def _assert_plain_refusal(message: str) -> None:
+    assert "weights_only" not in message and "safe_globals" not in message and "\x1b" not in message, message
+    assert "only tensors and plain values" in message
+
+
+@pytest.mark.parametrize("func, shown", [(os.system, "os.system"), (eval, "builtins.eval")])
+def test_pickled_code_is_refused_and_not_run(tmp_path, func, shown):
+    marker = tmp_path / "pwned"
+    path = _evil_file(tmp_path / "evil.pt", marker, func)
+    for load in (read_checkpoint, load_network):
+        with pytest.raises(ValueError, match=rf"holds code \(a pickled call to {shown}\) and was refused") as info:
+            load(path)
+        assert str(path) in str(info.value) and info.value.__cause__ is None and info.value.__suppress_context__
+        _assert_plain_refusal(str(info.value))
+    assert not marker.exists()
+
+
+def test_pickled_code_in_a_tiny_encoder_file_is_refused(tmp_path):
+    marker = tmp_path / "pwned"
+    path = _evil_file(tmp_path / "enc.pt", marker)
+    for load in (TinyImageEncoder.load, load_tiny_encoder):
+        with pytest.raises(ValueError, match=r"holds code \(a pickled call to os\.system\).*not a tiny-encoder file"):
+            load(path)
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("content", [b"\x00" * 64, b"hello, not a checkpoint", b"PK\x03\x04 truncated zip"])
+def test_garbage_is_not_a_lego_checkpoint(tmp_path, content):
+    path = tmp_path / "garbage.pt"
+    path.write_bytes(content)
+    message = refused(lambda: read_checkpoint(path), path, "is not a lego checkpoint")
+    assert "weights_only" not in message and "holds code" not in message
+
+
+# -- 4: a delta D_T says what it is and what it needs ---------------------------------------------
+
+
+def test_delta_d_t_without_its_d_s_says_how_to_load_it(ds, tmp_path):
+    message = refused(lambda: load_network(DT), DT, "is a fine-tuned D_T stored as its difference from the D_S")
+    assert read_checkpoint(DT)["base_id"] in message and "load_finetuned" in message
+    assert "shipped D_S" in message  # the shipped D_T names the shipped D_S file it needs
+    other = SurfaceDeformationNetwork(ds.cfg, ds.centre, float(ds.scale), seed=5)
+    refused(lambda: load_network(DT, base=other), DT, "but the network given with it has id")
+    refused(lambda: load_finetuned(DT, other), DT, r"was fine-tuned from the D_S with id '\w+' \(that is the "
+            r"shipped D_S.*not from the given D_S")
+    dt, _ = load_finetuned(DT, ds)  # and the right way still works
+    assert dt.cfg == ds.cfg
+
+
+# -- 5: bad --clip-weights files ----------------------------------------------------------------
+
+
+def test_clip_unknown_architecture(tiny_clip):
+    name, ckpt, _ = tiny_clip
+    with pytest.raises(ValueError, match=r"unknown open_clip architecture 'no-such-vit'.*ViT-B-32"):
+        OpenCLIPEncoder("no-such-vit", pretrained=ckpt, device="cpu")
+    with pytest.raises(ValueError, match=rf"did you mean .*{name}"):
+        OpenCLIPEncoder(name.replace("vit", "vt"), device="cpu")
+
+
+def test_clip_weights_that_are_not_a_checkpoint(tiny_clip, tmp_path):
+    name, _, _ = tiny_clip
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"\x00" * 64)
+    with pytest.raises(ValueError, match="are not a loadable checkpoint") as info:
+        OpenCLIPEncoder(name, pretrained=garbage, device="cpu")
+    assert "weights_only" not in str(info.value)
+    marker = tmp_path / "pwned"
+    evil = _evil_file(tmp_path / "evil.pt", marker)
+    with pytest.raises(ValueError, match=r"hold code \(a pickled call to os\.system\) and were refused") as info:
+        OpenCLIPEncoder(name, pretrained=evil, device="cpu")
+    assert "weights_only" not in str(info.value) and not marker.exists()
+    not_a_state_dict = tmp_path / "list.pt"
+    torch.save([1, 2, 3], not_a_state_dict)
+    with pytest.raises(ValueError, match="not a state dict"):
+        OpenCLIPEncoder(name, pretrained=not_a_state_dict, device="cpu")
+
+
+def test_clip_weights_that_do_not_fit_the_architecture(tiny_clip, open_clip, tmp_path):
+    name, _, folder = tiny_clip
+    with pytest.raises(ValueError, match="are a lego file"):
+        OpenCLIPEncoder(name, pretrained=DS, device="cpu")
+    timm = tmp_path / "timm.pt"  # a timm ViT's state dict: other names throughout
+    torch.save({"pos_embed": torch.zeros(1, 5, 8), "patch_embed.proj.weight": torch.zeros(8, 3, 4, 4)}, timm)
+    with pytest.raises(ValueError, match=rf"do not fit the open_clip architecture '{name}': .* not in the file"):
+        OpenCLIPEncoder(name, pretrained=timm, device="cpu")
+    # Same names, other shapes: the weights of a sibling architecture with a smaller embedding.
+    from conftest import TINY_CLIP
+
+    other = folder / "lego-test-tiny-vit-e8.json"
+    other.write_text(json.dumps({**TINY_CLIP, "embed_dim": 8}))
+    open_clip.add_model_config(other)
+    small = tmp_path / "small.pt"
+    torch.save(open_clip.create_model("lego-test-tiny-vit-e8", pretrained=None).state_dict(), small)
+    with pytest.raises(ValueError, match="do not fit .*size mismatch"):
+        OpenCLIPEncoder(name, pretrained=small, device="cpu")
+
+
+def test_clip_good_weights_load_without_a_random_init_warning(tiny_clip, caplog):
+    name, ckpt, _ = tiny_clip
+    with caplog.at_level(logging.WARNING, logger="open_clip"):
+        enc = OpenCLIPEncoder(name, pretrained=ckpt, device="cpu")
+    assert "initialized randomly" not in caplog.text
+    reference = torch.load(ckpt, weights_only=True)
+    assert all(torch.equal(v, reference[k]) for k, v in enc.clip.state_dict().items())
