@@ -77,7 +77,8 @@ def demo(out: Path, *, n_faces: int = 6, seed: int = 0, size: int = 256) -> dict
     anything else of the user's is left alone.
     """
     from lego import seed_everything
-    from lego.mesh import remesh_template, save_mesh
+    from lego.mesh import save_mesh
+    from lego.remesh import remesh_template
     from lego.synthetic import load_tiny_head
     from lego.utils import atomic_dir, check_output_dir
     from lego.viz import gl_available, image_grid, render_mesh, save_png

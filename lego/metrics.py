@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from lego.mesh import remesh_template
+from lego.remesh import remesh_template
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 from lego.sampling import SurfaceSamples
@@ -36,7 +36,7 @@ class Topology:
 
 
 def template_topologies(model: MorphableModel, names: tuple[str, ...] = TABLE2_TOPOLOGIES) -> dict[str, Topology]:
-    """The template written in each named topology (see ``lego.mesh.remesh_template``)."""
+    """The template written in each named topology (see ``lego.remesh.remesh_template``)."""
     out = {}
     for name in names:
         v, f, fid, bary = remesh_template(model.v_template.numpy(), model.faces.numpy(), name)

@@ -22,7 +22,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from lego.mesh import face_areas, validate_mesh, vertex_face_barycentrics
+from lego.mesh import _to_numpy, face_areas, validate_mesh
+from lego.remesh import vertex_face_barycentrics
 
 __all__ = ["SurfaceSamples", "sims", "vertex_samples", "hybrid", "make_sampler", "SAMPLERS"]
 
@@ -220,3 +221,27 @@ def make_sampler(name: str) -> Callable[..., SurfaceSamples]:
         return SAMPLERS[name]
     except (KeyError, TypeError):
         raise ValueError(f"unknown sampler {name!r}; choose one of {', '.join(SAMPLERS)}") from None
+
+
+def sample_point_cloud(
+    verts: ArrayLike, faces: ArrayLike, n: int, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``n`` area-uniform random points on the surface, deterministic in ``seed``.
+
+    Returns:
+        ``(points (n, 3), face_id (n,) int64, bary (n, 3))``; ``points`` and
+        ``bary`` in the float dtype of ``verts`` (float32 for integer input).
+    """
+    v = np.asarray(_to_numpy(verts))
+    validate_mesh(v, faces, name="sample_point_cloud input", require_surface=True)
+    dtype = v.dtype if np.issubdtype(v.dtype, np.floating) else np.float32
+    v = v.astype(np.float64)
+    f = np.asarray(_to_numpy(faces), dtype=np.int64)
+    samples = sims(v, f, n, generator=seed)
+    face_id = samples.face_id.cpu().numpy()
+    # SurfaceSamples keeps float32 weights; renormalise in float64 so the points
+    # lie on their triangles' planes to float64 precision, not float32's.
+    bary = samples.bary.cpu().numpy().astype(np.float64)
+    bary /= bary.sum(axis=1, keepdims=True)
+    points = np.einsum("pk,pkd->pd", bary, v[f[face_id]])
+    return points.astype(dtype), face_id, bary.astype(dtype)

@@ -8,6 +8,7 @@ import torch
 import trimesh
 
 from lego import mesh as M
+from lego import remesh as RM
 
 # -- fixtures ---------------------------------------------------------------
 
@@ -83,9 +84,9 @@ def test_loop_subdivide_size_guard(surface, monkeypatch):
     v2, f2 = M.loop_subdivide(v, f, levels=2)
     assert len(f2) == 16 * len(f)
     # The estimate is exact: a limit one below the real output refuses, the real output passes.
-    monkeypatch.setattr(M, "MAX_SUBDIVIDED_VERTS", len(v2))
+    monkeypatch.setattr(RM, "MAX_SUBDIVIDED_VERTS", len(v2))
     assert M.loop_subdivide(v, f, levels=2)[0].shape == v2.shape
-    monkeypatch.setattr(M, "MAX_SUBDIVIDED_VERTS", len(v2) - 1)
+    monkeypatch.setattr(RM, "MAX_SUBDIVIDED_VERTS", len(v2) - 1)
     msg = f"loop2 of {len(v):,} vertices would make {len(v2):,} vertices; lego supports at most {len(v2) - 1:,}"
     with pytest.raises(ValueError, match=msg) as info:
         M.loop_subdivide(v, f, levels=2)
@@ -114,7 +115,7 @@ def test_closest_point_chunks_bound_candidate_memory(sphere, monkeypatch):
     ref_close, ref_dist, _ = trimesh.proximity.closest_point(trimesh.Trimesh(v, f, process=False), pts)
 
     budget = 4 * len(f)
-    monkeypatch.setattr(M, "MAX_CLOSEST_POINT_PAIRS", budget)
+    monkeypatch.setattr(RM, "MAX_CLOSEST_POINT_PAIRS", budget)
     real = trimesh.proximity.closest_point
     pairs = []
 

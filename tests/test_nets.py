@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from lego.checkpoints import load_network, read_checkpoint, save_checkpoint, weights_id
-from lego.mesh import remesh_template
+from lego.remesh import remesh_template
 from lego.nets import NetConfig, SurfaceDeformationNetwork, count_parameters
 from lego.pretrain import PretrainConfig, fit_latent, pretrain
 
