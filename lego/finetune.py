@@ -21,11 +21,11 @@ from tqdm.auto import tqdm
 
 from lego.checkpoints import load_network, read_checkpoint, save_checkpoint, weights_id
 from lego.exemplar import Exemplar, check_exemplar_scale
-from lego.losses import STYLE_MODES, LossWeights, compute_losses
+from lego.losses import STYLE_MODES, LossWeights, image_losses, style_loss, vert_loss, weigh
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 from lego.pretrain import step_generator
-from lego.utils import check_writable
+from lego.utils import check_writable, frozen, on_device
 
 TRAINABLE = ("hyper", "hyper_bias", "hyper_last", "deform")
 
@@ -109,6 +109,76 @@ def trainable_parameters(dt: SurfaceDeformationNetwork, which: str) -> list[torc
     return [p for net in dt.deform.hyper for p in net[-1].parameters()]  # "hyper_last"
 
 
+def embed_renders(encoder, images: torch.Tensor, normalize: bool = True) -> torch.Tensor:
+    """``(B, V, H, W, 3) -> (B, V, D)``: one encoder call for all renders, L2-normalized by default."""
+    b, v = images.shape[:2]
+    e = encoder.encode(images.reshape(b * v, *images.shape[2:])).reshape(b, v, -1)
+    return torch.nn.functional.normalize(e, dim=-1) if normalize else e
+
+
+def compute_losses(
+    ds: SurfaceDeformationNetwork,
+    dt: SurfaceDeformationNetwork,
+    z_ref: torch.Tensor,
+    z_samp: torch.Tensor,
+    source: torch.Tensor,
+    target: torch.Tensor,
+    model: MorphableModel,
+    rig,
+    encoder,
+    weights: LossWeights = LossWeights(),
+    *,
+    style_mode: str = "reference",
+    generator: torch.Generator | None = None,
+) -> dict[str, torch.Tensor]:
+    """One fine-tuning step's five losses, weighted, and their sum: deform, render, embed, compare.
+
+    Args:
+        ds, dt: the frozen source network D_S and the network being fine-tuned D_T.
+        z_ref: ``(1, Z)`` the exemplar's latent.
+        z_samp: ``(K, Z)`` sampled latents.
+        source, target: ``(N, 3)`` the exemplar pair M_S, M_T in template topology, meters.
+        model: the MorphableModel (template vertices and faces).
+        rig: renders ``(B, N, 3)`` meshes to ``(B, V, H, W, 3)`` (``rig.render(verts, faces, generator=,
+            shared_jitter=True)``: every mesh of a step is seen from the same jittered views).
+        encoder: ``encode((B, H, W, 3)) -> (B, D)``.
+        style_mode: ``"reference"`` (the paper: D_T([z_s^samp; z_e^ref])), ``"direct"``
+            (the ablation: D_T(z_samp)) or ``"none"`` (w/o L_style).
+        generator: the rig's jitter for this step (all meshes share the same views).
+    Returns:
+        ``{"vert", "clip", "within", "across", "style", "total"}`` (weighted terms) and the same
+        names with a ``raw_`` prefix (unweighted), all scalar tensors (see :mod:`lego.losses`).
+    """
+    if style_mode not in STYLE_MODES:
+        raise ValueError(f"style_mode must be one of {STYLE_MODES}, got {style_mode!r}")
+    if z_ref.ndim != 2 or z_ref.shape[0] != 1:
+        raise ValueError(f"z_ref must be (1, Z), got {tuple(z_ref.shape)}")
+    faces = model.faces
+    if source.shape != model.v_template.shape or target.shape != model.v_template.shape:
+        raise ValueError(f"exemplar meshes must be in template topology {tuple(model.v_template.shape)}")
+    k = z_samp.shape[0]
+    with torch.no_grad():
+        ms_samp = ds.deform_template(model, z_samp)  # (K, N, 3), frozen
+    mt_ref = dt.deform_template(model, z_ref)  # (1, N, 3)
+    mt_samp = dt.deform_template(model, z_samp)  # (K, N, 3)
+    # One rasterization for every mesh, under one jitter: the differences compare meshes, not cameras.
+    meshes = torch.cat([source[None], target[None], mt_ref, ms_samp, mt_samp], 0)
+    emb = embed_renders(encoder, rig.render(meshes, faces, generator=generator, shared_jitter=True),
+                        weights.normalize_embeddings)
+    raw = {"vert": vert_loss(target[None], mt_ref, float(ds.scale)), **image_losses(emb, k)}
+    if style_mode == "none":
+        raw["style"] = torch.zeros((), device=target.device)
+    else:
+        if style_mode == "reference":
+            z_s, _ = dt.split(z_samp)
+            _, z_e_ref = dt.split(z_ref)
+            styled = dt.deform_template(model, torch.cat([z_s, z_e_ref.expand(k, -1)], -1))
+        else:
+            styled = mt_samp
+        raw["style"] = style_loss(target.expand(k, -1, -1), styled, faces)
+    return weigh(raw, weights)
+
+
 def reference_latent(ds: SurfaceDeformationNetwork, model: MorphableModel, exemplar: Exemplar,
                      fit_steps: int = 300) -> torch.Tensor:
     """z_ref: from Phi_ref through the frozen mapping networks, or fitted through frozen D_S."""
@@ -146,44 +216,38 @@ def finetune(
         check_writable(out, what="D_T")
     check_exemplar_scale(model, exemplar)
     device = ds.centre.device
-    model = model.to(device)
+    model = on_device(model, device)
     if not config.hierarchical:
         from lego.render import HierarchicalRig
 
         rig = HierarchicalRig.single_view(model, image_size=rig.image_size)
     source, target = exemplar.source.to(device), exemplar.target.to(device)
-    for p in ds.parameters():
-        p.requires_grad_(False)
-    if isinstance(encoder, torch.nn.Module):
-        encoder.eval()
-        for p in encoder.parameters():
-            p.requires_grad_(False)
-    dt = copy.deepcopy(ds)
-    params = trainable_parameters(dt, config.train)
-    for p in dt.parameters():
-        p.requires_grad_(False)
-    for p in params:
-        p.requires_grad_(True)
-    z_ref = reference_latent(ds, model, exemplar)
-    # A fresh optimizer: never a pretraining optimizer's state or learning rate.
-    optimizer = torch.optim.Adam(params, lr=config.lr)
-    history: dict[str, list[float]] = {"step": []}
-    for step in tqdm(range(config.steps), desc=f"fine-tune D_T ({exemplar.style})", disable=not progress, leave=False):
-        # Per-step seeds from (seed, step): no epoch replays the same samples, and reruns repeat exactly.
-        g = step_generator(config.seed, step + 1)
-        beta = (torch.randn(config.samples_per_step, model.n_shape, generator=g) * config.shape_std).to(device)
-        psi = (torch.randn(config.samples_per_step, model.n_expr, generator=g) * config.expression_std).to(device)
-        with torch.no_grad():
-            z_samp = ds.encode(beta, psi)
-        losses = compute_losses(ds, dt, z_ref, z_samp, source, target, model, rig, encoder, config.weights,
-                                style_mode=config.style, generator=g)
-        optimizer.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        optimizer.step()
-        if step % config.log_every == 0 or step == config.steps - 1:
-            history["step"].append(step)
-            for name, value in losses.items():
-                history.setdefault(name, []).append(float(value.detach()))
+    with frozen(ds, encoder):  # the caller gets D_S and the encoder back exactly as they were
+        dt = copy.deepcopy(ds)
+        params = trainable_parameters(dt, config.train)
+        for p in params:
+            p.requires_grad_(True)
+        z_ref = reference_latent(ds, model, exemplar)
+        # A fresh optimizer: never a pretraining optimizer's state or learning rate.
+        optimizer = torch.optim.Adam(params, lr=config.lr)
+        history: dict[str, list[float]] = {"step": []}
+        for step in tqdm(range(config.steps), desc=f"fine-tune D_T ({exemplar.style})", disable=not progress,
+                         leave=False):
+            # Per-step seeds from (seed, step): no epoch replays the same samples, and reruns repeat exactly.
+            g = step_generator(config.seed, step + 1)
+            beta, psi = model.sample_coefficients(config.samples_per_step, shape_std=config.shape_std,
+                                                  expression_std=config.expression_std, generator=g)
+            with torch.no_grad():
+                z_samp = ds.encode(beta, psi)
+            losses = compute_losses(ds, dt, z_ref, z_samp, source, target, model, rig, encoder, config.weights,
+                                    style_mode=config.style, generator=g)
+            optimizer.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            optimizer.step()
+            if step % config.log_every == 0 or step == config.steps - 1:
+                history["step"].append(step)
+                for name, value in losses.items():
+                    history.setdefault(name, []).append(float(value.detach()))
     for p in dt.parameters():
         p.requires_grad_(False)
     dt.eval()

@@ -1,6 +1,9 @@
-"""The five losses of LeGO's one-shot fine-tuning, and their weights.
+"""The five losses of LeGO's one-shot fine-tuning, and their weights, as pure functions.
 
-Notation (DESIGN.md point 6): ``M_S``, ``M_T`` the exemplar pair (identity and
+Every loss here is a function of vertices or embeddings only; rendering and
+encoding happen in the fine-tuning step (:func:`lego.finetune.compute_losses`).
+
+Notation: ``M_S``, ``M_T`` the exemplar pair (identity and
 its stylized version, template topology); ``z_ref`` the exemplar's latent;
 ``z_samp = [z_s^samp; z_e^samp]`` sampled latents; ``R`` the hierarchical rig's
 renders and ``E`` the image encoder, both summed over the rig's views:
@@ -39,7 +42,6 @@ import torch
 from torch import Tensor
 
 from lego.mesh import face_normals
-from lego.nets import SurfaceDeformationNetwork
 
 STYLE_MODES = ("reference", "direct", "none")
 
@@ -85,16 +87,34 @@ class LossWeights:
         return asdict(self)
 
 
-def _embed(encoder, images: Tensor, normalize: bool) -> Tensor:
-    """``(B, V, H, W, 3) -> (B, V, D)``: one encoder call for all renders."""
-    b, v = images.shape[:2]
-    e = encoder.encode(images.reshape(b * v, *images.shape[2:])).reshape(b, v, -1)
-    return torch.nn.functional.normalize(e, dim=-1) if normalize else e
-
-
 def _sq(x: Tensor) -> Tensor:
     """Squared L2 norm over the embedding, summed over views, mean over the batch."""
     return x.square().sum(-1).sum(-1).mean()
+
+
+def vert_loss(target: Tensor, pred: Tensor, scale: float) -> Tensor:
+    """``L_vert``: mean squared vertex distance between ``(N, 3)`` target and ``(B, N, 3)`` prediction,
+    in the network's normalized frame (meters / ``scale``)."""
+    return ((target - pred) / scale).square().sum(-1).mean()
+
+
+def clip_loss(e_t: Tensor, e_tref: Tensor) -> Tensor:
+    """``L_CLIP`` from embeddings ``(1, V, D)`` of M_T and of D_T(z_ref)."""
+    return _sq(e_t - e_tref)
+
+
+def within_loss(e_s: Tensor, e_t: Tensor, e_ssamp: Tensor, e_tsamp: Tensor) -> Tensor:
+    """``L_in``: the change from the exemplar to a sample is the same with and without the style.
+
+    ``e_s, e_t (1, V, D)`` embed M_S, M_T; ``e_ssamp, e_tsamp (K, V, D)`` embed D_S(z_samp), D_T(z_samp).
+    """
+    return _sq((e_ssamp - e_s) - (e_tsamp - e_t))
+
+
+def across_loss(e_s: Tensor, e_t: Tensor, e_ssamp: Tensor, e_tsamp: Tensor) -> Tensor:
+    """``L_across``: the style's direction is the same for the exemplar and for a sample (shapes as in
+    :func:`within_loss`)."""
+    return _sq((e_t - e_s) - (e_tsamp - e_ssamp))
 
 
 def style_loss(target: Tensor, pred: Tensor, faces: Tensor) -> Tensor:
@@ -103,80 +123,36 @@ def style_loss(target: Tensor, pred: Tensor, faces: Tensor) -> Tensor:
     return (1.0 - (nt * npred).sum(-1)).mean()
 
 
-def compute_losses(
-    ds: SurfaceDeformationNetwork,
-    dt: SurfaceDeformationNetwork,
-    z_ref: Tensor,
-    z_samp: Tensor,
-    source: Tensor,
-    target: Tensor,
-    model,
-    rig,
-    encoder,
-    weights: LossWeights = LossWeights(),
-    *,
-    style_mode: str = "reference",
-    generator: torch.Generator | None = None,
-) -> dict[str, Tensor]:
-    """All five losses, weighted, and their sum.
+def image_losses(embeddings: Tensor, k: int) -> dict[str, Tensor]:
+    """The three image losses from the embeddings of one step's renders.
 
     Args:
-        ds, dt: the frozen source network D_S and the network being fine-tuned D_T.
-        z_ref: ``(1, Z)`` the exemplar's latent.
-        z_samp: ``(K, Z)`` sampled latents.
-        source, target: ``(N, 3)`` the exemplar pair M_S, M_T in template topology, meters.
-        model: the MorphableModel (template vertices and faces).
-        rig: renders ``(B, N, 3)`` meshes to ``(B, V, H, W, 3)`` (``rig.render(verts, faces, generator=,
-            shared_jitter=True)``: every mesh of a step is seen from the same jittered views).
-        encoder: ``encode((B, H, W, 3)) -> (B, D)``.
-        style_mode: ``"reference"`` (the paper: D_T([z_s^samp; z_e^ref])), ``"direct"``
-            (the ablation: D_T(z_samp)) or ``"none"`` (w/o L_style).
-        generator: the rig's jitter for this step (all meshes share the same views).
-    Returns:
-        ``{"vert", "clip", "within", "across", "style", "total"}`` (weighted terms) and the same
-        names with a ``raw_`` prefix (unweighted), all scalar tensors.
+        embeddings: ``(3 + 2k, V, D)`` in the order [M_S, M_T, D_T(z_ref), k x D_S(z_samp), k x D_T(z_samp)].
+        k: the number of sampled latents.
     """
-    if style_mode not in STYLE_MODES:
-        raise ValueError(f"style_mode must be one of {STYLE_MODES}, got {style_mode!r}")
-    if z_ref.ndim != 2 or z_ref.shape[0] != 1:
-        raise ValueError(f"z_ref must be (1, Z), got {tuple(z_ref.shape)}")
-    faces = model.faces
-    if source.shape != model.v_template.shape or target.shape != model.v_template.shape:
-        raise ValueError(f"exemplar meshes must be in template topology {tuple(model.v_template.shape)}")
-    k = z_samp.shape[0]
-    with torch.no_grad():
-        ms_samp = ds.deform_template(model, z_samp)  # (K, N, 3), frozen
-    mt_ref = dt.deform_template(model, z_ref)  # (1, N, 3)
-    mt_samp = dt.deform_template(model, z_samp)  # (K, N, 3)
+    if embeddings.ndim != 3 or embeddings.shape[0] != 3 + 2 * k:
+        raise ValueError(f"embeddings must be (3 + 2k, V, D) = ({3 + 2 * k}, V, D), got {tuple(embeddings.shape)}")
+    e_s, e_t, e_tref = embeddings[0:1], embeddings[1:2], embeddings[2:3]
+    e_ssamp, e_tsamp = embeddings[3:3 + k], embeddings[3 + k:3 + 2 * k]
+    return {"clip": clip_loss(e_t, e_tref), "within": within_loss(e_s, e_t, e_ssamp, e_tsamp),
+            "across": across_loss(e_s, e_t, e_ssamp, e_tsamp)}
 
-    # One rasterization for every mesh: [M_S, M_T, D_T(z_ref), M_S^samp, M_T^samp].
-    meshes = torch.cat([source[None], target[None], mt_ref, ms_samp, mt_samp], 0)
-    # One jitter for all of them: the differences compare meshes, not cameras.
-    emb = _embed(encoder, rig.render(meshes, faces, generator=generator, shared_jitter=True),
-                 weights.normalize_embeddings)
-    e_s, e_t, e_tref = emb[0:1], emb[1:2], emb[2:3]
-    e_ssamp, e_tsamp = emb[3:3 + k], emb[3 + k:3 + 2 * k]
 
-    scale = float(ds.scale)
-    raw = {
-        "vert": ((target[None] - mt_ref) / scale).square().sum(-1).mean(),
-        "clip": _sq(e_t - e_tref),
-        "within": _sq((e_ssamp - e_s) - (e_tsamp - e_t)),
-        "across": _sq((e_t - e_s) - (e_tsamp - e_ssamp)),
-    }
-    if style_mode == "none":
-        raw["style"] = torch.zeros((), device=target.device)
-    else:
-        if style_mode == "reference":
-            z_s, _ = dt.split(z_samp)
-            _, z_e_ref = dt.split(z_ref)
-            styled = dt.deform_template(model, torch.cat([z_s, z_e_ref.expand(k, -1)], -1))
-        else:
-            styled = mt_samp
-        raw["style"] = style_loss(target.expand(k, -1, -1), styled, faces)
+def weigh(raw: dict[str, Tensor], weights: LossWeights) -> dict[str, Tensor]:
+    """Weighted terms, their ``total``, and the unweighted ones with a ``raw_`` prefix."""
     w = {"vert": weights.vert, "clip": weights.clip, "within": weights.within, "across": weights.across,
          "style": weights.style}
     out = {name: w[name] * value for name, value in raw.items()}
     out["total"] = sum(out.values())
     out.update({f"raw_{name}": value for name, value in raw.items()})
     return out
+
+
+def __getattr__(name: str):
+    # compute_losses renders and encodes, so it lives with the fine-tuning step; this
+    # keeps `from lego.losses import compute_losses` working without an import cycle.
+    if name == "compute_losses":
+        from lego.finetune import compute_losses
+
+        return compute_losses
+    raise AttributeError(f"module 'lego.losses' has no attribute {name!r}")

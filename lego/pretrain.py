@@ -26,7 +26,8 @@ from lego.checkpoints import load_network, read_checkpoint, save_checkpoint
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 from lego.sampling import make_sampler
-from lego.utils import TrainingInterrupted, check_writable, deferred_interrupts, warmup_cosine_lr
+from lego.utils import (TrainingInterrupted, check_writable, deferred_interrupts, frozen, on_device,
+                        warmup_cosine_lr)
 
 
 @dataclass(frozen=True)
@@ -107,7 +108,7 @@ def pretrain(
     if checkpoint_path is not None:  # fail now, not after the last step
         check_writable(checkpoint_path, what="checkpoint")
     device = next(net.parameters()).device
-    model = model.to(device)
+    model = on_device(model, device)
     pool = make_sampler(config.sampler)(model.v_template, model.faces, generator=config.seed).to(device)
     template_points = pool.evaluate(model.v_template, model.faces)  # (P, 3)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
@@ -171,8 +172,8 @@ def _pretrain_step(step: int, config: PretrainConfig, model: MorphableModel, net
                    history: dict[str, list[float]], scale: float, device: torch.device, bar) -> None:
     """One optimizer step of :func:`pretrain` on the draws of ``step``; logs into ``history``."""
     g = step_generator(config.seed, step)
-    beta = (torch.randn(config.batch_size, model.n_shape, generator=g) * config.shape_std).to(device)
-    psi = (torch.randn(config.batch_size, model.n_expr, generator=g) * config.expression_std).to(device)
+    beta, psi = model.sample_coefficients(config.batch_size, shape_std=config.shape_std,
+                                          expression_std=config.expression_std, generator=g)
     k = min(config.points_per_face, len(pool))
     idx = torch.argsort(torch.rand(config.batch_size, len(pool), generator=g), dim=1)[:, :k].to(device)
     with torch.no_grad():
@@ -233,9 +234,8 @@ def fit_latent(
         raise ValueError(f"through must be 'mapping' or 'latent', got {through!r}")
     device = net.centre.device
     verts = verts.to(device)
-    for p in net.parameters():
-        p.requires_grad_(False)
-    try:
+    model = on_device(model, device)
+    with frozen(net):  # the caller's network comes back with its own requires_grad and mode
         beta = torch.zeros(1, model.n_shape, device=device, requires_grad=True)
         psi = torch.zeros(1, model.n_expr, device=device, requires_grad=True)
         with torch.no_grad():
@@ -255,8 +255,5 @@ def fit_latent(
         with torch.no_grad():
             z = net.encode(beta, psi) if through == "mapping" else z_free
             rmse = float((net.deform_template(model, z)[0] - verts).square().sum(-1).mean().sqrt()) * 1000
-    finally:
-        for p in net.parameters():
-            p.requires_grad_(True)
     return LatentFit(z.detach(), beta.detach() if through == "mapping" else None,
                      psi.detach() if through == "mapping" else None, rmse, history)

@@ -9,7 +9,7 @@ import random
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -101,6 +101,46 @@ def deferred_interrupts() -> Iterator[Callable[[], bool]]:
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+
+
+@contextlib.contextmanager
+def frozen(*modules: Any) -> Iterator[None]:
+    """Freeze ``modules`` (eval mode, no gradients) inside the block; restore each parameter's
+    ``requires_grad`` and each module's training mode afterwards, whatever happens inside.
+
+    Non-modules (an encoder that is not an ``nn.Module``) are skipped.
+    """
+    mods = [m for m in modules if isinstance(m, torch.nn.Module)]
+    saved = [([(p, p.requires_grad) for p in m.parameters()], [(sub, sub.training) for sub in m.modules()])
+             for m in mods]
+    try:
+        for m in mods:
+            m.eval()
+            for p in m.parameters():
+                p.requires_grad_(False)
+        yield
+    finally:
+        for grads, modes in saved:
+            for p, flag in grads:
+                p.requires_grad_(flag)
+            for sub, mode in modes:
+                sub.training = mode
+
+
+def on_device(module: Any, device: torch.device | str) -> Any:
+    """``module`` itself when it is already on ``device``, else a copy moved there.
+
+    ``nn.Module.to`` moves in place; a library function that needs a model on its
+    network's device must not move the caller's model behind their back.
+    """
+    import copy
+    import itertools
+
+    device = torch.device(device)
+    first = next(itertools.chain(module.buffers(), module.parameters()), None)
+    if first is None or first.device == device or (device.index is None and first.device.type == device.type):
+        return module
+    return copy.deepcopy(module).to(device)
 
 
 def default_device() -> torch.device:

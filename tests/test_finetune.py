@@ -121,3 +121,25 @@ def test_paper_preset_runs_at_the_paper_size(head):
     assert all(torch.isfinite(torch.tensor(v)).all() for v in history.values())
     changed = {k.split(".")[0] for k, v in dt.state_dict().items() if not torch.equal(v, ds.state_dict()[k])}
     assert changed == {"deform"}  # the mapping networks stay frozen
+
+
+def _state(module: torch.nn.Module) -> tuple[list[bool], list[bool]]:
+    return [p.requires_grad for p in module.parameters()], [m.training for m in module.modules()]
+
+
+@pytest.mark.parametrize("mode", ["train", "frozen"])
+def test_finetune_and_fit_latent_leave_the_callers_networks_as_they_were(head, mode):
+    from lego.pretrain import fit_latent
+
+    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    encoder = load_tiny_encoder()
+    for module in (ds, encoder):
+        module.train(mode == "train")
+        for i, p in enumerate(module.parameters()):
+            p.requires_grad_(mode == "train" or i % 2 == 0)  # a mixed state must come back too
+    before = _state(ds), _state(encoder)
+    rig = HierarchicalRig.default(head, image_size=32)
+    finetune(ds, load_exemplar("elf"), rig, encoder, FinetuneConfig(steps=1), model=head, progress=False)
+    assert (_state(ds), _state(encoder)) == before
+    fit_latent(ds, head, load_exemplar("elf").source, steps=2)
+    assert _state(ds) == before[0]

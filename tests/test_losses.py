@@ -85,3 +85,29 @@ def test_within_and_across_coincide_in_the_squared_l2_form(head, setup):
     ds, rig, encoder, ex, z_ref, z_samp = setup
     out = _losses(head, ds, copy.deepcopy(ds), z_ref, z_samp, ex.source, ex.target, rig, encoder)
     assert torch.isclose(out["raw_within"], out["raw_across"], rtol=1e-5)
+
+
+def test_the_losses_are_pure_functions_of_embeddings_and_vertices(head):
+    from lego.losses import across_loss, clip_loss, image_losses, vert_loss, weigh, within_loss
+
+    g = torch.Generator().manual_seed(0)
+    k, v, d = 2, 3, 8
+    emb = torch.nn.functional.normalize(torch.randn(3 + 2 * k, v, d, generator=g), dim=-1)
+    terms = image_losses(emb, k)
+    assert torch.allclose(terms["clip"], clip_loss(emb[1:2], emb[2:3]))
+    assert torch.allclose(terms["within"], within_loss(emb[0:1], emb[1:2], emb[3:5], emb[5:7]))
+    assert torch.allclose(terms["within"], terms["across"])  # the squared-L2 forms coincide
+    # A sample moved exactly like the exemplar (same style direction) costs nothing.
+    shift = emb[1:2] - emb[0:1]
+    same_direction = torch.cat([emb[:3], emb[3:5], emb[3:5] + shift], 0)
+    assert float(across_loss(emb[0:1], emb[1:2], emb[3:5], emb[3:5] + shift)) < 1e-10
+    assert float(image_losses(same_direction, k)["within"]) < 1e-10
+    m = head.v_template
+    assert float(vert_loss(m, m[None], 0.1)) == 0.0
+    assert torch.allclose(vert_loss(m, (m + 0.001)[None], 0.1), torch.tensor(3 * 0.01**2))
+    out = weigh({"vert": torch.tensor(1.0), "clip": torch.tensor(2.0), "within": torch.tensor(0.0),
+                 "across": torch.tensor(0.0), "style": torch.tensor(1.0)}, LossWeights.tiny())
+    assert torch.isclose(out["total"], torch.tensor(80.0 + 2 * 0.0002 + 0.0004))
+    assert float(out["raw_clip"]) == 2.0
+    with pytest.raises(ValueError, match="3 \\+ 2k"):
+        image_losses(emb[:5], k)
