@@ -141,7 +141,8 @@ def demo(out: Path, *, n_faces: int = 6, seed: int = 0, size: int = 256) -> dict
 
 
 def pretrain_ds(out: Path | None, preset: str, sampler: str, steps: int | None, seed: int,
-                resume: bool, conditioning: str, *, force: bool = False, checkpoint_every: int | None = None) -> dict:
+                resume: bool, conditioning: str, *, force: bool = False, checkpoint_every: int | None = None,
+                model_spec: str = "tiny", eval_faces: int = 32) -> dict:
     """Train D_S on the shipped model; print and return its held-out reconstruction errors.
 
     An existing ``out`` is continued with ``resume`` or replaced with ``force``, never
@@ -150,13 +151,13 @@ def pretrain_ds(out: Path | None, preset: str, sampler: str, steps: int | None, 
     """
     from lego import seed_everything
     from lego.metrics import displacement_rms_mm, held_out_coefficients, reconstruction_errors, template_topologies
+    from lego.morphable import load_model
     from lego.nets import SurfaceDeformationNetwork
     from lego.pretrain import PretrainConfig, pretrain
-    from lego.synthetic import load_tiny_head
     from lego.utils import data_dir
 
     seed_everything(seed)
-    model = load_tiny_head()
+    model = load_model(model_spec)
     overrides = {"sampler": sampler, "seed": seed}
     if steps is not None:
         overrides["steps"] = steps
@@ -165,7 +166,11 @@ def pretrain_ds(out: Path | None, preset: str, sampler: str, steps: int | None, 
             raise ValueError(f"--checkpoint-every must be >= 1, got {checkpoint_every}")
         overrides["checkpoint_every"] = checkpoint_every
     config = PretrainConfig.preset(preset, **overrides)
-    out = _check_new_output(out or data_dir() / f"ds_{preset}.pt", force=force or resume, what="checkpoint",
+    if eval_faces < 1:
+        raise ValueError(f"--eval-faces must be >= 1, got {eval_faces}")
+    # The shipped D_S is the tiny head's; a D_S of another model goes into the working folder.
+    default = data_dir() / f"ds_{preset}.pt" if model_spec == "tiny" else Path(f"ds_{preset}_{Path(model_spec).stem}.pt")
+    out = _check_new_output(out or default, force=force or resume, what="checkpoint",
                             resume_hint=True, shipped_note="every shipped D_T is bound to its weights by id "
                             "and would refuse to load after a retraining")
     if resume and not out.exists():
@@ -173,9 +178,9 @@ def pretrain_ds(out: Path | None, preset: str, sampler: str, steps: int | None, 
     net = SurfaceDeformationNetwork.for_model(model, preset=preset, seed=seed, conditioning=conditioning)
     start = time.perf_counter()
     history = pretrain(model, net, config, checkpoint_path=out, resume=resume)
-    beta, psi = held_out_coefficients(model)
+    beta, psi = held_out_coefficients(model, n=eval_faces)
     errors = reconstruction_errors(net, model, template_topologies(model), beta, psi)
-    return {"checkpoint": str(out), "seconds": round(time.perf_counter() - start, 1),
+    return {"checkpoint": str(out), "model": model.name, "seconds": round(time.perf_counter() - start, 1),
             "final_train_rmse_mm": history["rmse_mm"][-1], "held_out": errors,
             "held_out_displacement_rms_mm": displacement_rms_mm(model, beta, psi)}
 
@@ -200,7 +205,8 @@ def train_encoder(out: Path | None, steps: int | None, seed: int, *, force: bool
 def finetune_style(style: str | None, exemplar: list[Path] | None, preset: str, steps: int | None, seed: int,
                    out: Path | None, image_size: int, *, ds_path: Path | None = None, clip_model: str | None = None,
                    clip_weights: Path | None = None, clip_config: Path | None = None, device: str = "cpu",
-                   force: bool = False, train: str | None = None) -> dict:
+                   force: bool = False, train: str | None = None, model_spec: str = "tiny",
+                   fit_steps: int | None = None) -> dict:
     """Fine-tune a D_S (the shipped one by default) on a procedural style or a user's OBJ pair.
 
     The image encoder is the shipped tiny one, or a CLIP from ``clip_model`` with local
@@ -215,8 +221,8 @@ def finetune_style(style: str | None, exemplar: list[Path] | None, preset: str, 
     from lego.finetune import FinetuneConfig, finetune, finetuned_path, trainable_parameters
     from lego.metrics import stylization_errors
     from lego.render import HierarchicalRig
+    from lego.morphable import load_model
     from lego.styles import STYLES
-    from lego.synthetic import load_tiny_head
     from lego.utils import data_dir
 
     if (style is None) == (exemplar is None):
@@ -230,15 +236,21 @@ def finetune_style(style: str | None, exemplar: list[Path] | None, preset: str, 
     if clip_weights is not None and not Path(clip_weights).is_file():
         raise FileNotFoundError(f"--clip-weights {clip_weights} does not exist (a local CLIP checkpoint expected)")
     torch_device = resolve_device(device)
+    if model_spec != "tiny" and style is not None:
+        raise ValueError("--style NAME is a procedural style of the tiny head; with --model give your pair "
+                         "with --exemplar IDENTITY.obj STYLE.obj")
+    if model_spec != "tiny" and ds_path is None:
+        raise ValueError("--model needs --ds: the D_S pretrained on that model (lego pretrain --model ...)")
     seed_everything(seed)
-    model = load_tiny_head()
-    overrides = {"seed": seed, **({} if steps is None else {"steps": steps}), **({} if train is None else {"train": train})}
+    model = load_model(model_spec)
+    overrides = {"seed": seed, **({} if steps is None else {"steps": steps}), **({} if train is None else {"train": train}),
+                 **({} if fit_steps is None else {"fit_steps": fit_steps})}
     config = FinetuneConfig.preset(preset, **overrides)
     ds_path = ds_path or data_dir() / "ds_tiny.pt"
     ds, _ = load_network(ds_path)
     if (ds.cfg.n_shape, ds.cfg.n_expr) != (model.n_shape, model.n_expr):
-        raise ValueError(f"{ds_path}: D_S takes {ds.cfg.n_shape}/{ds.cfg.n_expr} coefficients, the synthetic head "
-                         f"has {model.n_shape}/{model.n_expr}")
+        raise ValueError(f"{ds_path}: D_S takes {ds.cfg.n_shape}/{ds.cfg.n_expr} coefficients, the model "
+                         f"{model.name} has {model.n_shape}/{model.n_expr}")
     pair = load_exemplar(style) if style is not None else load_exemplar_pair(model, exemplar[0], exemplar[1])
     # Shipped styles go next to the shipped D_S; a user's pair into the working folder.
     out = out or (finetuned_path(pair.style, preset) if style is not None else Path(f"dt_{pair.style}_{preset}.pt"))
@@ -256,6 +268,7 @@ def finetune_style(style: str | None, exemplar: list[Path] | None, preset: str, 
                            config, model=model, out=out)
     report = {"checkpoint": str(out), "seconds": round(time.perf_counter() - start, 1),
               "final_losses": {k: history[k][-1] for k in history if k.startswith("raw_")}}
+    report["model"] = model.name
     if style is not None and pair.style in STYLES:  # a user's "elf.obj" is not the procedural elf
         dt, ds, model = dt.cpu(), ds.cpu(), model.cpu()
         report["ground_truth"] = stylization_errors(dt, model, pair.style)
@@ -276,8 +289,9 @@ def _run_demo(args: argparse.Namespace) -> None:
 
 def _run_pretrain(args: argparse.Namespace) -> None:
     report = pretrain_ds(args.out, args.preset, args.sampler, args.steps, args.seed, args.resume,
-                         args.conditioning, force=args.force, checkpoint_every=args.checkpoint_every)
-    print(f"wrote {report['checkpoint']} in {report['seconds']} s")
+                         args.conditioning, force=args.force, checkpoint_every=args.checkpoint_every,
+                         model_spec=args.model, eval_faces=args.eval_faces)
+    print(f"wrote {report['checkpoint']} ({report['model']}) in {report['seconds']} s")
     print(f"held-out faces move {report['held_out_displacement_rms_mm']:.2f} mm RMS from the template")
     for name, e in report["held_out"].items():
         print(f"  {name:10s} {e['vertices']:6d} v  MSE {e['mse'] * 1e5:.3f}e-5 m^2  RMSE {e['rmse_mm']:.3f} mm")
@@ -292,7 +306,7 @@ def _run_finetune(args: argparse.Namespace) -> None:
     report = finetune_style(args.style, args.exemplar, args.preset, args.steps, args.seed, args.out,
                             args.image_size, ds_path=args.ds, clip_model=args.clip_model,
                             clip_weights=args.clip_weights, clip_config=args.clip_config, device=args.device,
-                            force=args.force, train=args.train)
+                            force=args.force, train=args.train, model_spec=args.model, fit_steps=args.fit_steps)
     print(f"wrote {report['checkpoint']} in {report['seconds']} s")
     if "ground_truth" in report:
         gt, floor = report["ground_truth"], report["ground_truth_ds"]
@@ -319,15 +333,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", type=int, default=256, help="picture size in pixels")
     p.set_defaults(func=_run_demo)
-    p = sub.add_parser("pretrain", help="train the surface deformation network D_S on the synthetic model")
+    model_help = "the morphable model: tiny (the shipped synthetic head) or path/to/generic_model.pkl (FLAME)"
+    p = sub.add_parser("pretrain", help="train the surface deformation network D_S on a morphable model")
+    p.add_argument("--model", default="tiny", help=model_help)
     p.add_argument("--preset", choices=["tiny", "paper"], default="tiny")
     p.add_argument("--sampler", choices=["sims", "hybrid", "vertex"], default="sims")
     p.add_argument("--conditioning", choices=["hyper", "film"], default="hyper")
     p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=None, help="checkpoint path (default data/synthetic/ds_PRESET.pt)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="checkpoint path (default data/synthetic/ds_PRESET.pt; ./ds_PRESET_MODEL.pt for --model FILE)")
     p.add_argument("--resume", action="store_true", help="continue from --out if it exists")
     p.add_argument("--force", action="store_true", help=force_help)
+    p.add_argument("--eval-faces", type=int, default=32, metavar="N",
+                   help="held-out faces for the reconstruction report after training (default 32)")
     p.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
                    help="save a resumable checkpoint every N steps (default: the preset's); Ctrl-C also saves")
     p.set_defaults(func=_run_pretrain)
@@ -338,11 +357,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(func=_run_train_encoder)
     p = sub.add_parser("finetune", help="one-shot fine-tuning of D_S into a style (D_T)")
+    p.add_argument("--model", default="tiny", help=model_help + "; with a FLAME model give --ds and --exemplar")
     p.add_argument("--style", default=None, help="a procedural style: cartoon, goblin, ogre, alien, elf")
     p.add_argument("--exemplar", nargs=2, type=Path, default=None, metavar=("IDENTITY.obj", "STYLE.obj"),
                    help="your own pair, both in template topology")
     p.add_argument("--preset", choices=["tiny", "paper"], default="tiny")
     p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--fit-steps", type=int, default=None, metavar="N",
+                   help="steps fitting z_ref to your --exemplar identity through D_S (default 300)")
     p.add_argument("--train", choices=TRAINABLE, default=None, help="which part of D_T trains (default: the preset's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--image-size", type=int, default=64, help="rig render size in pixels")

@@ -59,6 +59,7 @@ class FinetuneConfig:
     hierarchical: bool = True  # False: the single canonical view of the ablation
     seed: int = 0
     log_every: int = 5
+    fit_steps: int = 300  # fitting z_ref through frozen D_S, for a user's pair (no Phi_ref)
     weights: LossWeights = field(default_factory=LossWeights.tiny)
 
     def __post_init__(self) -> None:
@@ -66,8 +67,8 @@ class FinetuneConfig:
             raise ValueError(f"style must be one of {STYLE_MODES}, got {self.style!r}")
         if self.train not in TRAINABLE:
             raise ValueError(f"train must be one of {TRAINABLE}, got {self.train!r}")
-        if self.steps < 1 or self.samples_per_step < 1 or not self.lr > 0:
-            raise ValueError("steps and samples_per_step must be >= 1 and lr > 0")
+        if self.steps < 1 or self.samples_per_step < 1 or not self.lr > 0 or self.fit_steps < 1:
+            raise ValueError("steps, samples_per_step and fit_steps must be >= 1 and lr > 0")
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> "FinetuneConfig":
@@ -227,7 +228,7 @@ def finetune(
         params = trainable_parameters(dt, config.train)
         for p in params:
             p.requires_grad_(True)
-        z_ref = reference_latent(ds, model, exemplar)
+        z_ref = reference_latent(ds, model, exemplar, fit_steps=config.fit_steps)
         # A fresh optimizer: never a pretraining optimizer's state or learning rate.
         optimizer = torch.optim.Adam(params, lr=config.lr)
         history: dict[str, list[float]] = {"step": []}

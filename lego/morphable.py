@@ -13,7 +13,6 @@ right eye.
 
 from __future__ import annotations
 
-import io
 import json
 import zipfile
 from os import PathLike
@@ -24,13 +23,25 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+# write_npz_deterministic lives with the other writers in lego.checkpoints; imported here for
+# save() and so that `from lego.morphable import write_npz_deterministic` keeps working.
+from lego.checkpoints import write_npz_deterministic
 from lego.utils import atomic_path
 
 #: Joint order of FLAME's kinematic tree.
 FLAME_JOINTS = ("global", "neck", "jaw", "left_eye", "right_eye")
 
-#: Regions every model must name; close-up cameras and correspondences use them.
-REQUIRED_REGIONS = ("left_eye", "right_eye", "nose", "mouth", "chin", "forehead")
+#: What each stage needs from a model, in one place: a model must name these
+#: regions (vertex index lists), and is checked for them when it is built.
+#: ``flame_regions`` derives all of them for a real FLAME, which ships none.
+STAGE_REGIONS: dict[str, tuple[str, ...]] = {
+    "the rig's medium views and close-ups (lego.render.HierarchicalRig)": ("face", "left_eye", "right_eye", "nose",
+                                                                          "mouth"),
+    "landmarks for styles and random warps (lego.styles)": ("chin", "forehead"),
+}
+
+#: Every region some stage needs (the union of ``STAGE_REGIONS``).
+REQUIRED_REGIONS = tuple(dict.fromkeys(r for names in STAGE_REGIONS.values() for r in names))
 
 _FORMAT = "lego-morphable-v1"
 
@@ -118,7 +129,9 @@ class MorphableModel(nn.Module):
             self.regions[key] = idx
         missing = [r for r in REQUIRED_REGIONS if r not in self.regions]
         if missing:
-            raise ValueError(f"model regions miss {missing}; required: {list(REQUIRED_REGIONS)}")
+            needs = [stage for stage, names in STAGE_REGIONS.items() if set(names) & set(missing)]
+            raise ValueError(f"model regions miss {missing} (has: {sorted(self.regions)}), needed by "
+                             f"{'; '.join(needs)}; pass regions= with vertex indices for them")
         self.landmarks: dict[str, int] = {}
         for key, idx in self.regions.items():
             pts = v_template[idx]
@@ -346,6 +359,26 @@ class MorphableModel(nn.Module):
                    regions, name=f"FLAME:{Path(path).name}")
 
 
+def load_model(spec: str | PathLike = "tiny", *, n_shape: int = 300, n_expr: int = 100) -> "MorphableModel":
+    """The model a command runs on: ``"tiny"`` (the shipped synthetic head), a FLAME
+    ``generic_model.pkl``, or a lego ``.npz`` written by :meth:`MorphableModel.save`.
+
+    ``n_shape`` / ``n_expr`` apply to a FLAME pickle (FLAME 2020/2023 carry 300 / 100).
+    """
+    if str(spec) == "tiny":
+        from lego.synthetic import load_tiny_head
+
+        return load_tiny_head()
+    path = Path(spec)
+    if not path.is_file():
+        raise FileNotFoundError(f"--model {spec}: no such file (use 'tiny' or a FLAME generic_model.pkl)")
+    if path.suffix == ".npz":
+        return MorphableModel.load(path)
+    if path.suffix != ".pkl":
+        raise ValueError(f"--model {spec}: expected 'tiny', a FLAME .pkl or a lego .npz")
+    return MorphableModel.from_flame(path, n_shape=n_shape, n_expr=n_expr)
+
+
 def flame_regions(v_template: np.ndarray) -> dict[str, np.ndarray]:
     """Approximate named regions of a FLAME-like template, found geometrically.
 
@@ -359,6 +392,8 @@ def flame_regions(v_template: np.ndarray) -> dict[str, np.ndarray]:
     midline = np.abs(v[:, 0]) < 0.05 * width
     tip = v[midline][np.argmax(v[midline, 2])]
     offsets = {
+        # the face the medium views frame: forehead to chin, cheek to cheek, in front of the ears
+        "face": ((0.0, 0.005, -0.045), 0.095),
         "left_eye": ((0.032, 0.036, -0.032), 0.016), "right_eye": ((-0.032, 0.036, -0.032), 0.016),
         "nose": ((0.0, 0.012, -0.012), 0.018), "mouth": ((0.0, -0.035, -0.014), 0.022),
         "chin": ((0.0, -0.072, -0.022), 0.016), "forehead": ((0.0, 0.085, -0.035), 0.025),
@@ -369,19 +404,3 @@ def flame_regions(v_template: np.ndarray) -> dict[str, np.ndarray]:
         idx = np.flatnonzero(dist < radius)
         regions[key] = idx if idx.size else np.array([int(np.argmin(dist))])
     return regions
-
-
-def write_npz_deterministic(path: str | PathLike, arrays: Mapping[str, np.ndarray]) -> None:
-    """Like ``np.savez_compressed`` but byte-identical across runs.
-
-    numpy stamps each member with the current time; a fixed timestamp and a
-    sorted member order make regenerated data files compare equal byte-for-byte.
-    """
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        for key in sorted(arrays):
-            buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[key]), allow_pickle=False)
-            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info.external_attr = 0o644 << 16
-            zf.writestr(info, buf.getvalue(), compresslevel=9)

@@ -1,0 +1,106 @@
+"""A FLAME user's path through the command line, on a FLAME-layout pickle of real size.
+
+FLAME is licensed and never shipped, so the test writes a pickle in FLAME's
+chumpy layout with FLAME's sizes (5,023 vertices, 300 identity and 100
+expression components, 5 joints) whose template is a face: the shipped tiny
+head, Loop-subdivided and cut to the 5,023 vertices nearest the nose, with
+smooth random blend shapes. It goes through `lego pretrain --model` and
+`lego finetune --model` at the paper's network sizes (2 steps each).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+
+from lego.cli import main
+from lego.mesh import save_mesh
+from lego.morphable import REQUIRED_REGIONS, MorphableModel, flame_regions, load_model
+from lego.remesh import crop, loop_subdivide
+from test_flame_pickle import N_DIRS, N_JOINTS, N_VERTS, ROOT_U32, _with_chumpy, chumpy_dumps
+
+
+def _smooth_dirs(v: np.ndarray, n: int, rng: np.random.Generator, amplitude: float) -> np.ndarray:
+    """``(N, 3, n)`` smooth displacement fields: random quadratic polynomials of the position."""
+    c = (v - v.mean(0)) / np.abs(v - v.mean(0)).max()
+    x, y, z = c.T
+    phi = np.stack([x, y, z, x * x, y * y, z * z, x * y, y * z, z * x, np.ones_like(x)], 1)  # (N, 10)
+    coef = rng.standard_normal((10, 3, n)) * amplitude / 3
+    return np.einsum("nk,kdj->ndj", phi, coef)
+
+
+@pytest.fixture(scope="module")
+def flame_pkl(head, tmp_path_factory) -> Path:
+    v, f = loop_subdivide(head.v_template.numpy().astype(np.float64), head.faces.numpy())
+    tip = v[head.landmarks["nose_tip"]] if head.landmarks["nose_tip"] < len(v) else v[np.argmax(v[:, 2])]
+    keep = np.zeros(len(v), bool)
+    keep[np.argsort(np.linalg.norm(v - tip, axis=1))[:N_VERTS]] = True
+    v, f = crop(v, f, keep)[:2]
+    assert len(v) == N_VERTS
+    rng = np.random.default_rng(0)
+    weights = np.zeros((N_VERTS, N_JOINTS))
+    weights[:, 1] = 1.0  # everything on the neck: enough for a layout test
+    regressor = sp.csc_matrix(np.full((N_JOINTS, N_VERTS), 1.0 / N_VERTS))
+    model = {
+        "v_template": v, "f": f.astype(np.uint32),
+        "shapedirs": _smooth_dirs(v, N_DIRS, rng, 0.004),
+        "posedirs": _smooth_dirs(v, 9 * (N_JOINTS - 1), rng, 0.001),
+        "J_regressor": regressor, "weights": weights,
+        "kintree_table": np.array([[ROOT_U32, 0, 1, 1, 1], [0, 1, 2, 3, 4]], dtype=np.int64),
+        "J": np.zeros((N_JOINTS, 3)), "bs_style": "lbs", "bs_type": "lrotmin",
+    }
+    path = tmp_path_factory.mktemp("flame") / "generic_model.pkl"
+    path.write_bytes(chumpy_dumps(lambda ch: _with_chumpy(model, ch)))
+    return path
+
+
+def test_flame_regions_give_every_stage_what_it_needs(flame_pkl):
+    flame = load_model(flame_pkl)
+    assert flame.n_verts == N_VERTS and (flame.n_shape, flame.n_expr) == (300, 100)
+    assert set(REQUIRED_REGIONS) <= set(flame.regions) and "face" in flame.regions
+    from lego.render import HierarchicalRig
+
+    rig = HierarchicalRig.default(flame, image_size=32)  # failed before: no 'face' region
+    assert rig.render(flame.v_template[None], flame.faces).shape == (1, rig.n_views, 32, 32, 3)
+    regions = flame_regions(flame.v_template.numpy())
+    del regions["face"]
+    with pytest.raises(ValueError, match=r"miss \['face'\].*rig"):
+        MorphableModel(flame.v_template, flame.faces, flame.shapedirs, 300, flame.posedirs, flame.J_regressor,
+                       flame.weights, flame.kintree_table, regions)
+
+
+def test_a_flame_user_pretrains_and_finetunes_from_the_command_line(flame_pkl, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["pretrain", "--model", str(flame_pkl), "--preset", "paper", "--steps", "2",
+                 "--eval-faces", "1"]) == 0
+    printed = capsys.readouterr().out
+    ds_path = tmp_path / "ds_paper_generic_model.pt"  # not into the shipped data folder
+    assert ds_path.exists() and "FLAME:generic_model.pkl" in printed and "loop2" in printed
+    from lego.checkpoints import load_network
+
+    ds, payload = load_network(ds_path)
+    assert (ds.cfg.n_shape, ds.cfg.n_expr) == (300, 100) and payload["extra"]["step"] == 2
+    flame = load_model(flame_pkl)
+    v = flame.v_template.numpy()
+    tip = v[np.argmax(v[:, 2])]
+    bump = 0.01 * np.exp(-np.square(v - tip).sum(1) / (2 * 0.015**2))[:, None] * np.array([0.0, 0.0, 1.0])
+    save_mesh(tmp_path / "me.obj", v, flame.faces.numpy())
+    save_mesh(tmp_path / "me_nose.obj", v + bump, flame.faces.numpy())
+    args = ["finetune", "--model", str(flame_pkl), "--exemplar", "me.obj", "me_nose.obj", "--preset", "paper",
+            "--steps", "2", "--fit-steps", "2", "--image-size", "32"]
+    assert main(args) == 2 and "--ds" in capsys.readouterr().err
+    assert main(args + ["--ds", str(ds_path)]) == 0
+    out = capsys.readouterr().out
+    assert "dt_me_nose_paper.pt" in out and "ground truth" not in out
+    from lego.finetune import load_finetuned
+
+    dt, payload = load_finetuned(tmp_path / "dt_me_nose_paper.pt", ds)
+    assert payload["extra"]["finetune_config"]["train"] == "hyper"
+    with torch.no_grad():
+        assert dt.deform_template(flame, payload["extra"]["z_ref"]).shape == (1, N_VERTS, 3)
+    assert main(["finetune", "--model", str(flame_pkl), "--style", "elf", "--ds", str(ds_path)]) == 2
+    assert "--exemplar" in capsys.readouterr().err
