@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -83,10 +85,12 @@ def test_render_shape_coverage_background(sphere, backend):
 def test_torch_and_numpy_agree_and_renderer_is_cached(sphere):
     v, f = sphere
     a = viz.render_mesh(v, f, size=SIZE)
-    r = viz._renderer
+    with viz.gl_context().current(SIZE) as r:
+        pass
     b = viz.render_mesh(torch.tensor(v, dtype=torch.float32), torch.tensor(f), size=SIZE)
     big = viz.render_mesh(v, f, size=2 * SIZE)
-    assert viz._renderer is r  # one context, reused across calls and sizes
+    with viz.gl_context().current(SIZE) as r2:
+        assert r2 is r  # one context, reused across calls and sizes
     assert big.shape == (2 * SIZE, 2 * SIZE, 3)
     assert np.abs(a.astype(int) - b.astype(int)).max() <= 2
     assert np.array_equal(viz.render_mesh(v, f, size=SIZE), a)  # deterministic after a resize
@@ -238,11 +242,28 @@ def test_points_and_mesh_with_points(sphere, backend):
     assert ((green[..., 1].astype(int) - green[..., 0]) > 60).sum() > 60
 
 
-def test_gl_missing_falls_back(monkeypatch, sphere):
-    v, f = sphere
-    monkeypatch.setattr(viz, "_gl_error", "simulated: no EGL")
+@pytest.fixture
+def shared_gl(monkeypatch):
+    """The shared GL context, restored after a test that disables it.
+
+    ``close`` is stubbed so a simulated failure keeps the real context alive for
+    the tests after this one; a real failure (no GL here) is put back as it was.
+    """
+    ctx = viz.gl_context()
+    before = ctx.error
+    monkeypatch.setattr(ctx, "close", lambda: None)
     monkeypatch.delenv("LEGO_VIZ_BACKEND", raising=False)
-    assert viz.gl_available() is False
+    yield ctx
+    ctx.reset()
+    if before is not None:
+        ctx.disable(before)
+
+
+def test_gl_missing_falls_back(shared_gl, sphere):
+    v, f = sphere
+    shared_gl.reset()
+    assert shared_gl.disable("simulated: no EGL") is True
+    assert viz.gl_available() is False and shared_gl.error == "simulated: no EGL"
     img = viz.render_mesh(v, f, size=SIZE)  # auto -> matplotlib
     assert img.shape == (SIZE, SIZE, 3) and _covered(img)[SIZE // 2, SIZE // 2]
     with pytest.raises(RuntimeError, match="not available"):
@@ -258,24 +279,22 @@ def test_env_var_forces_backend(monkeypatch, sphere):
 
 
 @needs_gl
-def test_gl_failing_at_draw_falls_back_under_auto(monkeypatch, sphere):
+def test_gl_failing_at_draw_falls_back_under_auto(monkeypatch, shared_gl, sphere):
     v, f = sphere
-    # Keep the real renderer alive (the fallback would delete it) and restore the
-    # GL state afterwards.
-    monkeypatch.setattr(viz, "_drop_renderer", lambda: None)
-    monkeypatch.setattr(viz, "_gl_error", None)
-    monkeypatch.delenv("LEGO_VIZ_BACKEND", raising=False)
 
-    def boom(*args, **kwargs):
+    @contextlib.contextmanager
+    def boom(size):  # the context exists; the draw on it fails
         raise RuntimeError("shader compile failed")
+        yield
 
-    monkeypatch.setattr(viz, "_render_pyrender", boom)
+    monkeypatch.setattr(shared_gl, "current", boom)
     with pytest.raises(RuntimeError, match="shader"):
         viz.render_mesh(v, f, size=SIZE, backend="pyrender")
     with pytest.warns(RuntimeWarning, match="matplotlib"):
         img = viz.render_mesh(v, f, size=SIZE)
     assert _covered(img)[SIZE // 2, SIZE // 2]
     assert viz.gl_available() is False  # paid once, then remembered
+    assert "shader compile failed" in shared_gl.error
 
 
 @pytest.mark.parametrize(
@@ -328,6 +347,105 @@ def test_turntable(slab):
     assert np.abs(frames[0].astype(int) - frames[1].astype(int)).mean() > 5
     with pytest.raises(ValueError):
         viz.turntable(v, f, n_frames=0)
+
+
+# --------------------------------------------------------------------------- the shared GL context
+
+
+def _raw_scene(sphere):
+    """A bare pyrender scene (as tests and benchmarks build them), the sphere seen from +z."""
+    import pyrender
+
+    v, f = sphere
+    scene = pyrender.Scene(bg_color=(1.0, 1.0, 1.0, 1.0), ambient_light=(0.3, 0.3, 0.3))
+    scene.add(pyrender.Mesh.from_trimesh(trimesh.Trimesh(v, f, process=False)))
+    scene.add(pyrender.PerspectiveCamera(yfov=0.6, aspectRatio=1.0), pose=viz.camera_pose(np.zeros(3), 0.6))
+    scene.add(pyrender.DirectionalLight(intensity=3.0), pose=viz.camera_pose(np.zeros(3), 0.6))
+    return scene
+
+
+def test_gl_context_is_shared_and_reports_availability():
+    ctx = viz.gl_context()
+    assert ctx is viz.gl_context() and isinstance(ctx, viz.OffscreenGL)
+    assert ctx.available() is GL and viz.gl_available() is GL
+    assert (ctx.error is None) is GL
+    assert ("unavailable" in repr(ctx)) is not GL
+    if not GL:
+        with pytest.raises(RuntimeError, match="not available"):
+            ctx.renderer(SIZE)
+
+
+def test_offscreen_gl_disable_and_reset_without_a_context():
+    # A fresh instance disabled before first use never creates a context, so this
+    # runs anywhere and cannot disturb the shared one.
+    gl = viz.OffscreenGL()
+    assert gl.error is None and "not created" in repr(gl)
+    assert gl.disable("simulated") is True
+    assert gl.disable("second reason") is False and gl.error == "simulated"  # the first reason is kept
+    assert gl.available() is False
+    with pytest.raises(RuntimeError, match="not available: simulated"):
+        gl.renderer(SIZE)
+    with pytest.raises(RuntimeError, match="not available"):
+        with gl.current(SIZE):
+            pass
+    gl.release()  # no context: nothing to detach
+    gl.close()
+    gl.reset()
+    assert gl.error is None
+    with pytest.raises(ValueError):
+        gl.renderer(0)
+
+
+@needs_gl
+def test_gl_context_one_renderer_across_sizes(sphere):
+    ctx = viz.gl_context()
+    with ctx.current(SIZE) as r:
+        assert (r.viewport_width, r.viewport_height) == (SIZE, SIZE)
+        small, _ = r.render(_raw_scene(sphere))
+    viz.render_mesh(*sphere, size=SIZE + 8)
+    with ctx.current(2 * SIZE) as r2:
+        assert r2 is r and r2.viewport_width == 2 * SIZE
+        big, _ = r2.render(_raw_scene(sphere))
+    # The lower-level pair current() wraps: lock, renderer(size), release().
+    with ctx.lock:
+        r3 = ctx.renderer(SIZE)
+        try:
+            again, _ = r3.render(_raw_scene(sphere))
+        finally:
+            ctx.release()
+    assert r3 is r and small.shape == (SIZE, SIZE, 3) and big.shape == (2 * SIZE, 2 * SIZE, 3)
+    assert np.array_equal(again, small) and _covered(small)[SIZE // 2, SIZE // 2]
+
+
+@needs_gl
+def test_gl_context_from_other_threads_and_lock(sphere):
+    ctx = viz.gl_context()
+    with ctx.current(SIZE) as r:
+        ref, _ = r.render(_raw_scene(sphere))
+    out: dict[str, np.ndarray] = {}
+
+    def raw() -> None:
+        with ctx.current(SIZE) as rr:
+            out["raw"], _ = rr.render(_raw_scene(sphere))
+
+    t = threading.Thread(target=raw)
+    t.start()
+    t.join()
+    assert np.array_equal(out["raw"], ref)  # the context was released by the main thread
+
+    # While one thread holds the lock, another thread's render waits for it.
+    mesh_ref = viz.render_mesh(*sphere, size=SIZE, backend="pyrender")
+
+    def mesh() -> None:
+        out["mesh"] = viz.render_mesh(*sphere, size=SIZE, backend="pyrender")
+
+    t = threading.Thread(target=mesh)
+    with ctx.lock:
+        t.start()
+        time.sleep(0.5)
+        assert t.is_alive() and "mesh" not in out
+    t.join()
+    assert np.array_equal(out["mesh"], mesh_ref)
 
 
 # --------------------------------------------------------------------------- colour maps, grids
