@@ -11,6 +11,7 @@ D_T(z^samp)), ``hierarchical=False`` (one canonical view).
 from __future__ import annotations
 
 import copy
+import time
 from dataclasses import asdict, dataclass, field
 from os import PathLike
 from pathlib import Path
@@ -25,7 +26,7 @@ from lego.losses import STYLE_MODES, LossWeights, image_losses, style_loss, vert
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 from lego.pretrain import step_generator
-from lego.utils import check_writable, frozen, on_device
+from lego.utils import check_new_output, check_writable, data_dir, frozen, on_device, resolve_device, seed_everything
 
 TRAINABLE = ("hyper", "hyper_bias", "hyper_last", "deform")
 
@@ -280,3 +281,70 @@ def finetuned_path(style: str, preset: str = "tiny") -> Path:
 
     return data_dir() / "styles" / f"dt_{style}_{preset}.pt"
 
+
+def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, steps: int | None, seed: int,
+                   out: Path | None, image_size: int, *, ds_path: Path | None = None, clip_model: str | None = None,
+                   clip_weights: Path | None = None, clip_config: Path | None = None, device: str = "cpu",
+                   force: bool = False, train: str | None = None, model_spec: str = "tiny",
+                   fit_steps: int | None = None) -> dict:
+    """Fine-tune a D_S (the shipped one by default) on a procedural style or a user's OBJ pair.
+
+    The image encoder is the shipped tiny one, or a CLIP from ``clip_model`` with local
+    ``clip_weights`` (never downloaded). Reports the ground truth for the shipped styles
+    only (a user's pair has none, whatever its file is called). An existing ``out`` is
+    replaced only with ``force``; every check runs before the first step.
+    """
+    from lego.encoders import load_tiny_encoder
+    from lego.exemplar import load_exemplar, load_exemplar_pair
+    from lego.metrics import stylization_errors
+    from lego.morphable import load_model
+    from lego.render import HierarchicalRig
+    from lego.styles import STYLES
+
+    if (style is None) == (exemplar is None):
+        raise ValueError("give exactly one of --style NAME or --exemplar IDENTITY.obj STYLE.obj")
+    if (clip_weights is not None or clip_config is not None) and clip_model is None:
+        raise ValueError("--clip-weights/--clip-config need --clip-model NAME (e.g. ViT-B-32-quickgelu)")
+    if clip_model is not None and clip_weights is None:
+        raise ValueError("--clip-model needs --clip-weights FILE: a CLIP with random weights stylizes nothing")
+    if clip_weights is not None and not Path(clip_weights).is_file():
+        raise FileNotFoundError(f"--clip-weights {clip_weights} does not exist (a local CLIP checkpoint expected)")
+    torch_device = resolve_device(device)
+    if model_spec != "tiny" and style is not None:
+        raise ValueError("--style NAME is a procedural style of the tiny head; with --model give your pair "
+                         "with --exemplar IDENTITY.obj STYLE.obj")
+    if model_spec != "tiny" and ds_path is None:
+        raise ValueError("--model needs --ds: the D_S pretrained on that model (lego pretrain --model ...)")
+    seed_everything(seed)
+    model = load_model(model_spec)
+    overrides = {"seed": seed, **({} if steps is None else {"steps": steps}), **({} if train is None else {"train": train}),
+                 **({} if fit_steps is None else {"fit_steps": fit_steps})}
+    config = FinetuneConfig.preset(preset, **overrides)
+    ds_path = ds_path or data_dir() / "ds_tiny.pt"
+    ds, _ = load_network(ds_path)
+    if (ds.cfg.n_shape, ds.cfg.n_expr) != (model.n_shape, model.n_expr):
+        raise ValueError(f"{ds_path}: D_S takes {ds.cfg.n_shape}/{ds.cfg.n_expr} coefficients, the model "
+                         f"{model.name} has {model.n_shape}/{model.n_expr}")
+    pair = load_exemplar(style) if style is not None else load_exemplar_pair(model, exemplar[0], exemplar[1])
+    # Shipped styles go next to the shipped D_S; a user's pair into the working folder.
+    out = out or (finetuned_path(pair.style, preset) if style is not None else Path(f"dt_{pair.style}_{preset}.pt"))
+    check_new_output(out, force=force, what="D_T")
+    trainable_parameters(ds, config.train)  # a FiLM D_S with a hypernetwork-only recipe fails here, not later
+    ds = ds.to(torch_device)
+    if clip_model is not None:
+        from lego.encoders import OpenCLIPEncoder
+
+        encoder = OpenCLIPEncoder(clip_model, pretrained=clip_weights, model_config=clip_config, device=device)
+    else:
+        encoder = load_tiny_encoder().to(torch_device)
+    start = time.perf_counter()
+    dt, history = finetune(ds, pair, HierarchicalRig.default(model, image_size=image_size), encoder,
+                           config, model=model, out=out)
+    report = {"checkpoint": str(out), "seconds": round(time.perf_counter() - start, 1),
+              "final_losses": {k: history[k][-1] for k in history if k.startswith("raw_")}}
+    report["model"] = model.name
+    if style is not None and pair.style in STYLES:  # a user's "elf.obj" is not the procedural elf
+        dt, ds, model = dt.cpu(), ds.cpu(), model.cpu()
+        report["ground_truth"] = stylization_errors(dt, model, pair.style)
+        report["ground_truth_ds"] = stylization_errors(ds, model, pair.style)
+    return report

@@ -33,6 +33,11 @@ def warmup_cosine_lr(step: int, steps: int, warmup_steps: int, lr: float, lr_fin
     return lr_final + 0.5 * (lr - lr_final) * (1 + math.cos(math.pi * min(t, 1.0)))
 
 
+def step_generator(seed: int, step: int) -> torch.Generator:
+    """A generator for one step: resuming at any step replays exactly the same draws."""
+    return torch.Generator().manual_seed(seed * 1_000_003 + step)
+
+
 def apply_thread_setting() -> int:
     """Set torch's intra-op threads from ``LEGO_THREADS`` (unset: what torch picks); return the count.
 
@@ -243,6 +248,26 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+SHIPPED_NOTE = "the notebooks' stored outputs were made with it, and a rerun on another CPU differs in the last bits"
+
+
+def check_new_output(path: Path, *, force: bool, what: str, resume_hint: bool = False,
+                      shipped_note: str = SHIPPED_NOTE) -> Path:
+    """Refuse, before any work, an output that cannot be written or that exists without ``force``.
+
+    The message names ``--force`` (and ``--resume`` with ``resume_hint``) and, for a
+    file under the shipped ``data/synthetic``, why replacing it matters (``shipped_note``).
+    """
+    check_writable(path, what=what)
+    if path.exists() and not force:
+        shipped = data_dir().resolve() in path.resolve().parents
+        why = f" It is a shipped file: {shipped_note}." if shipped else ""
+        resume = " --resume to continue it," if resume_hint else ""
+        raise ValueError(f"{what} {path} already exists and is left alone.{why} Pass --force to replace it,"
+                         f"{resume} or --out PATH to write elsewhere")
+    return path
 
 
 # A folder that atomic_dir may replace carries this file (written by the

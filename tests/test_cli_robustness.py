@@ -18,7 +18,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from lego.cli import DEMO_OWNER, main
+from lego.cli import main
+from lego.export import DEMO_OWNER
 from lego.exemplar import make_exemplar
 from lego.mesh import save_mesh
 from lego.utils import OUTPUT_MARKER, atomic_dir, atomic_path, check_output_dir, data_dir
