@@ -1,54 +1,240 @@
-"""Checkpoints: weights with their config, frame and identity; atomic, weights-only.
+"""Checkpoints: one weights-only file format for every lego network; atomic writes.
 
-A checkpoint is a plain dict of tensors, numbers, strings, lists and dicts, so
-``torch.load(weights_only=True)`` reads it and a file cannot run code. Each
-network gets a stable id: a hash of its weights. A fine-tuned D_T records the
-id of the D_S it came from, and loading it against another D_S is an error.
+Every network lego saves (the surface deformation networks D_S and D_T, the
+tiny image encoder, and the encoders to come) is written by ``save_module``
+and read back by ``read_module``, as one plain dict of tensors, numbers,
+strings, lists and dicts, so ``torch.load(weights_only=True)`` reads it and a
+file cannot run code::
+
+    {"format": "lego-checkpoint-v1", "kind": "D_S" | "D_T" | "tiny_encoder" | ...,
+     "id": weights_id(module), "net_config": {...the kind's config...},
+     ...the kind's own entries (D_S/D_T: "frame")...,
+     "state_dict": {name: tensor}, "base_id": None | id, "extra": {...}}
+
+Each network gets a stable id: a hash of its weights. A fine-tuned D_T records
+the id of the D_S it came from, and loading it against another D_S is an error.
 A checkpoint saved with a ``base`` network stores only the tensors that differ
-from it (a D_T that trained a few biases is kilobytes, not megabytes) and
-needs that base, checked by id, to load.
+from it (a D_T that trained a few biases is kilobytes, not megabytes) and needs
+that base, checked by id, to load.
 
 Loading trusts nothing in the file: its fields are checked for presence and
-type, and its ``net_config`` is checked against the stored tensors' shapes
-(computed from the config, allocating nothing) and a size bound before the
-network is built, so a small edited file cannot make lego allocate gigabytes.
+type, the kind's config is validated, and the stored tensors are checked
+against the shapes the config implies (computed from the config, allocating
+nothing) and against a size bound before the network is built
+(``check_state``), so a small edited file cannot make lego allocate gigabytes.
+``save_checkpoint`` / ``read_checkpoint`` / ``load_network`` are that layer for
+D_S and D_T; ``lego.encoders.TinyImageEncoder.save`` / ``load`` for the encoder.
+
+Also here: ``write_npz_deterministic``, the byte-reproducible ``.npz`` writer of
+the shipped data (re-exported by ``lego.morphable``).
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import math
 import numbers
-from collections.abc import Mapping
+import zipfile
+from collections.abc import Callable, Collection, Mapping
 from os import PathLike
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
+from torch import nn
 
 from lego.nets import NetConfig, SurfaceDeformationNetwork, _siren_shapes
 from lego.utils import atomic_path, read_format_file
 
 FORMAT = "lego-checkpoint-v1"
 
-#: The most parameters a checkpoint's network may have. The paper preset has about 35 M;
-#: the bound only stops a forged config from allocating memory the weights never needed.
+#: The most parameters a D_S/D_T checkpoint's network may have. The paper preset has about
+#: 35 M; the bound only stops a forged config from allocating memory the weights never needed.
 MAX_PARAMETERS = 500_000_000
 
-# Top-level entries every checkpoint has (save_checkpoint writes them all), with their types.
-_REQUIRED = {"kind": (str,), "id": (str,), "net_config": (Mapping,), "frame": (Mapping,),
-             "state_dict": (Mapping,)}
+#: Each known ``kind``: what it is, and what loads it (for messages when a file reaches the
+#: wrong loader). A new network kind (the MAGE encoder) adds its entry here.
+KINDS: dict[str, tuple[str, str]] = {
+    "D_S": ("a D_S surface deformation network", "lego.checkpoints.load_network"),
+    "D_T": ("a fine-tuned D_T", "lego.finetune.load_finetuned with its D_S"),
+    "tiny_encoder": ("a tiny image encoder", "lego.encoders.TinyImageEncoder.load"),
+}
+# The kinds read_checkpoint / load_network serve: they hold a frame and a NetConfig.
+_SURFACE_KINDS = ("D_S", "D_T")
+
+# Top-level entries every file has (save_module writes them all), with their types; a kind's
+# own required entries (D_S/D_T: "frame") come between "net_config" and "state_dict".
+_REQUIRED_HEAD = {"kind": (str,), "id": (str,), "net_config": (Mapping,)}
+_REQUIRED_TAIL = {"state_dict": (Mapping,)}
 # Entries with a default when absent.
 _OPTIONAL = {"base_id": ((str, type(None)), lambda: None), "extra": ((Mapping,), dict)}
+_SURFACE_FIELDS = {"frame": (Mapping,)}
 
 
-def weights_id(module: torch.nn.Module) -> str:
+def describe_kind(kind: str, *, loader: bool = True) -> str:
+    """``"a tiny image encoder (load it with ...)"``: a file's kind in words, for messages."""
+    what, how = KINDS.get(kind, (f"a {kind!r} network", ""))
+    return f"{what} (load it with {how})" if loader and how else what
+
+
+def weights_id(module: nn.Module) -> str:
     """A stable 16-hex-digit id of a module's weights (same weights, same id)."""
     h = hashlib.sha256()
     for key, value in sorted(module.state_dict().items()):
         h.update(key.encode())
         h.update(value.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()[:16]
+
+
+# -- the generic layer: any network ------------------------------------------------------------
+
+
+def save_module(path: str | PathLike, module: nn.Module, *, kind: str, config: Mapping[str, Any],
+                extra: Mapping[str, Any] | None = None, base: nn.Module | None = None,
+                fields: Mapping[str, Any] | None = None) -> Path:
+    """Write ``module``'s weights with its ``kind``, ``config`` and id atomically; return the path.
+
+    Args:
+        kind: what the network is (a key of ``KINDS``); loaders refuse other kinds.
+        config: everything needed to rebuild the network (stored as ``net_config``):
+            plain numbers, strings, lists and dicts.
+        extra: training state (optimizer state dict, step, history, the training
+            config), as long as it is weights-only loadable.
+        base: store only the tensors of ``module`` that differ from ``base`` (same
+            tensor names and shapes); loading then needs ``base`` again, checked by id.
+        fields: the kind's own top-level entries (D_S/D_T: ``frame``).
+    """
+    state = {k: v.detach().cpu() for k, v in module.state_dict().items()}
+    base_id = None
+    if base is not None:
+        ref = base.state_dict()
+        if set(ref) != set(state) or any(ref[k].shape != v.shape for k, v in state.items()):
+            raise ValueError("a delta checkpoint needs a base network of the same architecture")
+        state = {k: v for k, v in state.items() if not torch.equal(v, ref[k].cpu())}
+        base_id = weights_id(base)
+    payload = {"format": FORMAT, "kind": kind, "id": weights_id(module), "net_config": dict(config),
+               **dict(fields or {}), "state_dict": state, "base_id": base_id, "extra": dict(extra or {})}
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    return path
+
+
+def read_module(path: str | PathLike, *, kind: str | Collection[str] | None = None,
+                what: str = "a lego checkpoint", fields: Mapping[str, tuple[type, ...]] | None = None
+                ) -> dict[str, Any]:
+    """The file's dict (``weights_only=True``) with its common entries checked.
+
+    Checks the format, that ``kind`` is one of the accepted kinds (``None``: any),
+    that every entry ``save_module`` writes (and the kind's ``fields``, name to
+    accepted types) is present with the right type, and fills in ``base_id``
+    (None) and ``extra`` ({}) when absent. The kind's config and the tensors are
+    the loader's to check (``check_state``).
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: naming the file and the entry, or ``what`` the file should have
+            been and what it is, for anything else.
+    """
+    accepted = (kind,) if isinstance(kind, str) else kind
+    return _read(path, what, dict(fields or {}), lambda k: accepted is None or k in accepted)
+
+
+def check_state(path: str | PathLike, state: Mapping[str, Any], expected: Mapping[str, tuple[int, ...]], *,
+                delta: bool = False, max_parameters: int | None = None, uncounted: Collection[str] = (),
+                size_hint: str = "") -> None:
+    """Check stored tensors against the shapes a config implies, allocating nothing.
+
+    Args:
+        state: the file's ``state_dict``.
+        expected: tensor name -> shape of the network the file's ``net_config``
+            describes, computed from the config without building the network.
+        delta: the file stores a subset (the rest comes from its base); otherwise
+            it must store every expected tensor.
+        max_parameters: refuse configs describing more parameters (the entries of
+            ``expected`` except ``uncounted`` buffers); ``None``: no bound.
+        size_hint: appended to the size refusal (what a sane network's size is).
+    Raises:
+        ValueError: naming the file and the tensor.
+    """
+    for key, value in state.items():
+        if not isinstance(value, torch.Tensor):
+            raise ValueError(f"{path}: state_dict entry {key!r} is a {type(value).__name__}, not a tensor")
+        if key not in expected:
+            raise ValueError(f"{path}: stored tensor {key!r} is not part of the network its net_config describes "
+                             "(file edited, or not a lego network?)")
+        if tuple(value.shape) != tuple(expected[key]):
+            raise ValueError(f"{path}: stored tensor {key!r} has shape {tuple(value.shape)}, but the file's "
+                             f"net_config implies {tuple(expected[key])}: the config does not describe these "
+                             "weights (file edited or corrupted?)")
+        if not value.is_floating_point():
+            raise ValueError(f"{path}: stored tensor {key!r} holds {value.dtype}, not floating-point weights")
+    if not delta:
+        missing = [k for k in expected if k not in state]
+        if missing:
+            more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
+            raise ValueError(f"{path}: the stored weights lack tensor {missing[0]!r}{more} of the network its "
+                             "net_config describes (file truncated or edited?)")
+    n = sum(math.prod(shape) for key, shape in expected.items() if key not in uncounted)
+    if max_parameters is not None and n > max_parameters:
+        raise ValueError(f"{path}: net_config describes a network of {n:,} parameters, more than the "
+                         f"{max_parameters:,} lego loads{size_hint}; refused before allocating it")
+
+
+def load_state(path: str | PathLike, module: nn.Module, payload: Mapping[str, Any], *,
+               base: nn.Module | None = None) -> nn.Module:
+    """Load a checked payload's weights into the freshly built ``module``; verify the stored id.
+
+    A delta payload (``base_id`` set) takes its missing tensors from ``base``,
+    which must be the network it was saved against. Call ``check_state`` first:
+    this is the step that trusts the tensors' shapes.
+
+    Raises:
+        ValueError: the base is missing or another network, the weights do not fit,
+            or they fail the stored id (file corrupted).
+    """
+    state = dict(payload["state_dict"])
+    if payload["base_id"] is not None:
+        if base is None or weights_id(base) != payload["base_id"]:
+            raise ValueError(f"{path} is stored as its difference from the network with id "
+                             f"{payload['base_id']!r}: load it together with that network")
+        state = {**{k: v.cpu() for k, v in base.state_dict().items()}, **state}
+    try:
+        module.load_state_dict(state)
+    except RuntimeError as exc:  # not expected after check_state; kept so a user never sees a traceback
+        raise ValueError(f"{path}: the stored weights do not fit the network: {exc}") from exc
+    if weights_id(module) != payload["id"]:
+        raise ValueError(f"{path}: weights do not match the stored id (file corrupted?)")
+    return module
+
+
+def _read(path: str | PathLike, what: str, fields: dict[str, tuple[type, ...]],
+          accept: Callable[[str], bool]) -> dict[str, Any]:
+    payload = read_format_file(path, FORMAT, what)
+    required = {**_REQUIRED_HEAD, **fields, **_REQUIRED_TAIL}
+    _check_entry(path, payload, "kind", required["kind"])
+    if not accept(payload["kind"]):  # before the other entries: a foreign kind lacks ours
+        raise ValueError(f"{path} is {describe_kind(payload['kind'])}, not {what}")
+    for name, types in required.items():
+        _check_entry(path, payload, name, types)
+    for name, (types, default) in _OPTIONAL.items():
+        payload.setdefault(name, default())
+        _check_entry(path, payload, name, types)
+    return payload
+
+
+def _check_entry(path: str | PathLike, payload: dict[str, Any], name: str, types: tuple[type, ...]) -> None:
+    if name not in payload:
+        raise ValueError(f"{path}: the checkpoint has no {name!r} entry (file truncated, edited, "
+                         "or not written by lego)")
+    if not isinstance(payload[name], types):
+        raise ValueError(f"{path}: checkpoint entry {name!r} should be {_type_names(types)}, "
+                         f"got {type(payload[name]).__name__}")
+
+
+# -- D_S and D_T -----------------------------------------------------------------------------------
 
 
 def save_checkpoint(path: str | PathLike, net: SurfaceDeformationNetwork, *, kind: str = "D_S",
@@ -60,49 +246,27 @@ def save_checkpoint(path: str | PathLike, net: SurfaceDeformationNetwork, *, kin
     ``base``: store only the tensors of ``net`` that differ from ``base`` (same
     config); loading then needs ``base`` again.
     """
-    state = net.state_dict()
-    base_id = None
-    if base is not None:
-        if base.cfg != net.cfg:
-            raise ValueError("a delta checkpoint needs a base network of the same config")
-        ref = base.state_dict()
-        state = {k: v for k, v in state.items() if not torch.equal(v.cpu(), ref[k].cpu())}
-        base_id = weights_id(base)
-    payload = {
-        "format": FORMAT, "kind": kind, "id": weights_id(net), "net_config": net.cfg.to_dict(),
-        "frame": net.frame, "state_dict": state, "base_id": base_id, "extra": dict(extra or {}),
-    }
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
-    return path
+    if base is not None and base.cfg != net.cfg:
+        raise ValueError("a delta checkpoint needs a base network of the same config")
+    return save_module(path, net, kind=kind, config=net.cfg.to_dict(), extra=extra, base=base,
+                       fields={"frame": net.frame})
 
 
 def read_checkpoint(path: str | PathLike) -> dict[str, Any]:
-    """The checkpoint dict (``weights_only=True``), its fields checked.
+    """The D_S/D_T checkpoint dict (``weights_only=True``), its fields checked.
 
     Checks that every entry is present with the right type, that ``net_config``
     is a valid ``NetConfig`` and that ``frame`` is a valid frame; fills in
     ``base_id`` (None) and ``extra`` ({}) when absent. The tensors are checked
-    by ``load_network``.
+    by ``load_network``. Files of other networks (``KINDS``: the tiny encoder)
+    are refused, naming what they are.
 
     Raises:
         FileNotFoundError: no such file.
         ValueError: naming the file and the field, for anything else.
     """
-    payload = read_format_file(path, FORMAT, "a lego checkpoint")
-    for name, types in _REQUIRED.items():
-        if name not in payload:
-            raise ValueError(f"{path}: the checkpoint has no {name!r} entry (file truncated, edited, "
-                             "or not written by lego)")
-        if not isinstance(payload[name], types):
-            raise ValueError(f"{path}: checkpoint entry {name!r} should be {_type_names(types)}, "
-                             f"got {type(payload[name]).__name__}")
-    for name, (types, default) in _OPTIONAL.items():
-        payload.setdefault(name, default())
-        if not isinstance(payload[name], types):
-            raise ValueError(f"{path}: checkpoint entry {name!r} should be {_type_names(types)}, "
-                             f"got {type(payload[name]).__name__}")
+    payload = _read(path, "a lego checkpoint", _SURFACE_FIELDS,
+                    lambda k: k in _SURFACE_KINDS or k not in KINDS)
     _stored_config(path, payload)
     _stored_frame(path, payload)
     return payload
@@ -139,24 +303,15 @@ def load_network(path: str | PathLike, *, expect_config: NetConfig | None = None
             hint = _shipped_ds_hint(source) if isinstance(source, str) else ""
             raise ValueError(f"{path} was fine-tuned from the D_S with id {source!r}{hint}, not from the given "
                              f"D_S {expect_source_id!r}: load it with the D_S it came from")
-    state = dict(payload["state_dict"])
-    base_id = payload["base_id"]
-    if base_id is not None:
+    delta = payload["base_id"] is not None
+    if delta:
         _check_base(path, payload, cfg, base)
-        assert base is not None  # _check_base refuses a missing base
-    _check_tensors(path, cfg, state, delta=base_id is not None)
-    if base_id is not None:
-        state = {**{k: v.cpu() for k, v in base.state_dict().items()}, **state}
+    # MAX_PARAMETERS is read here, at call time, so that tests can lower it.
+    check_state(path, payload["state_dict"], expected_shapes(cfg), delta=delta, max_parameters=MAX_PARAMETERS,
+                uncounted=("centre", "scale"), size_hint=" (the paper preset has about 35 M)")
     net = SurfaceDeformationNetwork(cfg, torch.tensor(centre), scale)
-    try:
-        net.load_state_dict(state)
-    except RuntimeError as exc:  # not expected after _check_tensors; kept so a user never sees a traceback
-        raise ValueError(f"{path}: the stored weights do not fit the network: {exc}") from exc
-    if weights_id(net) != payload["id"]:
-        raise ValueError(f"{path}: weights do not match the stored id (file corrupted?)")
+    load_state(path, net, payload, base=base)
     return net, payload
-
-
 # -- checks ---------------------------------------------------------------------------------------
 
 
@@ -265,33 +420,20 @@ def expected_shapes(cfg: NetConfig) -> dict[str, tuple[int, ...]]:
     return shapes
 
 
-def _check_tensors(path: str | PathLike, cfg: NetConfig, state: dict[str, Any], *, delta: bool) -> None:
-    """Check the stored tensors against the network ``cfg`` describes, allocating nothing.
+# -- deterministic .npz ------------------------------------------------------------------------------
 
-    A delta checkpoint may store any subset of the tensors (the rest come from
-    its base); a full one must store them all. Then the size bound.
+
+def write_npz_deterministic(path: str | PathLike, arrays: Mapping[str, np.ndarray]) -> None:
+    """Like ``np.savez_compressed`` but byte-identical across runs.
+
+    numpy stamps each member with the current time; a fixed timestamp and a
+    sorted member order make regenerated data files compare equal byte-for-byte.
     """
-    expected = expected_shapes(cfg)
-    for key, value in state.items():
-        if not isinstance(value, torch.Tensor):
-            raise ValueError(f"{path}: state_dict entry {key!r} is a {type(value).__name__}, not a tensor")
-        if key not in expected:
-            raise ValueError(f"{path}: stored tensor {key!r} is not part of the network its net_config describes "
-                             "(file edited, or not a lego network?)")
-        if tuple(value.shape) != expected[key]:
-            raise ValueError(f"{path}: stored tensor {key!r} has shape {tuple(value.shape)}, but the file's "
-                             f"net_config implies {expected[key]}: the config does not describe these weights "
-                             "(file edited or corrupted?)")
-        if not value.is_floating_point():
-            raise ValueError(f"{path}: stored tensor {key!r} holds {value.dtype}, not floating-point weights")
-    if not delta:
-        missing = [k for k in expected if k not in state]
-        if missing:
-            more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
-            raise ValueError(f"{path}: the stored weights lack tensor {missing[0]!r}{more} of the network its "
-                             "net_config describes (file truncated or edited?)")
-    n = sum(math.prod(shape) for key, shape in expected.items() if key not in ("centre", "scale"))
-    if n > MAX_PARAMETERS:
-        raise ValueError(f"{path}: net_config describes a network of {n:,} parameters, more than the "
-                         f"{MAX_PARAMETERS:,} lego loads (the paper preset has about 35 M); refused before "
-                         "allocating it")
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for key in sorted(arrays):
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[key]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, buf.getvalue(), compresslevel=9)

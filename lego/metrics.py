@@ -134,3 +134,73 @@ class ExemplarOffset(torch.nn.Module):
     def deform_template(self, model: MorphableModel, z: torch.Tensor) -> torch.Tensor:
         """``(B, Z) -> (B, N, 3)`` meters."""
         return self.ds.deform_template(model, z) + self.offset.to(z.device)
+
+
+# =====================================================================================================
+# Image encoders: how well an encoder separates what it should (separation_report).
+# Moved here from lego.encoders (which still re-exports it); its imports are local to this section.
+# =====================================================================================================
+
+from typing import TYPE_CHECKING, Sequence  # noqa: E402
+
+from lego.styles import WarpConfig  # noqa: E402  (the default warp of the report's signature)
+
+if TYPE_CHECKING:
+    from lego.encoders.base import ImageEncoder
+
+
+@torch.no_grad()
+def separation_report(encoder: "ImageEncoder", model: MorphableModel, rig, *, identities: int = 8,
+                      seed: int = 12345, warp: WarpConfig = WarpConfig(),
+                      styles: Sequence[str] = ()) -> dict[str, float]:
+    """Mean cosine similarities, per rig view, of renders that should be close or far.
+
+    Renders ``identities`` fresh faces (seeded away from training), one random
+    warp of each, and optionally named styles of ``lego.styles``, each under two
+    rig jitters (``rig.render(verts, faces, generator=) -> (B, V, H, W, 3)``), and
+    averages over views:
+
+    * ``same_mesh``: the same mesh under the two jitters (should be high),
+    * ``other_identity``: two different faces, same jitter (should be lower),
+    * ``warp_vs_own``: a warped face against its own unwarped face, same jitter,
+    * ``style_vs_own``: likewise for the named styles (if any),
+    * ``retrieval``: how often a render's nearest neighbour among all renders of
+      its view (other jitter included) is the same mesh's other jitter,
+    * ``retrieval_all_views``: the same with each mesh's views concatenated.
+    """
+    from lego.encoders.train import render_pairs, sample_meshes, view_info_nce  # lazy: metrics stays light
+    from lego.styles import apply_style
+
+    normalize = torch.nn.functional.normalize
+    g = torch.Generator().manual_seed(seed)
+    verts, _ = sample_meshes(model, identities, 1, g, warp=warp)  # [id, id-warped] pairs
+    base = verts[0::2]
+    named = [apply_style(s, model, base) for s in styles]
+    allv = torch.cat([verts, *named], 0)
+    imgs = render_pairs(rig, allv, model.faces, torch.Generator().manual_seed(seed + 1),
+                        torch.Generator().manual_seed(seed + 2))  # (M, 2, V, H, W, 3)
+    m, r, v = imgs.shape[:3]
+    flat = imgs.reshape(-1, *imgs.shape[3:])
+    emb = torch.cat([encoder.encode(flat[i:i + 200]).float() for i in range(0, len(flat), 200)])
+    emb = normalize(emb.reshape(m, r, v, -1), dim=-1)
+    same = (emb[:, 0] * emb[:, 1]).sum(-1).mean()
+    base_idx = torch.arange(0, 2 * identities, 2)
+    e0 = emb[base_idx, 0]  # (I, V, D) unwarped faces, jitter 0
+    cos = torch.einsum("ivd,jvd->vij", e0, e0)
+    off = ~torch.eye(identities, dtype=torch.bool)
+    other = cos[:, off].mean()
+    warp_own = (emb[base_idx + 1, 0] * e0).sum(-1).mean()
+    out = {"same_mesh": float(same), "other_identity": float(other), "warp_vs_own": float(warp_own)}
+    if named:
+        es = emb[2 * identities:, 0].reshape(len(named), identities, v, -1)
+        out["style_vs_own"] = float((es * e0[None]).sum(-1).mean())
+    _, acc = view_info_nce(emb, 1.0)
+    out["retrieval"] = float(acc)
+    # A local warp can be invisible from some views (an ear bump in the mouth close-up), so
+    # per-view retrieval has a ceiling below 1; the losses sum over views, and so does this.
+    _, acc_all = view_info_nce(normalize(emb.reshape(m, r, 1, -1), dim=-1), 1.0)
+    out["retrieval_all_views"] = float(acc_all)
+    return out
+
+
+# ===================================== end of separation_report =====================================

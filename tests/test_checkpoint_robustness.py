@@ -4,7 +4,9 @@ Each bad file is crafted in ``tmp_path`` from a shipped checkpoint (read with
 ``read_checkpoint``, modified, ``torch.save``d): configs that contradict the
 weights (refused before anything is allocated), missing or malformed fields,
 pickled code (refused, and never run), delta checkpoints without their D_S,
-and bad ``--clip-weights`` files for ``OpenCLIPEncoder``.
+bad ``--clip-weights`` files for ``OpenCLIPEncoder``, and the same checks for
+the tiny encoder's files, which share the one checkpoint format
+(``save_module`` / ``read_module``).
 """
 
 from __future__ import annotations
@@ -22,8 +24,9 @@ import pytest
 import torch
 
 import lego.checkpoints as checkpoints
-from lego.checkpoints import expected_shapes, load_network, read_checkpoint
-from lego.encoders import OpenCLIPEncoder, TinyImageEncoder, load_tiny_encoder
+from lego.checkpoints import (check_state, expected_shapes, load_network, load_state, read_checkpoint, read_module,
+                              save_module, weights_id)
+from lego.encoders import OpenCLIPEncoder, TinyImageEncoder, load_tiny_encoder, tiny_encoder_path
 from lego.finetune import load_finetuned
 from lego.nets import MAX_SIZE, NetConfig, SurfaceDeformationNetwork, count_parameters
 from lego.utils import data_dir
@@ -347,3 +350,135 @@ def test_clip_good_weights_load_without_a_random_init_warning(tiny_clip, caplog)
     assert "initialized randomly" not in caplog.text
     reference = torch.load(ckpt, weights_only=True)
     assert all(torch.equal(v, reference[k]) for k, v in enc.clip.state_dict().items())
+
+
+# -- 6: the tiny encoder's files get the same checks ----------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def enc_payload() -> dict[str, Any]:
+    return TinyImageEncoder.read(tiny_encoder_path())
+
+
+def _no_encoder(monkeypatch) -> None:
+    monkeypatch.setattr(TinyImageEncoder, "__init__", _NotAllowed.__init__)
+
+
+@pytest.mark.parametrize("channels, pattern", [
+    ([8192] * 5, r"invalid stored encoder arch: channels\[0\] must be an integer from 1 to 2048"),
+    ([1024] * 5, r"stored tensor 'features\.0\.weight' has shape \(24, 3, 5, 5\), but the file's net_config "
+                 r"implies \(1024, 3, 5, 5\)"),
+    ([2048] * 8, r"invalid stored encoder arch: the arch describes .* parameters, more than the 50,000,000"),
+])
+def test_tiny_encoder_claiming_huge_layers_is_refused_before_allocation(enc_payload, tmp_path, monkeypatch,
+                                                                        channels, pattern):
+    # 8192 channels x 5 layers would be 2.4 G parameters (10 GB) if the encoder were built first.
+    path = crafted(tmp_path, enc_payload, lambda p: p["net_config"].update(channels=channels))
+    _no_encoder(monkeypatch)
+    start = time.perf_counter()
+    for load in (TinyImageEncoder.load, load_tiny_encoder):
+        refused(lambda: load(path), path, pattern)
+    assert time.perf_counter() - start < 5.0
+
+
+BAD_ENCODER_FIELDS = {
+    "no net_config": (_pop("net_config"), r"no 'net_config' entry"),
+    "missing field": (_pop("net_config", "groups"), r"net_config lacks the fields \['groups'\]"),
+    "no normalize": (_pop("net_config", "normalize"), r"net_config lacks the fields \['normalize'\]"),
+    "normalize text": (_set("net_config", "normalize", value="yes"), r"normalize must be true or false"),
+    "unknown field": (_set("net_config", "depth", value=3), r"unknown TinyEncoderArch fields \['depth'\]"),
+    "dim as float": (_set("net_config", "dim", value=128.0), r"dim must be an integer"),
+    "channels text": (_set("net_config", "channels", value="24"), r"channels must be a list"),
+    "tensor missing": (_pop("state_dict", "head.bias"), r"lack tensor 'head\.bias'"),
+    "tensor extra": (_set("state_dict", "extra_layer", value=torch.zeros(3)), r"'extra_layer' is not part"),
+    "tensor not a tensor": (_set("state_dict", "mean", value=[0.5, 0.5, 0.5]), r"'mean' is a list, not a tensor"),
+    "integer tensor": (_set("state_dict", "std", value=torch.ones(3, dtype=torch.int64)), r"not floating"),
+    "tampered weights": (lambda p: p["state_dict"]["head.bias"].add_(1), r"weights do not match the stored id"),
+    "a delta": (_set("base_id", value="0123456789abcdef"), r"stores all its weights, but this one is stored as"),
+    "no id": (_pop("id"), r"no 'id' entry"),
+    "kind D_S": (_set("kind", value="D_S"), r"is a D_S surface deformation network \(load it with "
+                                            r"lego\.checkpoints\.load_network\), not a tiny-encoder file"),
+    "kind unknown": (_set("kind", value="mage"), r"is a 'mage' network, not a tiny-encoder file"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_ENCODER_FIELDS))
+def test_malformed_tiny_encoder_file_gives_a_value_error_naming_file_and_field(enc_payload, tmp_path, monkeypatch,
+                                                                               case):
+    edit, pattern = BAD_ENCODER_FIELDS[case]
+    path = crafted(tmp_path, enc_payload, edit)
+    if case != "tampered weights":  # the id is checked on the built network; the rest before
+        _no_encoder(monkeypatch)
+    refused(lambda: TinyImageEncoder.load(path), path, pattern)
+
+
+def test_networks_files_do_not_load_as_each_other(tmp_path):
+    enc = tiny_encoder_path()
+    refused(lambda: load_network(enc), enc, r"is a tiny image encoder \(load it with "
+            r"lego\.encoders\.TinyImageEncoder\.load\), not a lego checkpoint")
+    refused(lambda: read_checkpoint(enc), enc, "is a tiny image encoder")
+    refused(lambda: TinyImageEncoder.load(DS), DS, "is a D_S surface deformation network .*not a tiny-encoder file")
+    refused(lambda: TinyImageEncoder.load(DT), DT, "is a fine-tuned D_T .*not a tiny-encoder file")
+
+
+# -- 7: the generic layer, on a network of a kind of its own ------------------------------------------
+
+
+class _Toy(torch.nn.Module):
+    def __init__(self, width: int, seed: int = 0) -> None:
+        super().__init__()
+        torch.manual_seed(seed)
+        self.a, self.b = torch.nn.Linear(3, width), torch.nn.Linear(width, 2)
+
+    @staticmethod
+    def shapes(width: int) -> dict[str, tuple[int, ...]]:
+        return {"a.weight": (width, 3), "a.bias": (width,), "b.weight": (2, width), "b.bias": (2,)}
+
+
+def test_save_module_round_trip_with_config_extra_and_kind(tmp_path):
+    toy = _Toy(4)
+    path = save_module(tmp_path / "toy.pt", toy, kind="toy", config={"width": 4}, extra={"step": 3})
+    payload = read_module(path, kind="toy")
+    assert payload["net_config"] == {"width": 4} and payload["extra"] == {"step": 3} and payload["base_id"] is None
+    assert payload["id"] == weights_id(toy)
+    check_state(path, payload["state_dict"], _Toy.shapes(4), max_parameters=100)
+    back = load_state(path, _Toy(payload["net_config"]["width"], seed=1), payload)
+    assert weights_id(back) == weights_id(toy)
+    assert read_module(path, kind=("toy", "other"))["kind"] == "toy"
+    refused(lambda: read_module(path, kind="tiny_encoder", what="a tiny-encoder file"), path,
+            "is a 'toy' network, not a tiny-encoder file")
+    refused(lambda: check_state(path, payload["state_dict"], _Toy.shapes(8)), path, "net_config implies")
+    refused(lambda: check_state(path, payload["state_dict"], _Toy.shapes(4), max_parameters=10), path,
+            "a network of 26 parameters, more than the 10 lego loads; refused before allocating it")
+
+
+def test_save_module_delta_needs_its_base(tmp_path):
+    base = _Toy(4)
+    tuned = copy.deepcopy(base)
+    with torch.no_grad():
+        tuned.b.bias.add_(1)
+    path = save_module(tmp_path / "delta.pt", tuned, kind="toy", config={"width": 4}, base=base)
+    payload = read_module(path)
+    assert set(payload["state_dict"]) == {"b.bias"} and payload["base_id"] == weights_id(base)
+    check_state(path, payload["state_dict"], _Toy.shapes(4), delta=True)
+    refused(lambda: check_state(path, payload["state_dict"], _Toy.shapes(4)), path, "lack tensor 'a.weight'")
+    assert weights_id(load_state(path, _Toy(4, seed=2), payload, base=base)) == weights_id(tuned)
+    refused(lambda: load_state(path, _Toy(4), payload), path, "stored as its difference from the network")
+    refused(lambda: load_state(path, _Toy(4), payload, base=_Toy(4, seed=3)), path, "stored as its difference")
+    with pytest.raises(ValueError, match="same architecture"):
+        save_module(tmp_path / "bad.pt", _Toy(5), kind="toy", config={"width": 5}, base=base)
+
+
+def test_write_npz_deterministic_moved_to_checkpoints_and_still_imports_from_morphable(tmp_path):
+    import numpy as np
+
+    from lego.checkpoints import write_npz_deterministic
+    from lego.morphable import write_npz_deterministic as old_name
+
+    assert old_name is write_npz_deterministic
+    arrays = {"b": np.arange(5.0), "a": np.eye(2, dtype=np.int64)}
+    write_npz_deterministic(tmp_path / "1.npz", arrays)
+    write_npz_deterministic(tmp_path / "2.npz", dict(reversed(arrays.items())))
+    assert (tmp_path / "1.npz").read_bytes() == (tmp_path / "2.npz").read_bytes()
+    with np.load(tmp_path / "1.npz") as d:
+        assert sorted(d.files) == ["a", "b"] and np.array_equal(d["b"], arrays["b"])

@@ -111,8 +111,10 @@ def test_tiny_save_load_round_trip(tmp_path) -> None:
     assert torch.equal(enc.eval().encode(x), loaded.encode(x))
     assert loaded.arch == SMALL and loaded.extra == {"note": "x"}
     assert torch.equal(loaded.mean, torch.tensor([0.9, 0.8, 0.7]))
-    # weights-only readable: no code in the file
-    assert torch.load(path, weights_only=True)["format"] == "lego-tiny-encoder-v1"
+    # weights-only readable (no code in the file), and a lego checkpoint like every network's
+    raw = torch.load(path, weights_only=True)
+    assert raw["format"] == "lego-checkpoint-v1" and raw["kind"] == "tiny_encoder" and raw["base_id"] is None
+    assert raw["net_config"] == {**SMALL.to_dict(), "normalize": True}
     assert not list(tmp_path.glob(".enc.*"))  # atomic write leaves no temp file
 
 
@@ -130,9 +132,10 @@ def test_tiny_load_rejects_garbage_and_mismatch(tmp_path) -> None:
         TinyImageEncoder.load(path, expect_arch=TinyEncoderArch())
     # a stored arch that does not fit the stored weights
     payload = torch.load(path, weights_only=True)
-    payload["arch"]["dim"] = 32
+    payload["net_config"]["dim"] = 32
     torch.save(payload, tmp_path / "lie.pt")
-    with pytest.raises(ValueError, match="do not match the stored arch"):
+    with pytest.raises(ValueError, match=r"'head\.weight' has shape \(16, 64\), but the file's net_config implies "
+                                         r"\(32, 64\)"):
         TinyImageEncoder.load(tmp_path / "lie.pt")
     payload = torch.load(path, weights_only=True)
     payload["state_dict"]["head.bias"] += 1
@@ -141,6 +144,31 @@ def test_tiny_load_rejects_garbage_and_mismatch(tmp_path) -> None:
         TinyImageEncoder.load(tmp_path / "tampered.pt")
     with pytest.raises(FileNotFoundError):
         TinyImageEncoder.load(tmp_path / "missing.pt")
+
+
+@pytest.mark.parametrize("arch", [SMALL, TinyEncoderArch(), TinyEncoderArch(channels=(8,), groups=2, stem_kernel=1,
+                                                                             pool_grid=3, dim=5)])
+def test_tiny_arch_state_shapes_match_real_encoders(arch) -> None:
+    enc = TinyImageEncoder(arch)
+    assert arch.state_shapes() == {k: tuple(v.shape) for k, v in enc.state_dict().items()}
+    assert arch.parameter_count() == sum(p.numel() for p in enc.parameters())
+
+
+@pytest.mark.parametrize("overrides, match", [
+    ({"channels": (8192,) * 5, "groups": 8}, r"channels\[0\] must be an integer from 1 to 2048"),
+    ({"channels": (2048,) * 8, "groups": 8}, "more than the 50,000,000"),
+    ({"channels": (16,) * 9, "groups": 8}, "1 to 8 layer widths"),
+    ({"channels": ()}, "1 to 8 layer widths"),
+    ({"channels": (12, 16)}, "multiples of groups=8"),
+    ({"image_size": 4}, "image_size must be an integer from 8"),
+    ({"image_size": 128.0}, "image_size must be an integer"),
+    ({"dim": True}, "dim must be an integer"),
+    ({"stem_kernel": 4}, "stem_kernel must be odd"),
+    ({"pool_grid": 0}, "pool_grid"),
+])
+def test_tiny_arch_is_bounded(overrides, match) -> None:
+    with pytest.raises(ValueError, match=match):
+        TinyEncoderArch(**overrides)
 
 
 def test_load_tiny_encoder_missing_says_how_to_make_it(tmp_path) -> None:

@@ -1,4 +1,5 @@
-"""Procedural styles: ground truth for any face, beyond the 3DMM, no folds; exemplar pairs and their IO."""
+"""Procedural styles: ground truth for any face, beyond the 3DMM, no folds; the Gaussian-falloff toolkit
+they and the random warps share; exemplar pairs and their IO."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ import torch
 from conftest import DATA_ATOL
 from lego.exemplar import load_exemplar, load_exemplar_pair, make_exemplar
 from lego.mesh import face_normals, save_mesh
-from lego.styles import STYLES, apply_style, linear_fit_residual
+from lego.styles import (STYLES, WarpConfig, apply_style, gaussian_bumps, gaussian_falloff, linear_fit_residual,
+                         radial_scaling, random_style_warp)
 
 
 def test_at_least_five_named_styles():
@@ -66,5 +68,40 @@ def test_user_pair_loads_and_bad_pairs_are_rejected(head, tmp_path):
     save_mesh(tmp_path / "flipped.obj", ex.target.numpy(), faces[:, ::-1].copy())
     with pytest.raises(ValueError, match="faces differ"):
         load_exemplar_pair(head, tmp_path / "me.obj", tmp_path / "flipped.obj")
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(ValueError, match="unknown style 'gargoyle'"):
         load_exemplar("gargoyle")
+    with pytest.raises(FileNotFoundError, match="gargoyle.npz is missing"):
+        load_exemplar("gargoyle", folder=tmp_path)
+
+
+# -- the Gaussian-falloff toolkit ------------------------------------------------------------------
+
+
+def test_gaussian_falloff_and_radial_scaling():
+    p = torch.tensor([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.02, 0.0]])
+    w = gaussian_falloff(p, torch.zeros(1, 3), 0.01)
+    assert w.shape == (3, 1)
+    assert torch.allclose(w[:, 0], torch.tensor([1.0, float(torch.tensor(-0.5).exp()), float(torch.tensor(-2.0).exp())]))
+    d = radial_scaling(p, torch.zeros(1, 3), 0.01, 0.5)
+    assert torch.equal(d[0], torch.zeros(3))  # the centre stays
+    assert torch.allclose(d[1], 0.5 * w[1] * p[1])  # scaled by 1 + gain near the centre, fading out
+
+
+def test_gaussian_bumps_sum_the_falloffs():
+    g = torch.Generator().manual_seed(0)
+    p, centres = torch.randn(2, 50, 3, generator=g) * 0.05, torch.randn(2, 3, 3, generator=g) * 0.05
+    sigma, amp = 0.02 + 0.01 * torch.rand(2, 3, generator=g), 0.01 * torch.randn(2, 3, generator=g)
+    dirs = torch.nn.functional.normalize(torch.randn(2, 3, 3, generator=g), dim=-1)
+    expect = sum(gaussian_falloff(p, centres[:, k, None], sigma[:, k, None, None]) * amp[:, k, None, None]
+                 * dirs[:, k, None] for k in range(3))
+    assert torch.allclose(gaussian_bumps(p, centres, sigma, amp, dirs), expect, atol=1e-9)
+    assert torch.equal(gaussian_bumps(p, centres, sigma, torch.zeros(2, 3), dirs), torch.zeros(2, 50, 3))
+
+
+def test_random_warps_do_not_fold(head):
+    verts = head.v_template[None].repeat(3, 1, 1)
+    warped = random_style_warp(head, verts, torch.Generator().manual_seed(1), WarpConfig(bumps=(4, 4), scale_prob=1.0))
+    flipped = ((face_normals(verts, head.faces) * face_normals(warped, head.faces)).sum(-1) < 0).sum()
+    assert flipped == 0
+    with pytest.raises(ValueError, match="verts must be"):
+        random_style_warp(head, verts[:, :10], torch.Generator())
