@@ -17,26 +17,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
-
-
-def train_encoder(out: Path | None, steps: int | None, seed: int, *, force: bool = False) -> dict:
-    """Train the tiny image encoder on rig renders of the shipped model."""
-    from lego import seed_everything
-    from lego.utils import check_new_output
-    from lego.encoders import TinyEncoderConfig, tiny_encoder_path, train_tiny_encoder
-    from lego.render import HierarchicalRig
-    from lego.synthetic import load_tiny_head
-
-    seed_everything(seed)
-    model = load_tiny_head()
-    overrides = {"seed": seed} if steps is None else {"seed": seed, "steps": steps}
-    config = TinyEncoderConfig.preset("tiny", **overrides)
-    out = check_new_output(out or tiny_encoder_path(), force=force, what="encoder file")
-    start = time.perf_counter()
-    history = train_tiny_encoder(model, HierarchicalRig.default(model, image_size=config.arch.image_size), config, out)
-    return {"path": str(out), "seconds": round(time.perf_counter() - start, 1), "history": history}
 
 
 def _run_build_data(args: argparse.Namespace) -> None:
@@ -67,7 +48,9 @@ def _run_pretrain(args: argparse.Namespace) -> None:
 
 
 def _run_train_encoder(args: argparse.Namespace) -> None:
-    report = train_encoder(args.out, args.steps, args.seed, force=args.force)
+    from lego.encoders.train import run_encoder_training
+
+    report = run_encoder_training(args.out, args.steps, args.seed, force=args.force)
     print(f"wrote {report['path']} in {report['seconds']} s")
 
 

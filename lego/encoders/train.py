@@ -19,6 +19,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field, fields
 from os import PathLike
+from pathlib import Path
 from typing import Any, Sequence
 
 import torch
@@ -29,7 +30,7 @@ from tqdm.auto import tqdm
 from lego.encoders.tiny import TinyEncoderArch, TinyImageEncoder
 from lego.morphable import MorphableModel
 from lego.styles import WarpConfig, random_style_warp
-from lego.utils import step_generator, warmup_cosine_lr
+from lego.utils import check_new_output, seed_everything, step_generator, warmup_cosine_lr
 
 # Independent random streams per step: 0 the bank's meshes, 1..bank_jitters its jitters (rendering
 # chunk `step`), _BATCH_STREAM the training batch of `step`.
@@ -302,3 +303,22 @@ def train_tiny_encoder(model: MorphableModel, rig, config: TinyEncoderConfig = T
                  "render_size": int(bank.shape[-2]), "bank_images": int(bank[..., 0, 0, 0].numel())}
         enc.save(out_path, extra=extra)
     return history
+
+
+def run_encoder_training(out: "str | PathLike | None", steps: int | None, seed: int, *, force: bool = False) -> dict:
+    """``lego train-encoder``: train the tiny image encoder on rig renders of the shipped model.
+
+    ``out`` defaults to the shipped file, which is replaced only with ``force``.
+    """
+    from lego.encoders.tiny import tiny_encoder_path
+    from lego.render import HierarchicalRig
+    from lego.synthetic import load_tiny_head
+
+    seed_everything(seed)
+    model = load_tiny_head()
+    overrides = {"seed": seed} if steps is None else {"seed": seed, "steps": steps}
+    config = TinyEncoderConfig.preset("tiny", **overrides)
+    out = check_new_output(Path(out) if out else tiny_encoder_path(), force=force, what="encoder file")
+    start = time.perf_counter()
+    history = train_tiny_encoder(model, HierarchicalRig.default(model, image_size=config.arch.image_size), config, out)
+    return {"path": str(out), "seconds": round(time.perf_counter() - start, 1), "history": history}
