@@ -4,8 +4,11 @@
 
 Prints, for the tiny head at 128 x 128:
 
-* one view (``wide_front``): forward (no autograd) and forward + backward;
-  at torch's default thread count and, if that is more than one, single-threaded;
+* one view (``wide_front``): forward (no autograd) and forward + backward,
+  with the faces' ``MeshTopology`` kept across calls (as a training loop or
+  ``HierarchicalRig`` does), and the forward once more without it (``render``
+  then recomputes the face adjacency every call); at torch's default thread
+  count and, if that is more than one, single-threaded;
 * the 40-view training step: 4 meshes x 10 rig views, rendered as ONE batched
   rasterization (``HierarchicalRig.render``), forward and forward + backward
   (loss = image sum);
@@ -31,7 +34,7 @@ import numpy as np
 import torch
 
 import lego  # noqa: F401  (selects EGL for pyrender on headless machines)
-from lego.render import Cameras, HierarchicalRig, render
+from lego.render import Cameras, HierarchicalRig, MeshTopology, render
 from lego.synthetic import load_tiny_head
 
 
@@ -117,14 +120,19 @@ def main() -> None:
 
     v1 = verts4[:1]
     cam1 = rig.cameras(v1)[:, :1]  # wide_front, canonical
+    topo = MeshTopology(faces)  # computed once, as a caller that renders these faces repeatedly keeps it
 
     def one_fwd() -> None:
         with torch.no_grad():
-            render(v1, faces, cam1)
+            render(v1, faces, cam1, topology=topo)
 
     def one_fwd_bwd() -> None:
         v = v1.clone().requires_grad_(True)
-        render(v, faces, cam1).image.sum().backward()
+        render(v, faces, cam1, topology=topo).image.sum().backward()
+
+    def one_fwd_no_topology() -> None:
+        with torch.no_grad():
+            render(v1, faces, cam1)
 
     def step_fwd() -> None:
         with torch.no_grad():
@@ -143,10 +151,12 @@ def main() -> None:
         torch.set_num_threads(n)
         results[n] = (timeit(one_fwd, r * 3), timeit(one_fwd_bwd, r * 3), timeit(step_fwd, r), timeit(step_fwd_bwd, r))
         t_one_f, t_one_fb, t40_f, t40_fb = results[n]
+        t_one_f_fresh = timeit(one_fwd_no_topology, r * 3)
         print()
         print(f"lego.render (pure PyTorch, CPU, {n} thread{'s' if n > 1 else ''})")
         print(f"  1 view   forward            {fmt(t_one_f)}")
         print(f"  1 view   forward+backward   {fmt(t_one_fb)}")
+        print(f"  {'1 view   fwd, new topology':<28}{fmt(t_one_f_fresh)}   (no MeshTopology kept: adjacency per call)")
         print(f"  40 views forward            {fmt(t40_f)}   = {t40_f[0] / 40 * 1e3:.2f} ms/view")
         print(f"  40 views forward+backward   {fmt(t40_fb)}   = {t40_fb[0] / 40 * 1e3:.2f} ms/view"
               "   (4 meshes x 10 views, one batched rasterization)")

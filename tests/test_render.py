@@ -16,14 +16,17 @@ import torch
 from lego.mesh import vertex_normals
 from lego.render import (
     Cameras,
+    Fragments,
     HierarchicalRig,
     Light,
+    MeshTopology,
+    RasterSettings,
     RigJitter,
     RigView,
-    _face_adjacency,
-    _vertex_normals,
+    interpolate,
     look_at,
     project,
+    rasterize,
     render,
 )
 
@@ -96,15 +99,11 @@ def pyrender_depth(gl, verts: np.ndarray, faces: np.ndarray, cams: Cameras, msaa
                                      znear=cams.near, zfar=cams.far)
     scene.add(cam, pose=cams.camera_to_world().double().numpy())
     flags = pyrender.RenderFlags.SKIP_CULL_FACES
-    with viz._LOCK:
-        r = viz._get_renderer(size)
-        try:
-            if msaa:
-                _, depth = r.render(scene, flags=flags | pyrender.RenderFlags.FLAT)
-            else:
-                _, depth = r.render(scene, flags=flags | pyrender.RenderFlags.SEG, seg_node_map={node: (255, 255, 255)})
-        finally:
-            viz._release_current(r)
+    with viz.gl_context().current(size) as r:  # lock held, context released afterwards
+        if msaa:
+            _, depth = r.render(scene, flags=flags | pyrender.RenderFlags.FLAT)
+        else:
+            _, depth = r.render(scene, flags=flags | pyrender.RenderFlags.SEG, seg_node_map={node: (255, 255, 255)})
     return np.asarray(depth, dtype=np.float64)
 
 
@@ -188,8 +187,61 @@ def test_shapes_ranges_and_empty_pixels(head, variants, rig):
     assert torch.allclose(per_vertex.image, constant.image, atol=1e-4)  # float32 rounding
 
 
-def test_vertex_normals_match_mesh_module(head, variants):
-    assert torch.allclose(_vertex_normals(variants, head.faces), vertex_normals(variants, head.faces), atol=1e-6)
+def _front_sign(out) -> torch.Tensor:
+    """``(B, V, H, W)``: +1 where the visible face is front-facing, -1 where back-facing (meaningless where empty)."""
+    fr = out.fragments
+    m_views = fr.batch_shape[0] * fr.batch_shape[1]
+    fid = out.face_id.reshape(m_views, -1)
+    gf = (fid + torch.arange(m_views)[:, None] * fr.n_faces).clamp_min(0)
+    return torch.where(fr.front_facing[gf], 1.0, -1.0).reshape(out.face_id.shape)
+
+
+def test_normals_are_the_mesh_modules_vertex_normals_interpolated(head, variants, rig):
+    """One vertex_normals for the package: render's normals are lego.mesh's, interpolated and flipped."""
+    import sys
+
+    for name in ("lego.render", "lego.render.shade", "lego.render.pipeline", "lego.render.interpolate"):
+        assert not hasattr(sys.modules[name], "_vertex_normals"), name
+    cams = rig.cameras(variants)[:, [0, 1, 8]]
+    out = render(variants, head.faces, cams)
+    ncam = torch.einsum("bvij,bnj->bvni", cams.R, vertex_normals(variants, head.faces))  # (B, V, N, 3)
+    n = interpolate(ncam, out.fragments) * _front_sign(out)[..., None]
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    hit = out.hard_mask
+    assert torch.allclose(n[hit], out.normals[hit], atol=1e-5)
+    assert (n[~hit] == 0).all()
+
+
+def test_interpolate_matches_render_depth_and_its_gradient(head, variants, rig):
+    """Perspective-correct interpolation of per-vertex depth is the rendered depth, gradients included."""
+    cams = rig.cameras(variants)[:, [0, 4, 8]]
+    v1 = variants.double().clone().requires_grad_(True)
+    out = render(v1, head.faces, cams)
+    fr = out.fragments
+    assert isinstance(fr, Fragments)
+    assert torch.equal(fr.face_id, out.face_id) and torch.equal(fr.hard_mask, out.hard_mask)
+    (g_render,) = torch.autograd.grad(out.depth.sum(), v1)
+    v2 = variants.double().clone().requires_grad_(True)
+    fr2 = rasterize(v2, head.faces, cams)  # the visibility stage alone
+    assert torch.equal(fr2.face_id, out.face_id)
+    _, depth = project(v2, cams)  # (B, V, N): a per-view attribute
+    d = interpolate(depth[..., None], fr2)[..., 0]
+    assert d.shape == out.depth.shape
+    assert torch.allclose(d, out.depth.detach(), rtol=1e-9, atol=1e-12)
+    (g_interp,) = torch.autograd.grad(d.sum(), v2)
+    assert torch.allclose(g_interp, g_render, rtol=1e-7, atol=1e-9)
+    # A per-mesh attribute (B, N, C) and a shared one (N, C): a constant stays constant.
+    ones = interpolate(torch.ones(head.n_verts, 2), fr2)
+    assert ones.shape == (2, 3, 128, 128, 2) and ones.dtype == torch.float64
+    assert torch.allclose(ones[out.hard_mask], torch.ones((), dtype=torch.float64), atol=1e-9)
+    assert (ones[~out.hard_mask] == 0).all()
+    # Per-vertex colours through interpolate() equal render's per-vertex albedo before shading.
+    colours = torch.rand(2, head.n_verts, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    flat = render(variants.double(), head.faces, cams, albedo=colours, light=Light(ambient=1.0, diffuse=0.0),
+                  soft_edges=0.0)
+    assert torch.allclose(interpolate(colours, fr2)[out.hard_mask], flat.image[out.hard_mask], atol=1e-9)
+    with pytest.raises(ValueError, match="attr must have shape"):
+        interpolate(torch.ones(head.n_verts + 1, 3), fr2)
 
 
 def test_batched_equals_per_mesh(head, variants, rig):
@@ -208,13 +260,73 @@ def test_batched_equals_per_mesh(head, variants, rig):
 
 
 def test_hidden_back_face_culling_is_exact(head, variants, rig, monkeypatch):
-    import lego.render as R
+    import sys
 
-    cams = rig.cameras(variants.repeat(3, 1, 1))  # 60 views: enough back faces to take the culling path
-    with_cull = render(variants.repeat(3, 1, 1), head.faces, cams, soft_edges=0.0)
-    monkeypatch.setattr(R, "_HIZ_TILES", ())
-    without = render(variants.repeat(3, 1, 1), head.faces, cams, soft_edges=0.0)
+    raster = sys.modules["lego.render.raster"]
+    culled = []
+    real = raster._hidden_by_front
+
+    def counting(*args, **kwargs):
+        hidden = real(*args, **kwargs)
+        culled.append(int(hidden.sum()))
+        return hidden
+
+    monkeypatch.setattr(raster, "_hidden_by_front", counting)
+    verts = variants.repeat(3, 1, 1)
+    cams = rig.cameras(verts)  # 60 views: enough back faces to take the culling path
+    with_cull = render(verts, head.faces, cams, soft_edges=0.0)
+    assert len(culled) == 1 and culled[0] > 0, "the default settings must take the culling path"
+    # No hierarchical-z test: every back face goes through the second pass.
+    without = render(verts, head.faces, cams, soft_edges=0.0, raster_settings=RasterSettings(hiz_tiles=()))
+    assert culled[1] == 0
     assert torch.equal(with_cull.face_id, without.face_id)
+    # One pass over all faces, front and back together.
+    one_pass = rasterize(verts, head.faces, cams, settings=RasterSettings(hiz_min_back=10**9))
+    assert len(culled) == 2 and torch.equal(one_pass.face_id, with_cull.face_id)
+    assert RasterSettings() == RasterSettings(hiz_tiles=(8, 32), hiz_min_back=10_000)
+    for bad in ({"hiz_tiles": (8, 12)}, {"hiz_tiles": (32, 8)}, {"hiz_min_back": -1}):
+        with pytest.raises(ValueError, match="RasterSettings"):
+            RasterSettings(**bad)
+
+
+def test_topology_is_kept_by_the_caller_not_a_global_cache(head, variants, monkeypatch):
+    import sys
+
+    names = ("lego.render", *(f"lego.render.{m}" for m in
+                              ("cameras", "raster", "interpolate", "shade", "silhouette", "pipeline", "rig")))
+    for name in names:
+        caches = [k for k, v in vars(sys.modules[name]).items() if isinstance(v, dict) and not k.startswith("__")]
+        assert caches == [], f"{name} holds module-level dicts {caches}"
+    silhouette = sys.modules["lego.render.silhouette"]
+    computed = []
+    real = silhouette._face_adjacency
+    monkeypatch.setattr(silhouette, "_face_adjacency", lambda faces: computed.append(1) or real(faces))
+
+    rig = HierarchicalRig.default(head, image_size=48, jitter=None)
+    cams = rig.cameras(variants)[:, :2]
+    topo = MeshTopology(head.faces)
+    assert computed == [], "adjacency is computed lazily"
+    a = render(variants, head.faces, cams, topology=topo)
+    b = render(variants, head.faces, cams, topology=topo)
+    assert len(computed) == 1, "one topology object: adjacency computed once for two renders"
+    render(variants, head.faces, cams, soft_edges=0.0, topology=topo)  # hard edges need no adjacency
+    fresh = render(variants, head.faces, cams)  # no topology given: render builds a new one
+    assert len(computed) == 2
+    assert torch.equal(a.image, b.image) and torch.equal(a.image, fresh.image) and torch.equal(a.mask, fresh.mask)
+    # The rig keeps one topology per face list across calls.
+    rig.render(variants, head.faces)
+    rig.render(variants, head.faces)
+    assert len(computed) == 3
+    # An equal copy of the faces is accepted; other faces, or the same tensor edited in place, are not.
+    render(variants, head.faces.clone(), cams, topology=topo)
+    with pytest.raises(ValueError, match="topology was built for other faces"):
+        render(variants, head.faces.flip(1), cams, topology=topo)
+    faces = head.faces.clone()
+    mine = MeshTopology(faces)
+    assert mine.matches(faces)
+    faces[0] = faces[0].flip(0)
+    assert not mine.matches(faces)
+    assert len(computed) == 3
 
 
 # --------------------------------------------------------------------------- pyrender agreement
@@ -256,7 +368,7 @@ def test_matches_pyrender_all_rig_views(gl, head, variants, rig):
 
 def _neck_view(head, size: int = 96) -> Cameras:
     """A camera below the head looking up into the open neck."""
-    adj = _face_adjacency(head.faces)
+    adj = MeshTopology(head.faces).adjacency
     rim = torch.unique(head.faces[(adj < 0).any(1)].reshape(-1))  # vertices on boundary edges
     centre = head.v_template[rim].mean(0)
     eye = centre + torch.tensor([0.0, -0.45, 0.02])
@@ -420,16 +532,17 @@ def test_rig_layout(head, monkeypatch):
     assert [v.level for v in rig.views].count("close") == 4
     single = HierarchicalRig.single_view(head, image_size=64)
     assert single.n_views == 1 and single.view_names == ["wide_front"]
-    import lego.render as R
+    import sys
 
+    raster = sys.modules["lego.render.raster"]
     calls = []
-    real = R._visibility
+    real = raster.visibility
 
-    def counting(*args, **kwargs):
-        calls.append(args[0].shape[0])  # number of (mesh, view) pairs rasterized at once
-        return real(*args, **kwargs)
+    def counting(screen, *args, **kwargs):
+        calls.append(screen[0].shape[0])  # number of (mesh, view) pairs rasterized at once
+        return real(screen, *args, **kwargs)
 
-    monkeypatch.setattr(R, "_visibility", counting)
+    monkeypatch.setattr(raster, "visibility", counting)
     imgs = rig.render(head.v_template[None].repeat(2, 1, 1), head.faces)
     assert imgs.shape == (2, 10, 128, 128, 3)
     assert calls == [20], "all B x V views go through one rasterization"
