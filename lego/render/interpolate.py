@@ -39,12 +39,7 @@ class _AffineEval(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, tab: Tensor, index: Tensor, dx: Tensor, dy: Tensor) -> Tensor:
-        n_rows = tab.shape[0] // 3
-        out = torch.empty(n_rows, index.numel(), dtype=tab.dtype, device=tab.device)
-        for r in range(n_rows):
-            c0, c1, c2 = (tab[3 * r + k].index_select(0, index) for k in range(3))
-            torch.addcmul(c2, c0, dx, out=out[r])
-            out[r].addcmul_(c1, dy)
+        out = _affine_rows(tab, index, dx, dy)
         ctx.save_for_backward(index, dx, dy)
         ctx.n_faces = tab.shape[1]
         return out

@@ -142,8 +142,8 @@ class Fragments:
                 f"{self.pixels.numel()} covered pixels, {self.n_faces} faces)")
 
 
-def _check_faces(faces: Any, n_verts: int, device: torch.device) -> Tensor:
-    """``(F, 3)`` long on ``device``, every index in ``[0, n_verts)`` (one device sync)."""
+def _face_tensor(faces: Any) -> Tensor:
+    """``faces`` as an ``(F, 3)`` integer tensor with ``F >= 1``, or ``ValueError`` (indices not checked)."""
     if not isinstance(faces, Tensor):
         try:
             faces = torch.as_tensor(faces)
@@ -153,7 +153,12 @@ def _check_faces(faces: Any, n_verts: int, device: torch.device) -> Tensor:
         raise ValueError(f"faces must have shape (F, 3) with F >= 1, got {tuple(faces.shape)}")
     if faces.is_floating_point() or faces.is_complex() or faces.dtype == torch.bool:
         raise ValueError(f"faces must be integer vertex indices, got dtype {faces.dtype}")
-    faces = faces.to(device=device, dtype=torch.long)
+    return faces
+
+
+def _check_faces(faces: Any, n_verts: int, device: torch.device) -> Tensor:
+    """``(F, 3)`` long on ``device``, every index in ``[0, n_verts)`` (one device sync)."""
+    faces = _face_tensor(faces).to(device=device, dtype=torch.long)
     lo, hi = int(faces.min()), int(faces.max())
     if lo < 0 or hi >= n_verts:
         raise ValueError(f"faces index vertices outside [0, {n_verts}): range {lo}..{hi}")

@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from .interpolate import _FaceTables
-from .raster import Fragments, _pixel_coords
+from .raster import Fragments, _face_tensor, _pixel_coords
 
 __all__ = ["MeshTopology"]
 
@@ -45,15 +45,7 @@ class MeshTopology:
 
     def __init__(self, faces: Tensor | Any) -> None:
         source = faces
-        if not isinstance(faces, Tensor):
-            try:
-                faces = torch.as_tensor(faces)
-            except Exception as exc:
-                raise ValueError(f"faces must be an (F, 3) integer tensor ({exc})") from exc
-        if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] == 0:
-            raise ValueError(f"faces must have shape (F, 3) with F >= 1, got {tuple(faces.shape)}")
-        if faces.is_floating_point() or faces.is_complex() or faces.dtype == torch.bool:
-            raise ValueError(f"faces must be integer vertex indices, got dtype {faces.dtype}")
+        faces = _face_tensor(faces)
         if int(faces.min()) < 0:
             raise ValueError("faces must be non-negative vertex indices")
         self._faces = faces.detach().to(torch.long, copy=True)
