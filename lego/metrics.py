@@ -49,7 +49,7 @@ def held_out_coefficients(model: MorphableModel, n: int = 32, seed: int = HELD_O
                           expression_std: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Fixed evaluation faces: ``(beta (n,S), psi (n,E))`` never drawn in training."""
     g = torch.Generator().manual_seed(seed)
-    return torch.randn(n, model.n_shape, generator=g), torch.randn(n, model.n_expr, generator=g) * expression_std
+    return model.sample_coefficients(n, expression_std=expression_std, generator=g)
 
 
 @torch.no_grad()
@@ -96,8 +96,7 @@ def stylization_errors(net: SurfaceDeformationNetwork, model: MorphableModel, st
     from lego.styles import apply_style
 
     g = torch.Generator().manual_seed(seed)
-    beta = torch.randn(n, model.n_shape, generator=g)
-    psi = torch.randn(n, model.n_expr, generator=g) * expression_std
+    beta, psi = model.sample_coefficients(n, expression_std=expression_std, generator=g)
     zero = torch.zeros_like(psi)
     rms = lambda d: float(d.square().sum(-1).mean().sqrt()) * 1000  # noqa: E731
     gt_neutral = apply_style(style, model, model(beta, zero))
