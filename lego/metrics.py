@@ -115,24 +115,14 @@ def stylization_errors(net: SurfaceDeformationNetwork, model: MorphableModel, st
     return out
 
 
-class ExemplarOffset(torch.nn.Module):
-    """The naive transfer: ``D_S(z) + (M_T - M_S)``, the exemplar's displacement added to every face.
+def __getattr__(name: str):
+    # PEP 562: ExemplarOffset moved to lego.baselines (with Deformation Transfer); resolved on
+    # first use so importing lego.metrics does not pull in scipy.sparse.
+    if name == "ExemplarOffset":
+        from lego.baselines import ExemplarOffset
 
-    A reference for ``stylization_errors`` (it has the ``encode`` / ``deform_template``
-    interface of a network); a learned D_T is measured against it and the untouched D_S.
-    """
-
-    def __init__(self, ds: SurfaceDeformationNetwork, exemplar) -> None:
-        super().__init__()
-        self.ds = ds
-        self.register_buffer("offset", (exemplar.target - exemplar.source).detach().clone())
-
-    def encode(self, shape: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
-        return self.ds.encode(shape, expression)
-
-    def deform_template(self, model: MorphableModel, z: torch.Tensor) -> torch.Tensor:
-        """``(B, Z) -> (B, N, 3)`` meters."""
-        return self.ds.deform_template(model, z) + self.offset.to(z.device)
+        return ExemplarOffset
+    raise AttributeError(f"module 'lego.metrics' has no attribute {name!r}")
 
 
 # =====================================================================================================

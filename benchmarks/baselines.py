@@ -1,0 +1,82 @@
+"""The baselines against the procedural ground truth: D_S, the copy, Deformation Transfer, the shipped D_T.
+
+For each style, on the 10 held-out identities of ``lego.metrics.stylization_errors``
+(neutral, and with random expressions), the vertex RMSE against
+style(FLAME(beta, psi)) as a fraction of the style's own displacement RMS
+(1.0 is what doing nothing costs), for:
+
+- D_S (no style): the untouched D_S(z);
+- copy M_T - M_S: ``lego.baselines.ExemplarOffset``, D_S(z) + (M_T - M_S);
+- Deformation Transfer: ``lego.baselines.DeformationTransferNetwork``, the
+  exemplar's per-triangle deformation gradients transferred onto D_S(z)
+  (Sumner & Popovic 2004; ``--area`` adds the area-weighted variant);
+- shipped D_T: ``data/synthetic/styles/dt_STYLE_tiny.pt`` (LeGO, fine-tuned).
+
+    python benchmarks/baselines.py [--styles goblin,elf] [--area] [--out FILE]
+
+About 40 seconds in all on 2 shared CPU cores (no training; Deformation Transfer
+factorizes one sparse 2289 x 2289 system per face, about 40 ms).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import torch
+
+from lego.baselines import DeformationTransferNetwork, ExemplarOffset
+from lego.checkpoints import load_network
+from lego.exemplar import load_exemplar
+from lego.finetune import finetuned_path, load_finetuned
+from lego.metrics import stylization_errors
+from lego.styles import STYLES
+from lego.synthetic import load_tiny_head
+from lego.utils import data_dir
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--styles", default=",".join(STYLES), help="comma-separated style names")
+    parser.add_argument("--area", action="store_true", help="also the area-weighted Deformation Transfer")
+    parser.add_argument("--out", default=None, help="also write the table as JSON here")
+    args = parser.parse_args()
+    model = load_tiny_head()
+    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    table: dict[str, dict[str, dict[str, float]]] = {}
+    for style in args.styles.split(","):
+        exemplar = load_exemplar(style)
+        methods: dict[str, torch.nn.Module] = {
+            "D_S (no style)": ds,
+            "copy M_T - M_S": ExemplarOffset(ds, exemplar),
+            "Deformation Transfer": DeformationTransferNetwork(ds, exemplar, model.faces),
+        }
+        if args.area:
+            methods["DT area-weighted"] = DeformationTransferNetwork(ds, exemplar, model.faces, weighting="area")
+        methods["shipped D_T"] = load_finetuned(finetuned_path(style), ds)[0]
+        rows = {}
+        for name, net in methods.items():
+            start = time.perf_counter()
+            errors = stylization_errors(net, model, style)
+            rows[name] = {**{k: round(v, 4) for k, v in errors.items()},
+                          "eval_seconds": round(time.perf_counter() - start, 2)}
+        table[style] = rows
+        print(f"\n{style}: style displacement {rows['D_S (no style)']['style_rms_mm']:.2f} mm RMS")
+        print(f"  {'':22s} {'neutral mm (frac)':>18s} {'expressive mm (frac)':>21s} {'eval s':>7s}")
+        for name, r in rows.items():
+            print(f"  {name:22s} {r['neutral_mm']:8.2f} ({r['neutral_frac']:5.2f})   "
+                  f"{r['expressive_mm']:8.2f} ({r['expressive_frac']:5.2f})   {r['eval_seconds']:7.2f}")
+    if len(table) > 1:
+        print("\nmean over styles (fraction of the style displacement, neutral / expressive):")
+        for name in next(iter(table.values())):
+            n = sum(t[name]["neutral_frac"] for t in table.values()) / len(table)
+            e = sum(t[name]["expressive_frac"] for t in table.values()) / len(table)
+            print(f"  {name:22s} {n:5.2f} / {e:5.2f}")
+    if args.out:
+        with open(args.out, "w") as fh:
+            json.dump(table, fh, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,159 @@
+"""Baselines: the copied offset and Deformation Transfer (exactness cases, procedural styles, bad input)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import lego.baselines
+import lego.metrics
+from lego.baselines import DeformationTransfer, DeformationTransferNetwork, ExemplarOffset
+from lego.checkpoints import load_network
+from lego.exemplar import load_exemplar
+from lego.styles import STYLES, apply_style
+from lego.utils import data_dir
+
+
+def rotation(axis_angle: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula: ``(3,) -> (3, 3)``."""
+    angle = np.linalg.norm(axis_angle)
+    k = np.cross(np.eye(3), axis_angle / angle)  # the cross-product matrix of the unit axis
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+@pytest.fixture(scope="module")
+def pair():
+    ex = load_exemplar("goblin")
+    return ex.source.double().numpy(), ex.target.double().numpy()
+
+
+@pytest.fixture(scope="module")
+def faces_unseen(head):
+    """Three unseen identities with expressions, ``(3, N, 3)`` float64 meters."""
+    beta, psi = head.sample_coefficients(3, generator=torch.Generator().manual_seed(99))
+    with torch.no_grad():
+        return head(beta, psi).double().numpy()
+
+
+@pytest.mark.parametrize("weighting", ["uniform", "area"])
+def test_transfer_onto_the_source_gives_the_target(head, pair, weighting):
+    source, target = pair
+    dt = DeformationTransfer(source, target, head.faces, weighting=weighting)
+    assert np.abs(dt.transfer(source) - target).max() < 1e-9
+    out = dt.transfer(torch.as_tensor(source))  # torch in, torch out, same dtype
+    assert isinstance(out, torch.Tensor) and out.dtype == torch.float64
+    assert float((out - torch.as_tensor(target)).abs().max()) < 1e-9
+
+
+def test_neutral_pair_changes_nothing(head, pair, faces_unseen):
+    source, _ = pair
+    dt = DeformationTransfer(source, source, head.faces)
+    assert np.abs(dt.gradients - np.eye(3)).max() < 1e-9
+    assert np.abs(dt.transfer(faces_unseen) - faces_unseen).max() < 1e-9
+    f32 = torch.as_tensor(faces_unseen, dtype=torch.float32)
+    out = dt.transfer(f32)
+    assert out.dtype == torch.float32 and out.shape == f32.shape
+    assert float((out - f32).abs().max()) < 1e-6
+
+
+def test_similarity_pair_transfers_exactly_that_similarity(head, pair, faces_unseen):
+    source, _ = pair
+    r, s, t = rotation(np.array([0.3, -0.2, 0.5])), 1.3, np.array([0.01, -0.02, 0.03])
+    target = s * source @ r.T + t
+    dt = DeformationTransfer(source, target, head.faces)
+    assert np.abs(dt.gradients - s * r).max() < 1e-9  # the fourth vertex scales like an edge
+    face = faces_unseen[0]
+    centre = face.mean(0)
+    # Translation convention: the centroid moves by the exemplar's mean displacement.
+    expected = s * (face - centre) @ r.T + centre + (target - source).mean(0)
+    assert np.abs(dt.transfer(face) - expected).max() < 1e-9
+
+
+def test_procedural_styles_transfer_sanely_onto_unseen_faces(head):
+    beta, psi = head.sample_coefficients(6, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        faces = head(beta, psi)
+
+    def rms(d: torch.Tensor) -> torch.Tensor:  # (B, N, 3) -> (B,) per face
+        return d.double().square().sum(-1).mean(-1).sqrt()
+
+    for style in STYLES:
+        ex = load_exemplar(style)
+        out = DeformationTransfer(ex.source, ex.target, head.faces).transfer(faces)
+        truth = apply_style(style, head, faces)
+        assert torch.isfinite(out).all()
+        err, size = rms(out - truth), rms(truth - faces)
+        # Measured: 0.13 (alien) to 0.31 (ogre) pooled, at most 0.42 on one face.
+        assert float(err.square().mean().sqrt() / size.square().mean().sqrt()) < 0.5, style
+        assert bool((err < size).all()), style  # better than doing nothing on every face
+
+
+def test_components_and_unused_vertices_each_keep_their_own_translation():
+    tet = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])
+    faces = np.concatenate([tet, tet + 4])  # two tetrahedra; vertex 8 is in no triangle
+    rng = np.random.default_rng(0)
+    source = rng.normal(size=(9, 3))
+    shift = np.array([[1.0, 0, 0]] * 4 + [[0, 2.0, 0]] * 4 + [[0, 0, 3.0]])
+    dt = DeformationTransfer(source, source + shift, faces)
+    assert dt.n_components == 3
+    face = source + 0.1 * rng.normal(size=(9, 3))
+    assert np.abs(dt.transfer(face) - (face + shift)).max() < 1e-9
+
+
+def test_factorization_is_cached_per_face(head, pair, faces_unseen):
+    source, target = pair
+    dt = DeformationTransfer(source, target, head.faces, cache_size=1)
+    first = dt.transfer(faces_unseen[0])
+    lu = next(iter(dt._cache.values()))[0]
+    assert np.array_equal(dt.transfer(faces_unseen[0]), first) and next(iter(dt._cache.values()))[0] is lu
+    dt.transfer(faces_unseen[1])
+    assert len(dt._cache) == 1 and next(iter(dt._cache.values()))[0] is not lu
+    uncached = DeformationTransfer(source, target, head.faces, cache_size=0)
+    assert np.abs(uncached.transfer(faces_unseen[0]) - first).max() < 1e-12 and not uncached._cache
+
+
+def test_bad_input_is_refused(head, pair):
+    source, target = pair
+    faces = head.faces.numpy()
+    with pytest.raises(ValueError, match="2289 vs 2288 vertices"):
+        DeformationTransfer(source, target[:-1], faces)
+    with pytest.raises(ValueError, match="outside"):
+        DeformationTransfer(source, target, np.concatenate([faces, [[0, 1, len(source)]]]))
+    with pytest.raises(ValueError, match="outside"):
+        DeformationTransfer(source, target, np.concatenate([faces, [[0, 1, -1]]]))
+    with pytest.raises(ValueError, match="integer"):
+        DeformationTransfer(source, target, faces.astype(np.float32))
+    collapsed = faces.copy()
+    collapsed[[7, 40]] = collapsed[[7, 40], :1]  # two triangles on one vertex: zero area
+    with pytest.raises(ValueError, match="2 degenerate .* face 7"):
+        DeformationTransfer(source, target, collapsed)
+    nan = source.copy()
+    nan[5, 1] = np.nan
+    with pytest.raises(ValueError, match=r"source has 1 NaN or infinite coordinates, the first at index \(5, 1\)"):
+        DeformationTransfer(nan, target, faces)
+    dt = DeformationTransfer(source, target, faces)
+    with pytest.raises(ValueError, match="NaN"):
+        dt.transfer(nan)
+    with pytest.raises(ValueError, match="topology"):
+        dt.transfer(source[:-1])
+    flat = source.copy()
+    flat[faces[3]] = flat[faces[3, 0]]  # a face with all three corners at one point
+    with pytest.raises(ValueError, match=r"face_verts\[1\] has \d+ degenerate"):
+        dt.transfer(np.stack([source, flat]))
+
+
+def test_network_baselines(head):
+    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    ex = load_exemplar("elf")
+    assert lego.metrics.ExemplarOffset is lego.baselines.ExemplarOffset  # the old import still works
+    beta, psi = head.sample_coefficients(2, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        z = ds.encode(beta, psi)
+        base = ds.deform_template(head, z)
+        copy = ExemplarOffset(ds, ex).deform_template(head, z)
+        dt = DeformationTransferNetwork(ds, ex, head.faces).deform_template(head, z)
+    assert torch.allclose(copy, base + ex.target - ex.source)
+    assert dt.shape == base.shape and dt.dtype == base.dtype and torch.isfinite(dt).all()
+    expected = DeformationTransfer(ex.source, ex.target, head.faces).transfer(base)
+    assert torch.equal(dt, expected)
