@@ -188,6 +188,7 @@ def test_interrupt_in_the_library_checkpoints_and_resumes_bit_identically(head, 
             os.kill(os.getpid(), signal.SIGINT)
 
     monkeypatch.setattr(P, "_pretrain_step", step_then_ctrl_c)
+    handler_before = signal.getsignal(signal.SIGINT)
     net = SurfaceDeformationNetwork.for_model(head, seed=1)
     with pytest.raises(TrainingInterrupted) as stop:
         P.pretrain(head, net, cfg, checkpoint_path=tmp_path / "ds.pt", progress=False)
@@ -197,7 +198,7 @@ def test_interrupt_in_the_library_checkpoints_and_resumes_bit_identically(head, 
     P.pretrain(head, resumed, cfg, checkpoint_path=tmp_path / "ds.pt", resume=True, progress=False)
     for key, value in straight.state_dict().items():
         assert torch.equal(value, resumed.state_dict()[key]), key
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    assert signal.getsignal(signal.SIGINT) is handler_before  # whatever was installed is put back
 
 
 # ------------------------------------------------------------------ 7. silent wrong results
