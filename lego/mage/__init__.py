@@ -35,6 +35,7 @@ from lego.mage.layers import (
     tangent_gradients,
     xyz_features,
 )
+from lego.mage.model import MAGE, MAGEConfig
 from lego.mage.operators import (
     CLOUD_NEIGHBORS,
     OPERATOR_VERSION,
@@ -46,6 +47,7 @@ from lego.mage.operators import (
     surface_operators,
     tangent_frames,
 )
+from lego.mage.train import MAGE_REMESH_KINDS, MAGETrainConfig, Topology, evaluate_mage, topology_pool, train_mage
 
 __all__ = [
     "SurfaceOperators", "TorchOperators", "surface_operators", "operator_key", "tangent_frames",
@@ -53,4 +55,6 @@ __all__ = [
     "spectral_diffusion", "implicit_diffusion", "tangent_gradients", "LearnedTimeDiffusion",
     "SpatialGradientFeatures", "MiniMLP", "DiffusionNetBlock", "DiffusionNetConfig", "DiffusionNet",
     "area_weighted_mean", "xyz_features", "heat_kernel_signature", "hks_times", "DIFFUSION_METHODS",
+    "MAGEConfig", "MAGE", "MAGETrainConfig", "Topology", "topology_pool", "train_mage", "evaluate_mage",
+    "MAGE_REMESH_KINDS",
 ]
