@@ -188,17 +188,21 @@ def test_interrupt_in_the_library_checkpoints_and_resumes_bit_identically(head, 
             os.kill(os.getpid(), signal.SIGINT)
 
     monkeypatch.setattr(P, "_pretrain_step", step_then_ctrl_c)
-    handler_before = signal.getsignal(signal.SIGINT)
+    # A background job (CI) may start with SIGINT ignored, which training respects: act like a terminal.
+    handler_before = signal.signal(signal.SIGINT, signal.default_int_handler)
     net = SurfaceDeformationNetwork.for_model(head, seed=1)
-    with pytest.raises(TrainingInterrupted) as stop:
-        P.pretrain(head, net, cfg, checkpoint_path=tmp_path / "ds.pt", progress=False)
+    try:
+        with pytest.raises(TrainingInterrupted) as stop:
+            P.pretrain(head, net, cfg, checkpoint_path=tmp_path / "ds.pt", progress=False)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back after training
+    finally:
+        signal.signal(signal.SIGINT, handler_before)
     assert stop.value.step == 3 and stop.value.checkpoint == tmp_path / "ds.pt"
     monkeypatch.setattr(P, "_pretrain_step", real_step)
     resumed = SurfaceDeformationNetwork.for_model(head, seed=5)
     P.pretrain(head, resumed, cfg, checkpoint_path=tmp_path / "ds.pt", resume=True, progress=False)
     for key, value in straight.state_dict().items():
         assert torch.equal(value, resumed.state_dict()[key]), key
-    assert signal.getsignal(signal.SIGINT) is handler_before  # whatever was installed is put back
 
 
 # ------------------------------------------------------------------ 7. silent wrong results
@@ -298,3 +302,19 @@ def test_resume_refuses_a_file_without_pretraining_state(tmp_path, capsys):
     before = _digest(copy)
     assert main(["pretrain", "--steps", "2", "--resume", "--out", str(copy)]) == 2
     assert "no pretraining state" in capsys.readouterr().err and _digest(copy) == before
+
+
+def test_an_ignored_sigint_stays_ignored(head):
+    # nohup / a background job: Ctrl-C is not meant for this process, so training must not react to it.
+    from lego.utils import deferred_interrupts
+
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with deferred_interrupts() as stop_requested:
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+            assert not stop_requested()
+            assert signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL  # SIGTERM still saves
+    finally:
+        signal.signal(signal.SIGINT, before)
