@@ -34,6 +34,7 @@ from lego.metrics import stylization_errors
 from lego.styles import STYLES
 from lego.synthetic import load_tiny_head
 from lego.utils import data_dir
+from style_tables import print_mean_over_styles  # benchmarks/style_tables.py, beside this script
 
 
 def main() -> None:
@@ -67,12 +68,7 @@ def main() -> None:
         for name, r in rows.items():
             print(f"  {name:22s} {r['neutral_mm']:8.2f} ({r['neutral_frac']:5.2f})   "
                   f"{r['expressive_mm']:8.2f} ({r['expressive_frac']:5.2f})   {r['eval_seconds']:7.2f}")
-    if len(table) > 1:
-        print("\nmean over styles (fraction of the style displacement, neutral / expressive):")
-        for name in next(iter(table.values())):
-            n = sum(t[name]["neutral_frac"] for t in table.values()) / len(table)
-            e = sum(t[name]["expressive_frac"] for t in table.values()) / len(table)
-            print(f"  {name:22s} {n:5.2f} / {e:5.2f}")
+    print_mean_over_styles(table, width=22)
     if args.out:
         with open(args.out, "w") as fh:
             json.dump(table, fh, indent=2)

@@ -24,8 +24,6 @@ import argparse
 import json
 import time
 
-import torch
-
 from lego import seed_everything
 from lego.checkpoints import load_network
 from lego.encoders import load_tiny_encoder
@@ -37,6 +35,7 @@ from lego.render import HierarchicalRig
 from lego.styles import STYLES
 from lego.synthetic import load_tiny_head
 from lego.utils import data_dir
+from style_tables import print_mean_over_styles  # benchmarks/style_tables.py, beside this script
 
 
 def row(errors: dict[str, float], seconds: float | None = None) -> dict[str, float]:
@@ -83,12 +82,7 @@ def main() -> None:
         for name, r in rows.items():
             print(f"  {name:18s} {r['neutral_mm']:8.2f} ({r['neutral_frac']:5.2f})   "
                   f"{r['expressive_mm']:8.2f} ({r['expressive_frac']:5.2f})   {r['expression_frac']:13.2f}")
-    if len(table) > 1:
-        print("\nmean over styles (fraction of the style displacement, neutral / expressive):")
-        for name in next(iter(table.values())):
-            n = sum(t[name]["neutral_frac"] for t in table.values()) / len(table)
-            e = sum(t[name]["expressive_frac"] for t in table.values()) / len(table)
-            print(f"  {name:18s} {n:5.2f} / {e:5.2f}")
+    print_mean_over_styles(table, width=18)
     if args.out:
         with open(args.out, "w") as fh:
             json.dump({"steps": args.steps or FinetuneConfig.preset("tiny").steps, "image_size": args.image_size,

@@ -86,8 +86,20 @@ _GRAD_REG = 1e-6
 # --------------------------------------------------------------------------
 
 
+class _Sized:
+    """``n_verts`` and ``k`` of an operator set with ``mass (N,)`` and ``evals (k,)``."""
+
+    @property
+    def n_verts(self) -> int:
+        return int(self.mass.shape[0])
+
+    @property
+    def k(self) -> int:
+        return int(self.evals.shape[0])
+
+
 @dataclass(frozen=True)
-class SurfaceOperators:
+class SurfaceOperators(_Sized):
     """The geometry-only operators of one surface (numpy / scipy, float64).
 
     Attributes:
@@ -112,14 +124,6 @@ class SurfaceOperators:
     grad_y: sp.csr_matrix
     frames: np.ndarray
     key: str
-
-    @property
-    def n_verts(self) -> int:
-        return int(self.mass.shape[0])
-
-    @property
-    def k(self) -> int:
-        return int(self.evals.shape[0])
 
     @property
     def nbytes(self) -> int:
@@ -150,7 +154,7 @@ def _torch_csr(m: sp.csr_matrix, dtype: torch.dtype, device: torch.device | str 
 
 
 @dataclass(frozen=True)
-class TorchOperators:
+class TorchOperators(_Sized):
     """:class:`SurfaceOperators` as torch tensors on one device, what the layers take.
 
     ``mass (N,)``, ``evals (k,)``, ``evecs (N, k)`` and ``frames (N, 3, 3)`` as
@@ -168,14 +172,6 @@ class TorchOperators:
     grad: torch.Tensor
     grad_t: torch.Tensor
     frames: torch.Tensor
-
-    @property
-    def n_verts(self) -> int:
-        return int(self.mass.shape[0])
-
-    @property
-    def k(self) -> int:
-        return int(self.evals.shape[0])
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> TorchOperators:
         """The same operators on another device and/or float dtype."""
