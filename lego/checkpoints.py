@@ -60,6 +60,7 @@ KINDS: dict[str, tuple[str, str]] = {
     "D_S": ("a D_S surface deformation network", "lego.checkpoints.load_network"),
     "D_T": ("a fine-tuned D_T", "lego.finetune.load_finetuned with its D_S"),
     "tiny_encoder": ("a tiny image encoder", "lego.encoders.TinyImageEncoder.load"),
+    "MAGE": ("a MAGE mesh encoder", "lego.mage.load_mage"),
 }
 # The kinds read_checkpoint / load_network serve: they hold a frame and a NetConfig.
 _SURFACE_KINDS = ("D_S", "D_T")

@@ -6,6 +6,7 @@
     lego train-encoder              train the tiny image encoder (data/synthetic/tiny_encoder.pt)
     lego finetune --style NAME | --exemplar IDENTITY.obj STYLE.obj
                                     one-shot fine-tuning of D_S into D_T
+    lego train-mage                 train MAGE, the any-topology encoder (data/synthetic/mage_tiny.pt)
 
 Every command checks its inputs and that its output can be written before any
 work, never replaces an existing output without ``--force`` (``--resume`` for
@@ -52,6 +53,15 @@ def _run_train_encoder(args: argparse.Namespace) -> None:
 
     report = run_encoder_training(args.out, args.steps, args.seed, force=args.force)
     print(f"wrote {report['path']} in {report['seconds']} s")
+
+
+def _run_train_mage(args: argparse.Namespace) -> None:
+    from lego.mage.train import run_mage_training
+
+    report = run_mage_training(args.out, args.steps, args.seed, force=args.force, ds_path=args.ds,
+                               warm_start=args.warm_start)
+    print(f"wrote {report['path']} in {report['seconds']} s; held-out L_enc {report['held_out_l_enc']:.4f} "
+          f"(ridge warm start alone {report['warm_start_l_enc']:.4f} on its own faces)")
 
 
 def _run_finetune(args: argparse.Namespace) -> None:
@@ -110,6 +120,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="weights path (default data/synthetic/tiny_encoder.pt)")
     p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(func=_run_train_encoder)
+    p = sub.add_parser("train-mage", help="train MAGE, the encoder from a face in any topology to D_S's latent")
+    p.add_argument("--steps", type=int, default=None, help="override the tiny preset's number of steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None, help="weights path (default data/synthetic/mage_tiny.pt)")
+    p.add_argument("--warm-start", type=int, default=None, metavar="N",
+                   help="faces for the ridge warm start of the projection head (default: the preset's 512)")
+    p.add_argument("--ds", type=Path, default=None, help="the D_S checkpoint (default data/synthetic/ds_tiny.pt)")
+    p.add_argument("--force", action="store_true", help=force_help)
+    p.set_defaults(func=_run_train_mage)
     p = sub.add_parser("finetune", help="one-shot fine-tuning of D_S into a style (D_T)")
     p.add_argument("--model", default="tiny", help=model_help + "; with a FLAME model give --ds and --exemplar")
     p.add_argument("--style", default=None, help="a procedural style: cartoon, goblin, ogre, alien, elf")

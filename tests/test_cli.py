@@ -129,3 +129,18 @@ def test_finetune_command_with_a_local_clip(tiny_clip, tmp_path, capsys):
     assert "need --clip-model" in capsys.readouterr().err
     assert main(args + ["--clip-model", name, "--clip-weights", str(tmp_path / "missing.pt")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_train_mage_command_writes_a_loadable_mage(tmp_path, capsys):
+    out = tmp_path / "mage.pt"
+    assert main(["train-mage", "--steps", "2", "--warm-start", "40", "--out", str(out)]) == 0
+    assert "held-out L_enc" in capsys.readouterr().out
+    from lego.mage import load_mage
+
+    mage = load_mage(out)
+    assert mage.extra["train_config"]["steps"] == 2 and len(mage.extra["history"]["loss"]) == 2
+    # An existing output is kept unless --force; a bad count is refused before any work.
+    assert main(["train-mage", "--steps", "2", "--out", str(out)]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert main(["train-mage", "--steps", "0", "--out", str(tmp_path / "other.pt")]) == 2
+    assert not (tmp_path / "other.pt").exists()

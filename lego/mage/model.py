@@ -33,7 +33,6 @@ from lego.mage.layers import (
     MiniMLP,
     area_weighted_mean,
     heat_kernel_signature,
-    xyz_features,
 )
 from lego.mage.operators import TorchOperators, surface_operators
 
@@ -57,6 +56,26 @@ class MAGEConfig:
             many template radii from the template's centroid.
         max_scale_ratio: refuse inputs whose RMS radius is more than this factor
             above or below the template's.
+        template_offset: append each point's signed distance to the template
+            along the nearest template vertex's normal, in units of
+            ``offset_scale`` meters. Faces differ from the template by
+            millimetres on a head of ~0.1 m radius, so the xyz inputs alone
+            bury the identity in the template's shape; the offset is the
+            identity itself, read in any topology.
+        anchor_channels: append the template Laplacian's first eigenvectors
+            (after the constant one), read at each point's nearest template
+            vertex and scaled to unit RMS: smooth "where on the head am I"
+            coordinates, the same for any topology of the same head (needs
+            ``template_offset``; 0: none).
+        projection: add a linear head on the projection features (the
+            area-weighted mean of the template offset times ``[1, anchors]``),
+            a topology-free linear read-out that :func:`~lego.mage.train.train_mage`
+            warm-starts by ridge regression; the DiffusionNets learn the rest.
+        pooling: ``"mean"``: the area-weighted mean of each branch's per-point
+            features (the paper's global pooling); ``"bilinear"``: each branch
+            outputs two halves ``a, b`` and pools ``mean(a * b)``, so a feature
+            can be "offset here times where here is", the surface integral
+            ``int d(x) phi(x) dA`` that a morphable model's coefficients are.
     """
 
     net: DiffusionNetConfig = field(default_factory=DiffusionNetConfig.tiny)
@@ -67,6 +86,11 @@ class MAGEConfig:
     hks_range: tuple[float, float] = (0.01, 0.3)
     max_centroid_offset: float = 1.5
     max_scale_ratio: float = 4.0
+    template_offset: bool = True
+    offset_scale: float = 0.005
+    pooling: str = "bilinear"
+    anchor_channels: int = 64
+    projection: bool = True
 
     def __post_init__(self) -> None:
         for name in ("feature_dim",):
@@ -81,8 +105,21 @@ class MAGEConfig:
         if not self.max_scale_ratio > 1 or not self.max_centroid_offset > 0:
             raise ValueError("MAGEConfig.max_scale_ratio must be > 1 and max_centroid_offset > 0")
         # The branches' sizes follow from the inputs and feature_dim, whatever the given net says.
-        object.__setattr__(self, "net", replace(self.net, in_channels=3 + self.hks_count,
-                                                out_channels=self.feature_dim))
+        if isinstance(self.anchor_channels, bool) or not isinstance(self.anchor_channels, int) \
+                or self.anchor_channels < 0 or (self.anchor_channels and not self.template_offset):
+            raise ValueError(f"MAGEConfig.anchor_channels must be an integer >= 0 (and > 0 only with "
+                             f"template_offset), got {self.anchor_channels!r}")
+        if self.pooling not in ("mean", "bilinear"):
+            raise ValueError(f"MAGEConfig.pooling must be 'mean' or 'bilinear', got {self.pooling!r}")
+        if not self.offset_scale > 0:
+            raise ValueError(f"MAGEConfig.offset_scale must be > 0 meters, got {self.offset_scale!r}")
+        width = self.feature_dim * (2 if self.pooling == "bilinear" else 1)
+        object.__setattr__(self, "net", replace(self.net, in_channels=self.in_channels, out_channels=width))
+
+    @property
+    def in_channels(self) -> int:
+        """Per-point input channels: xyz, the template offset (if on), HKS."""
+        return 3 + int(self.template_offset) + self.anchor_channels + self.hks_count
 
     @property
     def k(self) -> int:
@@ -125,7 +162,9 @@ class MAGE(nn.Module):
     Use :meth:`for_network` to size it from a D_S and its morphable model.
     """
 
-    def __init__(self, config: MAGEConfig, z_shape: int, z_expr: int, centre: Tensor, radius: float) -> None:
+    def __init__(self, config: MAGEConfig, z_shape: int, z_expr: int, centre: Tensor, radius: float,
+                 template_verts: Tensor | None = None, template_faces: Tensor | None = None,
+                 template_anchors: Tensor | None = None) -> None:
         super().__init__()
         if not (radius > 0 and math.isfinite(radius)):
             raise ValueError(f"MAGE: radius must be a positive number of meters, got {radius}")
@@ -138,7 +177,35 @@ class MAGE(nn.Module):
         self.mapper = MiniMLP([2 * c.feature_dim, *c.mapper_hidden, self.z_dim])
         self.register_buffer("centre", torch.as_tensor(centre, dtype=torch.float32).reshape(3).clone())
         self.register_buffer("radius", torch.tensor(float(radius)))
-
+        # The mapper predicts z standardized per dimension: D_S's latents of random faces span
+        # very different ranges per dimension, and a unit-scale output trains far faster.
+        self.register_buffer("z_mean", torch.zeros(self.z_dim))
+        self.register_buffer("z_std", torch.ones(self.z_dim))
+        if config.template_offset:
+            if template_verts is None or template_faces is None:
+                raise ValueError("MAGE: template_offset needs the template's vertices and faces")
+            self.register_buffer("template_verts", torch.as_tensor(template_verts, dtype=torch.float32)
+                                 .reshape(-1, 3).clone())
+            faces = torch.as_tensor(template_faces).reshape(-1, 3)
+            if faces.numel() and not faces.is_meta and int(faces.max()) >= 2 ** 24:
+                raise ValueError("MAGE: the template has too many vertices to store its faces exactly")
+            # Stored as float (checkpoints hold floating-point tensors); exact below 2^24.
+            self.register_buffer("template_faces", faces.to(torch.float32).clone())
+            n = self.template_verts.shape[0]
+            anchors = (torch.zeros(n, config.anchor_channels) if template_anchors is None
+                       else torch.as_tensor(template_anchors, dtype=torch.float32))
+            if anchors.shape != (n, config.anchor_channels):
+                raise ValueError(f"MAGE: template_anchors must be ({n}, {config.anchor_channels}), "
+                                 f"got {tuple(anchors.shape)}")
+            self.register_buffer("template_anchors", anchors.clone())
+        if config.template_offset and config.projection:
+            # Starts at zero: the DiffusionNet branches alone, until a warm start fits it.
+            self.projection = nn.Linear(config.anchor_channels + 1, self.z_dim)
+            nn.init.zeros_(self.projection.weight)
+            nn.init.zeros_(self.projection.bias)
+            # ... and the branches start silent too, so a warm start is the whole first estimate.
+            nn.init.zeros_(self.mapper[-1].weight)
+            nn.init.zeros_(self.mapper[-1].bias)
     @property
     def z_dim(self) -> int:
         return self.z_shape + self.z_expr
@@ -154,27 +221,89 @@ class MAGE(nn.Module):
         radius = float(area_weighted_mean((v - centre).square().sum(-1, keepdim=True), mass).sqrt())
         with torch.random.fork_rng(devices=[]):  # a reproducible init that leaves the caller's RNG alone
             torch.manual_seed(seed)
-            return cls(config or MAGEConfig.tiny(), ds.cfg.z_shape, ds.cfg.z_expr, centre, radius)
+            config = config or MAGEConfig.tiny()
+            tv = model.v_template.detach().float().cpu()
+            anchors = None
+            if config.anchor_channels:
+                t_ops = surface_operators(v.numpy(), model.faces.cpu().numpy(), k=config.anchor_channels + 1)
+                # Drop the constant eigenvector; unit RMS per channel.
+                anchors = torch.tensor(t_ops.evecs[:, 1:], dtype=torch.float32)
+                anchors = anchors / anchors.square().mean(0, keepdim=True).sqrt()
+            mage = cls(config, ds.cfg.z_shape, ds.cfg.z_expr, centre, radius, tv, model.faces.cpu(), anchors)
+            g = torch.Generator().manual_seed(seed)
+            beta, psi = model.sample_coefficients(1024, generator=g)
+            device = next(ds.parameters()).device
+            with torch.no_grad():
+                z = ds.encode(beta.to(device), psi.to(device)).cpu()
+            mage.z_mean.copy_(z.mean(0))
+            mage.z_std.copy_(z.std(0).clamp_min(1e-6))
+            return mage
 
     def split(self, z: Tensor) -> tuple[Tensor, Tensor]:
         """``z (..., Z) -> (z_s, z_e)``."""
         return z[..., : self.z_shape], z[..., self.z_shape:]
 
     # -- inputs ---------------------------------------------------------------------------
-    def input_features(self, verts: Tensor, ops: TorchOperators) -> Tensor:
-        """``(N, 3 + hks_count)``: centred xyz in template radii, then ``4 pi t HKS(x, t)`` (about 1).
+    def input_features(self, verts: Tensor, ops: TorchOperators) -> tuple[Tensor, Tensor | None]:
+        """Per-point inputs ``(N, in_channels)`` and the projection features ``(anchor_channels + 1,)`` or None.
 
-        ``verts`` ``(N, 3)`` meters, on the operators' device and dtype.
+        Per point: xyz in the head's frame, in template radii; the signed
+        distance to the template surface in ``offset_scale`` units; the template
+        anchors at the closest template point; ``4 pi t HKS(x, t)`` (about 1).
+        The projection features are the area-weighted means of the offset
+        times ``[1, anchors]``: a fixed, topology-free summary that the linear
+        projection head reads. ``verts`` ``(N, 3)`` meters, on the operators'
+        device and dtype.
         """
         r = self.radius.to(ops.mass)
-        parts = [xyz_features(verts, ops.mass) / r]
+        # The head's frame, not the input's own centroid: a face-mask crop keeps its place.
+        parts = [(verts - self.centre.to(verts)) / r]
+        projection = None
+        if self.config.template_offset:
+            offsets, anchors = self.template_offsets(verts)
+            offsets = offsets / self.config.offset_scale
+            parts += [offsets, anchors]
+            if self.config.projection:
+                projection = self._project(offsets, anchors, ops.mass)
         if self.config.hks_count:
             lo, hi = self.config.hks_range
             times = torch.logspace(math.log10(lo), math.log10(hi), self.config.hks_count,
                                    dtype=ops.mass.dtype, device=ops.mass.device) * r.square()
             # 4 pi t HKS -> 1 as t -> 0 on any smooth surface: unit-free inputs.
             parts.append(4 * math.pi * times * heat_kernel_signature(ops.evals, ops.evecs, times))
-        return torch.cat(parts, dim=-1)
+        return torch.cat(parts, dim=-1), projection
+
+    @staticmethod
+    def _project(offsets: Tensor, anchors: Tensor, mass: Tensor) -> Tensor:
+        w = (mass / mass.sum()).to(offsets)
+        return (w[:, None] * offsets * torch.cat([torch.ones_like(offsets), anchors], -1)).sum(0)
+
+    def projection_features(self, verts: Tensor, mass: Tensor) -> Tensor:
+        """``(anchor_channels + 1,)``: the projection features of ``verts (N, 3)`` with lumped ``mass (N,)``."""
+        offsets, anchors = self.template_offsets(verts)
+        return self._project(offsets / self.config.offset_scale, anchors, mass)
+
+    def template_offsets(self, verts: Tensor) -> tuple[Tensor, Tensor]:
+        """Each point against the template surface: ``(N, 1)`` signed distance, meters, and ``(N, A)`` anchors.
+
+        The distance is to the exact closest point on the template's triangles,
+        signed by that triangle's outward normal; the anchors are interpolated
+        there barycentrically, so both are smooth over the surface and the same
+        for any sampling of it.
+        """
+        from lego.remesh import closest_point
+
+        tv = self.template_verts.detach().cpu().double().numpy()
+        tf = self.template_faces.detach().cpu().numpy().astype(np.int64)
+        p = verts.detach().cpu().double().numpy()
+        c, fid, bary, _ = closest_point(tv, tf, p)
+        tri = tv[tf[fid]]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        offsets = torch.as_tensor(((p - c) * n).sum(1, keepdims=True)).to(verts)
+        anchors = self.template_anchors.detach().cpu().double().numpy()
+        at = torch.as_tensor((anchors[tf[fid]] * bary[:, :, None]).sum(1)).to(verts)
+        return offsets, at
 
     def check_frame(self, verts: Tensor, mass: Tensor) -> None:
         """ValueError if the surface's centroid or RMS radius is far from the template's."""
@@ -200,10 +329,20 @@ class MAGE(nn.Module):
             verts: ``(N, 3)`` meters, on the parameters' device and dtype.
             ops: its operators with at least ``config.k`` eigenpairs, same device and dtype.
         """
-        x = self.input_features(verts, ops)
-        f_id = self.id2id(area_weighted_mean(self.id_net(x, ops), ops.mass))
-        f_exp = self.exp2exp(area_weighted_mean(self.exp_net(x, ops), ops.mass))
-        return self.mapper(torch.cat([f_id, f_exp], dim=-1))
+        x, projection = self.input_features(verts, ops)
+        f_id = self.id2id(self.pool(self.id_net(x, ops), ops.mass))
+        f_exp = self.exp2exp(self.pool(self.exp_net(x, ops), ops.mass))
+        z = self.mapper(torch.cat([f_id, f_exp], dim=-1))
+        if projection is not None:
+            z = z + self.projection(projection)
+        return z * self.z_std + self.z_mean
+
+    def pool(self, features: Tensor, mass: Tensor) -> Tensor:
+        """``(N, C) -> (feature_dim,)``: area-weighted mean of the features (or of the halves' product)."""
+        if self.config.pooling == "bilinear":
+            a, b = features.chunk(2, dim=-1)
+            features = a * b
+        return area_weighted_mean(features, mass)
 
     def operators(self, verts: Any, faces: Any = None, *, cache_dir: str | os.PathLike | None = None,
                   cache: bool = True) -> tuple[Tensor, TorchOperators]:

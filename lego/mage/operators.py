@@ -518,6 +518,16 @@ def _disk_load(path: Path, key: str, n: int, k: int) -> SurfaceOperators | None:
     return _frozen(SurfaceOperators(key=key, **dense, **sparse))
 
 
+def lumped_mass(verts: ArrayLike, faces: ArrayLike | None = None) -> np.ndarray:
+    """``(N,)`` m^2: the lumped (Voronoi-like) area of each vertex, robust_laplacian's mass.
+
+    The same mass :func:`surface_operators` stores, without the eigenpairs and
+    gradients: what area-weighted means need.
+    """
+    v, f, _ = _check_input(verts, faces, 1, None)
+    return _laplacian(v, f)[1]
+
+
 def surface_operators(
     verts: ArrayLike,
     faces: ArrayLike | None = None,

@@ -15,15 +15,23 @@ result in a random topology, so that it learns to ignore the discretization:
 The topologies are built once, as a pool (:func:`topology_pool`): each is a
 sparse ``(M, N)`` map ``W`` from the template's vertices to its own, so a step
 evaluates D_S only at the template's vertices and gets any topology's vertices
-as ``W @ verts``. The operators depend on the deformed geometry, so they are
-recomputed for every example (not cached: new geometry never hits a cache);
-they dominate the step time, which ``history["step_time"]`` records.
+as ``W @ verts``.
+
+The operators (eigenbasis, gradients) depend on the geometry and cost 5-10x a
+forward-backward pass on this size of mesh. Training therefore computes them
+once, on an *operator bank* (:func:`operator_bank`): ``bank_faces`` random
+faces per topology. A step pairs a bank entry's operators with a *fresh*
+random face in the same topology: the network always sees new xyz inputs,
+while its diffusion and gradients use the operators of another face of that
+mesh (faces differ by millimetres, their Laplacians little). At test time the
+operators are the input's own. ``bank_faces=0`` computes exact operators for
+every example instead (slower; the benchmark compares both).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -31,12 +39,19 @@ import torch
 from torch import Tensor, nn
 
 from lego.mage.model import MAGE
-from lego.mage.operators import surface_operators
-from lego.remesh import closest_point, crop, decimate, loop_subdivide, vertex_face_barycentrics
+from lego.mage.operators import TorchOperators, lumped_mass, surface_operators
+from lego.remesh import (
+    closest_point,
+    crop,
+    decimate,
+    loop_subdivide,
+    vertex_face_barycentrics,
+)
 from lego.sampling import sample_point_cloud
 from lego.utils import frozen, step_generator
 
-__all__ = ["MAGETrainConfig", "Topology", "topology_pool", "train_mage", "evaluate_mage", "MAGE_REMESH_KINDS"]
+__all__ = ["MAGETrainConfig", "Topology", "topology_pool", "operator_bank", "train_mage", "evaluate_mage",
+           "warm_start_projection", "MAGE_REMESH_KINDS"]
 
 #: The topology kinds :class:`MAGETrainConfig.kinds` may name.
 MAGE_REMESH_KINDS = ("original", "loop1", "decimated", "crop", "cloud")
@@ -58,6 +73,16 @@ class MAGETrainConfig:
         shape_std, expression_std: scale of the random coefficients.
         seed: seeds the pool and every step (:func:`lego.utils.step_generator`).
         grad_clip: max gradient norm (None: no clipping).
+        bank_faces: random faces per topology whose operators the bank holds
+            (0: exact operators for every example, several times slower).
+        recon_weight: weight of a reconstruction term through the frozen D_S,
+            ``mean ||D_S(z_hat) - D_S(z)||^2`` in units of D_S's frame scale
+            (0: the paper's ``L_enc`` alone).
+        lr_final: the learning rate decays by cosine to ``lr * lr_final``.
+        warm_start: random faces (in random pool topologies) on which the
+            projection head is fitted by ridge regression before training
+            (0: none; ignored for a MAGE without the projection head).
+        ridge: the ridge penalty of that fit (on standardized latents).
     """
 
     steps: int = 2000
@@ -73,6 +98,11 @@ class MAGETrainConfig:
     expression_std: float = 1.0
     seed: int = 0
     grad_clip: float | None = 1.0
+    bank_faces: int = 4
+    recon_weight: float = 0.0
+    lr_final: float = 0.05
+    warm_start: int = 512
+    ridge: float = 1e-3
 
     def __post_init__(self) -> None:
         bad = [k for k in self.kinds if k not in MAGE_REMESH_KINDS]
@@ -81,6 +111,8 @@ class MAGETrainConfig:
         for name in ("steps", "batch", "pool_per_kind", "loop_base"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"MAGETrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if int(self.bank_faces) < 0 or self.recon_weight < 0 or not 0 < self.lr_final <= 1:
+            raise ValueError("MAGETrainConfig: bank_faces and recon_weight must be >= 0, lr_final in (0, 1]")
         lo, hi = self.decimate_range
         if not 0 < lo <= hi < 1:
             raise ValueError(f"MAGETrainConfig.decimate_range must be 0 < lo <= hi < 1, got {self.decimate_range}")
@@ -89,9 +121,9 @@ class MAGETrainConfig:
 
     @classmethod
     def tiny(cls, **overrides: Any) -> MAGETrainConfig:
-        """A few minutes on 2 CPU cores: 300 steps of 2 surfaces, small decimations and clouds."""
-        return replace(cls(steps=300, lr=2e-3, batch=2, pool_per_kind=2, decimate_range=(0.15, 0.3),
-                           loop_base=300, cloud_points=(1000, 1500)), **overrides)
+        """A few minutes on 2 CPU cores: a ridge warm start on 512 faces, then 200 steps of 4 surfaces."""
+        return replace(cls(steps=200, lr=1e-3, batch=4, pool_per_kind=2, decimate_range=(0.15, 0.3),
+                           loop_base=300, cloud_points=(1000, 1500), warm_start=512), **overrides)
 
 
 @dataclass(frozen=True)
@@ -169,24 +201,97 @@ def _latents(ds: nn.Module, model: Any, config: MAGETrainConfig, batch: int,
         return z, ds.deform_template(model, z)
 
 
-def _example_loss(mage: MAGE, topo: Topology, template_verts: Tensor, z: Tensor,
-                  g: torch.Generator) -> tuple[Tensor, float]:
-    """``||z - MAGE(verts)||^2`` of one example and the seconds its operators took."""
+def _topology_verts(topo: Topology, template_verts: Tensor, g: torch.Generator | None) -> Tensor:
+    """``(M, 3)`` float64 vertices of ``topo`` on a deformed template (plus the cloud's noise)."""
     verts = (topo.W @ template_verts.detach().cpu().float()).double()
-    if topo.noise:
+    if topo.noise and g is not None:
         verts = verts + topo.noise * torch.randn(verts.shape, generator=g, dtype=verts.dtype)
-    t0 = time.perf_counter()
-    ops = surface_operators(verts.numpy(), topo.faces, k=mage.config.k, cache=False)
+    return verts
+
+
+@dataclass
+class BankEntry:
+    """Operators of one topology, computed on one random face (:func:`operator_bank`)."""
+
+    topology: int
+    ops: TorchOperators
+    seconds: float
+
+
+def operator_bank(mage: MAGE, ds: nn.Module, model: Any, pool: list[Topology], config: MAGETrainConfig,
+                  progress: bool = False) -> list[BankEntry]:
+    """``config.bank_faces`` operator sets per topology of ``pool``, each on its own random face.
+
+    Deterministic in ``config.seed``; on ``mage``'s device and dtype.
+    """
+    from tqdm.auto import tqdm
+
     p = next(mage.parameters())
-    tops = ops.to_torch(p.device, p.dtype)
-    ops_time = time.perf_counter() - t0
-    z_hat = mage.encode_surface(verts.to(p.device, p.dtype), tops)
-    return (z_hat - z.to(z_hat)).square().sum(), ops_time
+    g = step_generator(config.seed, -1)
+    count = config.bank_faces * len(pool)
+    _, verts = _latents(ds, model, config, count, g)
+    bank = []
+    for i in tqdm(range(count), desc="MAGE operators", disable=not progress, leave=False):
+        t = i % len(pool)
+        v = _topology_verts(pool[t], verts[i], g)
+        t0 = time.perf_counter()
+        ops = surface_operators(v.numpy(), pool[t].faces, k=mage.config.k, cache=False)
+        bank.append(BankEntry(t, ops.to_torch(p.device, p.dtype), time.perf_counter() - t0))
+    return bank
+
+
+def _example(mage: MAGE, ds: nn.Module, model: Any, topo: Topology, template_verts: Tensor, z: Tensor,
+             g: torch.Generator, ops: TorchOperators | None, recon_weight: float) -> tuple[Tensor, float]:
+    """The loss of one example and the seconds its operators took (0 when given)."""
+    verts = _topology_verts(topo, template_verts, g)
+    p = next(mage.parameters())
+    ops_time = 0.0
+    if ops is None:
+        t0 = time.perf_counter()
+        ops = surface_operators(verts.numpy(), topo.faces, k=mage.config.k, cache=False).to_torch(p.device, p.dtype)
+        ops_time = time.perf_counter() - t0
+    z_hat = mage.encode_surface(verts.to(p.device, p.dtype), ops)
+    loss = (z_hat - z.to(z_hat)).square().sum()
+    if recon_weight:
+        recon = ds.deform_template(model, z_hat.unsqueeze(0))[0]
+        loss = loss + recon_weight * ((recon - template_verts.to(recon)) / ds.scale).square().sum(-1).mean()
+    return loss, ops_time
+
+
+def warm_start_projection(mage: MAGE, ds: nn.Module, model: Any, pool: list[Topology],
+                          config: MAGETrainConfig, progress: bool = False) -> float:
+    """Fit MAGE's projection head by ridge regression on ``config.warm_start`` random faces; return the fit's L_enc.
+
+    The head maps the projection features to the standardized latent
+    ``(z - z_mean) / z_std``; the fit is closed-form (``torch.linalg.solve``).
+    """
+    from tqdm.auto import tqdm
+
+    if not getattr(mage, "projection", None) or not config.warm_start:
+        return float("nan")
+    g = step_generator(config.seed, -2)
+    z, verts = _latents(ds, model, config, config.warm_start, g)
+    picks = torch.randint(len(pool), (config.warm_start,), generator=g).tolist()
+    feats = []
+    with torch.no_grad():
+        for b, t in enumerate(tqdm(picks, desc="MAGE warm start", disable=not progress, leave=False)):
+            v = _topology_verts(pool[t], verts[b], g)
+            feats.append(mage.projection_features(v, torch.as_tensor(lumped_mass(v.numpy(), pool[t].faces))))
+    x = torch.stack(feats)
+    x = torch.cat([x, torch.ones(len(x), 1, dtype=x.dtype)], 1)
+    y = ((z.cpu() - mage.z_mean.cpu()) / mage.z_std.cpu()).double()
+    gram = x.T @ x / len(x) + config.ridge * torch.eye(x.shape[1], dtype=x.dtype)
+    w = torch.linalg.solve(gram, x.T @ y / len(x))  # (A + 2, Z)
+    with torch.no_grad():
+        mage.projection.weight.copy_(w[:-1].T.to(mage.projection.weight))
+        mage.projection.bias.copy_(w[-1].to(mage.projection.bias))
+    fitted = (x @ w).float() * mage.z_std.cpu() + mage.z_mean.cpu()
+    return float((fitted - z.cpu()).square().sum(-1).mean())
 
 
 def evaluate_mage(mage: MAGE, ds: nn.Module, model: Any, pool: list[Topology], *, count: int = 8,
                   seed: int = 12345, config: MAGETrainConfig | None = None) -> float:
-    """Mean ``L_enc`` over ``count`` examples of held-out latents (seed ``seed``), cycling through ``pool``."""
+    """Mean ``L_enc`` over ``count`` held-out faces (seed ``seed``), cycling through ``pool``, exact operators."""
     config = config or MAGETrainConfig()
     g = step_generator(seed, 0)
     z, verts = _latents(ds, model, config, count, g)
@@ -194,14 +299,16 @@ def evaluate_mage(mage: MAGE, ds: nn.Module, model: Any, pool: list[Topology], *
     mage.eval()
     try:
         with torch.no_grad():
-            losses = [_example_loss(mage, pool[i % len(pool)], verts[i], z[i], g)[0] for i in range(count)]
+            losses = [_example(mage, ds, model, pool[i % len(pool)], verts[i], z[i], g, None, 0.0)[0]
+                      for i in range(count)]
     finally:
         mage.train(was_training)
     return float(torch.stack(losses).mean())
 
 
 def train_mage(mage: MAGE, ds: nn.Module, model: Any, config: MAGETrainConfig | None = None,
-               progress: bool = True, pool: list[Topology] | None = None) -> dict[str, list[float]]:
+               progress: bool = True, pool: list[Topology] | None = None,
+               bank: list[BankEntry] | None = None) -> dict[str, list[float]]:
     """Train ``mage`` in place to invert D_S: minimize ``L_enc = ||z - MAGE(D_S(z))||^2``.
 
     Args:
@@ -210,11 +317,15 @@ def train_mage(mage: MAGE, ds: nn.Module, model: Any, config: MAGETrainConfig | 
         config: :class:`MAGETrainConfig` (default: its defaults).
         progress: a ``tqdm.auto`` bar.
         pool: topologies to use (default: :func:`topology_pool` of ``config``).
+        bank: their operators (default: :func:`operator_bank`, unless ``config.bank_faces`` is 0).
 
     Returns:
         History: ``"loss"`` (per step, ``L_enc`` averaged over the batch,
-        squared latent units), ``"step_time"`` and ``"ops_time"`` (seconds per
-        step, total and in the operators).
+        squared latent units, plus the reconstruction term if weighted),
+        ``"step_time"`` and ``"ops_time"`` (seconds per step, total and in the
+        operators), ``"bank_time"`` (one entry: seconds to build the bank),
+        ``"warm_start_loss"`` and ``"warm_start_time"`` (one entry each: the
+        ridge fit's L_enc on its own faces, NaN without one, and its seconds).
     """
     from tqdm.auto import tqdm
 
@@ -223,8 +334,16 @@ def train_mage(mage: MAGE, ds: nn.Module, model: Any, config: MAGETrainConfig | 
         raise ValueError(f"MAGE outputs z_s {mage.z_shape} + z_e {mage.z_expr}, D_S has "
                          f"{ds.cfg.z_shape} + {ds.cfg.z_expr}; build it with MAGE.for_network(ds, model)")
     pool = pool if pool is not None else topology_pool(model, config)
+    t0 = time.perf_counter()
+    if bank is None and config.bank_faces:
+        bank = operator_bank(mage, ds, model, pool, config, progress=progress)
+    bank_time = time.perf_counter() - t0
+    warm = warm_start_projection(mage, ds, model, pool, config, progress=progress)
+    history: dict[str, list[float]] = {"loss": [], "step_time": [], "ops_time": [],
+                                       "bank_time": [bank_time], "warm_start_loss": [warm],
+                                       "warm_start_time": [time.perf_counter() - t0 - bank_time]}
     optimizer = torch.optim.Adam(mage.parameters(), lr=config.lr)
-    history: dict[str, list[float]] = {"loss": [], "step_time": [], "ops_time": []}
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, config.steps, eta_min=config.lr * config.lr_final)
     mage.train()
     bar = tqdm(range(config.steps), desc="MAGE", disable=not progress)
     with frozen(ds):
@@ -232,10 +351,12 @@ def train_mage(mage: MAGE, ds: nn.Module, model: Any, config: MAGETrainConfig | 
             t0 = time.perf_counter()
             g = step_generator(config.seed, step)
             z, verts = _latents(ds, model, config, config.batch, g)
-            picks = torch.randint(len(pool), (config.batch,), generator=g).tolist()
+            n_choices = len(bank) if bank else len(pool)
+            picks = torch.randint(n_choices, (config.batch,), generator=g).tolist()
             losses, ops_time = [], 0.0
             for b, i in enumerate(picks):
-                loss_b, t_ops = _example_loss(mage, pool[i], verts[b], z[b], g)
+                topo, ops = (pool[bank[i].topology], bank[i].ops) if bank else (pool[i], None)
+                loss_b, t_ops = _example(mage, ds, model, topo, verts[b], z[b], g, ops, config.recon_weight)
                 losses.append(loss_b)
                 ops_time += t_ops
             loss = torch.stack(losses).mean()
@@ -244,8 +365,49 @@ def train_mage(mage: MAGE, ds: nn.Module, model: Any, config: MAGETrainConfig | 
             if config.grad_clip is not None:
                 torch.nn.utils.clip_grad_norm_(mage.parameters(), config.grad_clip)
             optimizer.step()
+            schedule.step()
             history["loss"].append(float(loss.detach()))
             history["step_time"].append(time.perf_counter() - t0)
             history["ops_time"].append(ops_time)
             bar.set_postfix(loss=f"{history['loss'][-1]:.4g}")
     return history
+
+
+def run_mage_training(out: Any, steps: int | None, seed: int, *, force: bool = False, ds_path: Any = None,
+                      warm_start: int | None = None, progress: bool = True) -> dict[str, Any]:
+    """``lego train-mage``: train the tiny MAGE for a D_S (the shipped one by default) and save it.
+
+    ``out`` defaults to the shipped ``data/synthetic/mage_tiny.pt``, replaced
+    only with ``force``. Returns a report: the path, seconds, the training
+    history's summary and held-out ``L_enc`` before and after.
+    """
+    from pathlib import Path
+
+    from lego.checkpoints import load_network
+    from lego.mage.files import mage_path, save_mage
+    from lego.mage.model import MAGEConfig
+    from lego.synthetic import load_tiny_head
+    from lego.utils import check_new_output, data_dir, seed_everything
+
+    seed_everything(seed)
+    if (steps is not None and steps < 1) or (warm_start is not None and warm_start < 0):
+        raise ValueError(f"train-mage: --steps must be >= 1 and --warm-start >= 0, got {steps} and {warm_start}")
+    out = check_new_output(Path(out) if out else mage_path(), force=force, what="MAGE file")
+    ds, _ = load_network(Path(ds_path) if ds_path else data_dir() / "ds_tiny.pt")
+    model = load_tiny_head()
+    overrides: dict[str, Any] = {"seed": seed}
+    if steps is not None:
+        overrides["steps"] = steps
+    if warm_start is not None:
+        overrides["warm_start"] = warm_start
+    config = MAGETrainConfig.tiny(**overrides)
+    start = time.perf_counter()
+    mage = MAGE.for_network(ds, model, MAGEConfig.tiny(), seed=seed)
+    held_out = topology_pool(model, replace(config, seed=seed + 1000))
+    history = train_mage(mage, ds, model, config, progress=progress)
+    after = evaluate_mage(mage, ds, model, held_out, count=2 * len(held_out), config=config)
+    seconds = round(time.perf_counter() - start, 1)
+    save_mage(out, mage, ds, extra={"train_config": asdict(config), "history": history, "seconds": seconds,
+                                    "held_out_l_enc": after})
+    return {"path": str(out), "seconds": seconds, "held_out_l_enc": after,
+            "warm_start_l_enc": history["warm_start_loss"][0], "final_loss": history["loss"][-1]}

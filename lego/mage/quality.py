@@ -1,0 +1,145 @@
+"""How well MAGE recovers faces, per input kind: the numbers ``benchmarks/mage_quality.py`` prints.
+
+Each held-out face (coefficients never drawn in training) is written in the
+input kinds a user sends (:data:`INPUT_KINDS`): the template's own mesh, Loop-2,
+a 25 % simplification, the face-mask crop, a noisy 3k-point cloud, and a
+``midpoint`` remesh (a coarse decimation split to small edges by trimesh),
+which training never shows. Every kind's vertices sit on the true face
+surface, by barycentric coordinates on the template.
+
+The score is the RMS distance in millimetres between ``D_S(template; z)`` and
+the true face at the template's vertices (only the face region for the crop,
+which sees nothing else), for ``z`` from MAGE alone and from MAGE followed by
+:func:`~lego.mage.fit.refine_latent`. ``fit_latent`` on the template mesh
+(correspondence known) is the anchor: it is D_S's own floor.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from lego.mage.fit import refine_latent
+from lego.mage.model import MAGE
+from lego.remesh import (
+    closest_point,
+    crop,
+    decimate,
+    remesh_template,
+    vertex_face_barycentrics,
+)
+
+__all__ = ["INPUT_KINDS", "EvalInput", "evaluation_inputs", "mage_errors"]
+
+#: Input kinds of the quality table, in its order; "midpoint" is never trained on.
+INPUT_KINDS = ("template", "loop2", "simplified", "crop", "cloud", "midpoint")
+CLOUD_POINTS = 3000
+CLOUD_NOISE = 3e-4  # meters
+
+
+@dataclass(frozen=True)
+class EvalInput:
+    """One input kind on the template: where its vertices sit (``face_id``, ``bary``) and its faces."""
+
+    kind: str
+    face_id: np.ndarray
+    bary: np.ndarray
+    faces: np.ndarray | None
+    noise: float = 0.0
+
+    def verts_on(self, template_faces: np.ndarray, face_verts: np.ndarray,
+                 rng: np.random.Generator | None = None) -> np.ndarray:
+        """``(M, 3)`` this input's vertices on a face in template topology ``(N, 3)``."""
+        tri = face_verts[template_faces[self.face_id]]
+        v = (tri * self.bary[:, :, None]).sum(1)
+        if self.noise and rng is not None:
+            v = v + self.noise * rng.standard_normal(v.shape)
+        return v
+
+
+def evaluation_inputs(model: Any, kinds: tuple[str, ...] = INPUT_KINDS, seed: int = 0) -> dict[str, EvalInput]:
+    """The input kinds of the quality table on ``model``'s template (deterministic in ``seed``)."""
+    import trimesh
+
+    from lego.sampling import sample_point_cloud
+
+    v = model.v_template.detach().double().cpu().numpy()
+    f = model.faces.cpu().numpy().astype(np.int64)
+    out: dict[str, EvalInput] = {}
+    for kind in kinds:
+        if kind in ("template", "loop2", "simplified"):
+            _, new_f, fid, bary = remesh_template(v, f, "original" if kind == "template" else kind)
+            out[kind] = EvalInput(kind, fid, bary, new_f)
+        elif kind == "crop":
+            mask = np.zeros(len(v), bool)
+            mask[model.regions["face"].cpu().numpy()] = True
+            _, new_f, kept = crop(v, f, mask)
+            fid, bary = vertex_face_barycentrics(f, len(v))
+            out[kind] = EvalInput(kind, fid[kept], bary[kept], new_f)
+        elif kind == "cloud":
+            _, fid, bary = sample_point_cloud(v, f, CLOUD_POINTS, seed=seed)
+            out[kind] = EvalInput(kind, np.asarray(fid), np.asarray(bary), None, CLOUD_NOISE)
+        elif kind == "midpoint":
+            cv, cf = decimate(v, f, vertex_count=len(v) // 10)
+            edge = np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1).mean()
+            sv, sf = trimesh.remesh.subdivide_to_size(cv, cf, max_edge=0.8 * edge)
+            _, fid, bary, _ = closest_point(v, f, sv)
+            out[kind] = EvalInput(kind, fid, bary, np.asarray(sf, dtype=np.int64))
+        else:
+            raise ValueError(f"unknown input kind {kind!r}; valid: {INPUT_KINDS}")
+    return out
+
+
+def _rms_mm(a: Tensor, b: Tensor) -> float:
+    return float((a - b).square().sum(-1).mean().sqrt()) * 1000
+
+
+@torch.no_grad()
+def mage_errors(mage: MAGE, ds: nn.Module, model: Any, shape: Tensor, expression: Tensor, *,
+                inputs: dict[str, EvalInput] | None = None, refine_steps: int = 0,
+                seed: int = 0) -> dict[str, dict[str, float]]:
+    """Per input kind: mean RMS error (mm) of ``D_S(MAGE(input))`` against the true face, and seconds.
+
+    Args:
+        shape, expression: ``(B, S)``, ``(B, E)`` held-out coefficients.
+        inputs: from :func:`evaluation_inputs` (default: all kinds).
+        refine_steps: also score MAGE + :func:`~lego.mage.fit.refine_latent` (0: not).
+
+    Returns:
+        ``{kind: {"mage_mm", "refined_mm" (if refined), "expression_mm",
+        "seconds", "vertices"}}``; ``expression_mm`` is the RMS error of the
+        expression displacement ``D_S(z_s, z_e) - D_S(z_s, z_e(0))`` against
+        the true ``FLAME(beta, psi) - FLAME(beta, 0)``.
+    """
+    inputs = inputs if inputs is not None else evaluation_inputs(model)
+    tf = model.faces.cpu().numpy().astype(np.int64)
+    truth = model(shape, expression)
+    truth_neutral = model(shape, torch.zeros_like(expression))
+    z_e0 = ds.encode(shape[:1] * 0, torch.zeros_like(expression[:1]))[:, mage.z_shape:]
+    face = model.regions["face"]
+    rng = np.random.default_rng(seed)
+    out: dict[str, dict[str, float]] = {}
+    for kind, inp in inputs.items():
+        rows: dict[str, list[float]] = {"mage_mm": [], "refined_mm": [], "expression_mm": [], "seconds": []}
+        region = face if kind == "crop" else slice(None)
+        for b in range(len(shape)):
+            pts = inp.verts_on(tf, truth[b].double().cpu().numpy(), rng)
+            t0 = time.perf_counter()
+            z = mage.encode(pts, inp.faces, cache=False)
+            rows["seconds"].append(time.perf_counter() - t0)
+            rec = ds.deform_template(model, z)[0]
+            rows["mage_mm"].append(_rms_mm(rec[region], truth[b][region]))
+            neutral = ds.deform_template(model, torch.cat([z[:, :mage.z_shape], z_e0], -1))[0]
+            rows["expression_mm"].append(_rms_mm((rec - neutral)[region], (truth[b] - truth_neutral[b])[region]))
+            if refine_steps:
+                with torch.enable_grad():
+                    zr = refine_latent(ds, model, z, pts, steps=refine_steps, z_std=mage.z_std)
+                rows["refined_mm"].append(_rms_mm(ds.deform_template(model, zr)[0][region], truth[b][region]))
+        out[kind] = {k: float(np.mean(v)) for k, v in rows.items() if v}
+        out[kind]["vertices"] = len(inp.face_id)
+    return out
