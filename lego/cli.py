@@ -7,6 +7,10 @@
     lego finetune --style NAME | --exemplar IDENTITY.obj STYLE.obj
                                     one-shot fine-tuning of D_S into D_T
     lego train-mage                 train MAGE, the any-topology encoder (data/synthetic/mage_tiny.pt)
+    lego stylize FACE --style NAME --out OUT.obj [--topology template|input|FILE]
+                                    a face in any topology (mesh or point cloud), stylized
+    lego blend FACE --styles A,B --weights 0.5,0.5 --out OUT.obj
+                                    the same with a blend of styles
 
 Every command checks its inputs and that its output can be written before any
 work, never replaces an existing output without ``--force`` (``--resume`` for
@@ -62,6 +66,24 @@ def _run_train_mage(args: argparse.Namespace) -> None:
                                warm_start=args.warm_start)
     print(f"wrote {report['path']} in {report['seconds']} s; held-out L_enc {report['held_out_l_enc']:.4f} "
           f"(ridge warm start alone {report['warm_start_l_enc']:.4f} on its own faces)")
+
+
+def _run_stylize(args: argparse.Namespace) -> None:
+    from lego.stylize import run_stylize
+
+    if args.command == "blend":
+        styles = [s for s in args.styles.split(",") if s]
+        if len(styles) < 2:
+            raise ValueError("--styles needs at least two styles, comma-separated (e.g. goblin,elf)")
+        weights = args.weights
+    else:
+        if (args.style is None) == (args.dt is None):
+            raise ValueError("give exactly one of --style NAME or --dt FILE")
+        styles, weights = [args.style or str(args.dt)], None
+    report = run_stylize(args.input, args.out, styles=styles, weights=weights, topology=args.topology,
+                         expression=args.expression, align=args.align, force=args.force)
+    secs = ", ".join(f"{k} {v:.2f} s" for k, v in report["seconds"].items())
+    print(f"wrote {report['path']} ({report['vertices']} vertices, {report['topology']} topology; {secs})")
 
 
 def _run_finetune(args: argparse.Namespace) -> None:
@@ -129,6 +151,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ds", type=Path, default=None, help="the D_S checkpoint (default data/synthetic/ds_tiny.pt)")
     p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(func=_run_train_mage)
+    for name in ("stylize", "blend"):
+        p = sub.add_parser(name, help="stylize a face in any topology (OBJ/PLY/GLB, mesh or point cloud)"
+                           if name == "stylize" else "stylize a face with a blend of styles")
+        p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
+        if name == "stylize":
+            p.add_argument("--style", default=None, help="a shipped style: cartoon, goblin, ogre, alien, elf")
+            p.add_argument("--dt", type=Path, default=None, help="a D_T file from lego finetune")
+        else:
+            p.add_argument("--styles", required=True, help="styles or D_T files, comma-separated: goblin,elf")
+            p.add_argument("--weights", default=None, help="one weight per style, summing to 1 (default: equal)")
+        p.add_argument("--out", type=Path, required=True, help="output mesh (.obj, .ply or .glb)")
+        p.add_argument("--topology", default="template",
+                       help="template (default), input (the face's own vertices), or a mesh file on the template")
+        p.add_argument("--expression", default=None, help="psi coefficients, comma-separated, replacing the face's")
+        p.add_argument("--align", action="store_true", help="first align the face to the template (other frame or unit)")
+        p.add_argument("--force", action="store_true", help=force_help)
+        p.set_defaults(func=_run_stylize)
     p = sub.add_parser("finetune", help="one-shot fine-tuning of D_S into a style (D_T)")
     p.add_argument("--model", default="tiny", help=model_help + "; with a FLAME model give --ds and --exemplar")
     p.add_argument("--style", default=None, help="a procedural style: cartoon, goblin, ogre, alien, elf")

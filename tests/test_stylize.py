@@ -1,0 +1,128 @@
+"""lego.stylize: any topology in, a style out in the topology asked for; blending; the stylize and blend commands."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from lego.cli import main
+from lego.mage.quality import evaluation_inputs
+from lego.mesh import Mesh, load_mesh, save_mesh
+from lego.metrics import held_out_coefficients
+from lego.remesh import closest_point, remesh_template
+from lego.styles import apply_style
+from lego.stylize import Stylizer, blend
+
+
+@pytest.fixture(scope="module")
+def stylizer():
+    return Stylizer.default()
+
+
+@pytest.fixture(scope="module")
+def faces(stylizer):
+    model = stylizer.model
+    shape, expression = held_out_coefficients(model, 2, expression_std=0.0)
+    truth = model(shape, expression).detach()
+    return truth, apply_style("goblin", model, truth).detach()
+
+
+def _rms_mm(a, b) -> float:
+    return float(np.sqrt(((np.asarray(a) - np.asarray(b)) ** 2).sum(1).mean())) * 1000
+
+
+def test_template_output_is_stylized(stylizer, faces):
+    truth, goblin = faces
+    tf = stylizer.model.faces.numpy()
+    style_mm = _rms_mm(goblin[0], truth[0])
+    out = stylizer.stylize(Mesh(truth[0], tf), "goblin")
+    assert out.verts.shape == truth[0].shape and np.array_equal(out.faces, tf) and out.topology == "template"
+    # Measured 1.85 mm on a 2.8 mm style; doing nothing would leave the whole style.
+    assert _rms_mm(out.verts, goblin[0]) < 0.8 * style_mm
+
+
+def test_input_topology_keeps_the_input_and_moves_it_by_the_style(stylizer, faces):
+    truth, goblin = faces
+    model, tf = stylizer.model, stylizer.model.faces.numpy()
+    inp = evaluation_inputs(model, kinds=("simplified",))["simplified"]
+    face = Mesh(inp.verts_on(tf, truth[1].double().numpy()), inp.faces)
+    out = stylizer.stylize(face, "goblin", topology="input")
+    assert out.verts.shape == face.verts.shape and np.array_equal(out.faces, face.faces)
+    target = inp.verts_on(tf, goblin[1].double().numpy())
+    # Measured about 1 mm: the input's own geometry stays, only the style's displacement is added.
+    assert _rms_mm(out.verts, target) < 0.5 * _rms_mm(face.verts, target)
+
+
+def test_cloud_in_cloud_out_and_desired_topology(stylizer, faces):
+    truth, _ = faces
+    model, tf = stylizer.model, stylizer.model.faces.numpy()
+    cloud = evaluation_inputs(model, kinds=("cloud",))["cloud"]
+    pts = Mesh(cloud.verts_on(tf, truth[0].double().numpy()), None)
+    out = stylizer.stylize(pts, "elf", topology="input")
+    assert out.faces is None and out.verts.shape == pts.verts.shape
+    v1, f1, _, _ = remesh_template(model.v_template.numpy(), tf, "loop1")
+    desired = stylizer.stylize(pts, "elf", topology=Mesh(v1, f1), z=out.z)
+    template = stylizer.stylize(pts, "elf", z=out.z)
+    assert desired.verts.shape == v1.shape and np.array_equal(desired.faces, f1)
+    # The desired topology lies on the stylized template surface (D_T is one smooth deformation).
+    dist = closest_point(template.verts, tf, desired.verts)[3]
+    assert np.sqrt(np.mean(dist ** 2)) < 2e-4
+
+
+def test_expression_override_changes_only_the_expression(stylizer, faces):
+    truth, _ = faces
+    tf = stylizer.model.faces.numpy()
+    z = stylizer.encode(truth[0], tf)
+    z_smile = stylizer.encode(truth[0], tf, expression=[2.0, 0.0, 1.0])
+    k = stylizer.mage.z_shape
+    assert torch.equal(z[:, :k], z_smile[:, :k]) and not torch.equal(z[:, k:], z_smile[:, k:])
+    with pytest.raises(ValueError, match="coefficients"):
+        stylizer.encode(truth[0], tf, expression=np.zeros(stylizer.model.n_expr + 1))
+
+
+def test_blend_weight_one_reproduces_a_style_exactly(stylizer):
+    goblin, elf, ogre = (stylizer.style(s) for s in ("goblin", "elf", "ogre"))
+    b = blend([goblin, elf, ogre], [1.0, 0.0, 0.0])
+    for key, value in goblin.state_dict().items():
+        assert torch.equal(b.state_dict()[key], value), key
+    half = blend([goblin, elf], [0.5, 0.5]).state_dict()
+    for key, value in goblin.state_dict().items():
+        if value.is_floating_point():
+            torch.testing.assert_close(half[key], 0.5 * value + 0.5 * elf.state_dict()[key])
+    for weights, message in (([0.5, 0.6], "sum to 1"), ([1.0], "one weight"), ([float("nan"), 1.0], "finite")):
+        with pytest.raises(ValueError, match=message):
+            blend([goblin, elf], weights)
+
+
+def test_bad_style_and_topology_are_refused(stylizer, faces):
+    truth, _ = faces
+    face = Mesh(truth[0], stylizer.model.faces.numpy())
+    with pytest.raises(ValueError, match="unknown style"):
+        stylizer.stylize(face, "dragon")
+    with pytest.raises(ValueError, match="unknown topology"):
+        stylizer.stylize(face, "goblin", topology="uv")
+    with pytest.raises(ValueError, match="align"):
+        stylizer.stylize(Mesh(truth[0] * 1000, face.faces), "goblin")  # millimetres
+
+
+def test_stylize_and_blend_commands(stylizer, faces, tmp_path, capsys):
+    truth, _ = faces
+    src = save_mesh(tmp_path / "face.ply", truth[0], stylizer.model.faces)
+    out = tmp_path / "goblin.obj"
+    assert main(["stylize", str(src), "--style", "goblin", "--out", str(out)]) == 0
+    assert "template topology" in capsys.readouterr().out
+    assert load_mesh(out).verts.shape == truth[0].shape
+    assert main(["stylize", str(src), "--style", "goblin", "--out", str(out)]) == 2  # exists: --force
+    assert main(["blend", str(src), "--styles", "goblin,elf", "--weights", "0.3,0.7", "--topology", "input",
+                 "--out", str(tmp_path / "blend.glb")]) == 0
+    capsys.readouterr()
+    mm = save_mesh(tmp_path / "mm.obj", truth[0] * 1000, stylizer.model.faces)
+    assert main(["stylize", str(mm), "--style", "goblin", "--out", str(tmp_path / "mm_out.obj")]) == 2
+    assert "align" in capsys.readouterr().err and not (tmp_path / "mm_out.obj").exists()
+    assert main(["stylize", str(mm), "--style", "goblin", "--align", "--out", str(tmp_path / "mm_out.obj")]) == 0
+    (tmp_path / "garbage.obj").write_text("v 1 2\nf 1 2 3\n")
+    assert main(["stylize", str(tmp_path / "garbage.obj"), "--style", "goblin", "--out", str(tmp_path / "g.obj")]) == 2
+    assert main(["blend", str(src), "--styles", "goblin", "--out", str(tmp_path / "b.obj")]) == 2
+    assert main(["stylize", str(src), "--style", "goblin", "--dt", "x.pt", "--out", str(tmp_path / "c.obj")]) == 2
+    assert not any((tmp_path / n).exists() for n in ("g.obj", "b.obj", "c.obj"))
