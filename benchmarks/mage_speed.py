@@ -9,7 +9,9 @@ vertices, and times :func:`lego.mage.surface_operators` on each, uncached
 parts timed on their own: the Laplacian, the eigen-solve, and the rest
 (normals, frames, gradient matrices). Then a tiny
 :class:`~lego.mage.DiffusionNet` (width 32, 2 blocks, k 32) forward on 5k and
-20k vertices, and the budget MAGE aims for: encoding a 5k-vertex mesh,
+20k vertices, the shipped MAGE's whole ``encode`` (operators, template
+offsets, both DiffusionNets) on 5k and 20k vertices, first and cached call,
+and the budget MAGE aims for: encoding a 5k-vertex mesh,
 operators included, in at most 1 s on 2 cores.
 
 Each figure is the best of ``repeats`` runs (forward passes: of 5 after a
@@ -22,12 +24,20 @@ work). The eigen-solve runs OpenBLAS single-threaded whatever it says.
 from __future__ import annotations
 
 import argparse
+import tempfile
 import time
 
 import numpy as np
 import torch
 
-from lego.mage import DiffusionNet, DiffusionNetConfig, surface_operators, xyz_features
+from lego.mage import (
+    DiffusionNet,
+    DiffusionNetConfig,
+    clear_operator_cache,
+    load_mage,
+    surface_operators,
+    xyz_features,
+)
 from lego.mage import operators as O
 from lego.remesh import decimate, loop_subdivide
 from lego.synthetic import load_tiny_head
@@ -117,6 +127,17 @@ def main() -> None:
             fwd, both = forward_times(v, f, net)
             fwd_5k = fwd if abs(len(v) - 5000) < 500 else fwd_5k
             print(f"{len(v):7d} {fwd:8.4f} {both:8.4f}", flush=True)
+
+    print("\nthe shipped MAGE (lego.mage.load_mage), encode(verts, faces) end to end, seconds")
+    print(f"{'verts':>7} {'first call':>11} {'cached':>7}   (first: operators computed; cached: from the in-memory cache)")
+    mage = load_mage()
+    for v, f in meshes:
+        if abs(len(v) - 5000) < 500 or abs(len(v) - 20000) < 2000:
+            with tempfile.TemporaryDirectory() as cache:
+                clear_operator_cache()
+                first = _once(lambda: mage.encode(v, f, cache_dir=cache))
+                cached = best_of(lambda: mage.encode(v, f, cache_dir=cache), 3)
+            print(f"{len(v):7d} {first:11.3f} {cached:7.3f}", flush=True)
 
     if fwd_5k is not None:
         print(f"\nbudget: encode a 5k-vertex mesh in <= {BUDGET_S:.1f} s, operators included")

@@ -1,7 +1,7 @@
 """The ``lego`` command.
 
     lego build-data [--out DIR]     regenerate data/synthetic/ (head and exemplar pairs, to 1e-6 m)
-    lego demo --out DIR             pictures, meshes and a summary of the model
+    lego demo --out DIR             the main job: unseen faces in three topologies, five styles, a blend, a GIF
     lego pretrain --preset tiny     train D_S (default: data/synthetic/ds_tiny.pt)
     lego train-encoder              train the tiny image encoder (data/synthetic/tiny_encoder.pt)
     lego finetune --style NAME | --exemplar IDENTITY.obj STYLE.obj
@@ -33,11 +33,12 @@ def _run_build_data(args: argparse.Namespace) -> None:
 
 
 def _run_demo(args: argparse.Namespace) -> None:
-    from lego.export import write_demo
+    from lego.demo import write_demo
 
     summary = write_demo(args.out, seed=args.seed, size=args.size)
-    print(f"wrote {len(summary['files'])} files and summary.json to {args.out} "
-          f"in {summary['seconds']} s ({summary['vertices']} vertices, renderer {summary['renderer']})")
+    print(f"wrote {len(summary['files'])} files, summary.json and index.html to {args.out} in "
+          f"{summary['seconds']['total']} s (renderer {summary['renderer']}); stylized faces leave "
+          f"{summary['mean_fraction_of_style']:.0%} of the style's displacement against the ground truth")
 
 
 def _run_pretrain(args: argparse.Namespace) -> None:

@@ -249,8 +249,21 @@ class MorphableModel(nn.Module):
             return_joints: also return the posed joints ``(B, J, 3)``.
         """
         coeffs, pose = self._coefficients(shape, expression, pose)
-        batch = coeffs.shape[0]
         v_shaped = self.v_template + torch.einsum("bl,nkl->bnk", coeffs, self.shapedirs)
+        return self.pose_vertices(v_shaped, pose, return_joints=return_joints)
+
+    def pose_vertices(self, v_shaped: Tensor, pose: Tensor,
+                      return_joints: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+        """Linear blend skinning of template-topology vertices: ``(B, N, 3)`` rest shape -> posed.
+
+        The second half of :meth:`forward`, for any vertices in the template's
+        topology (a stylized face from D_T): joints regressed from them, pose
+        correctives, then skinning. ``pose`` ``(B, 3J)`` axis-angle, radians.
+        """
+        batch = v_shaped.shape[0]
+        if pose.shape != (batch, 3 * self.n_joints) or v_shaped.shape[1:] != self.v_template.shape:
+            raise ValueError(f"pose_vertices: expected vertices (B, {self.n_verts}, 3) and pose (B, "
+                             f"{3 * self.n_joints}), got {tuple(v_shaped.shape)} and {tuple(pose.shape)}")
         joints = torch.einsum("jn,bnk->bjk", self.J_regressor, v_shaped)
         rot = batch_rodrigues(pose.reshape(batch, self.n_joints, 3))
         eye = torch.eye(3, dtype=rot.dtype, device=rot.device)

@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from lego.mesh import ArrayLike, _to_numpy, validate_mesh
 
-__all__ = ["loop_subdivide", "decimate", "crop", "crop_sphere", "closest_point", "project_to_surface",
+__all__ = ["loop_subdivide", "decimate", "crop", "crop_sphere", "closest_point", "ClosestPointIndex", "project_to_surface",
            "vertex_face_barycentrics", "remesh_template", "REMESH_KINDS", "MAX_SUBDIVIDED_VERTS",
            "MAX_CLOSEST_POINT_PAIRS"]
 
@@ -206,6 +206,48 @@ def _barycentric(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
     return bary
 
 
+class ClosestPointIndex:
+    """A surface prepared for many closest-point queries (its k-d tree and triangle tree built once).
+
+    ``ClosestPointIndex(verts, faces).query(points)`` equals
+    ``closest_point(verts, faces, points)``; build one when the same surface
+    (a template) is queried again and again.
+    """
+
+    def __init__(self, verts: ArrayLike, faces: ArrayLike) -> None:
+        v, f = _as_mesh_arrays(verts, faces, "closest_point surface")
+        self.verts, self.faces = v, f
+        self.mesh = trimesh.Trimesh(v, f, process=False)
+        # trimesh tests every face whose box meets a box around the query reaching its
+        # nearest vertex: ~10 faces on average (so 64 is safe) if that vertex is within
+        # its longest edge of the query, but up to all F for a far query. Chunk by that.
+        reach = np.zeros(len(v))
+        np.maximum.at(reach, self.mesh.edges_unique.reshape(-1), np.repeat(self.mesh.edges_unique_length, 2))
+        self._used = np.unique(f)
+        self._reach = reach[self._used]
+        self._tree = cKDTree(v[self._used])
+
+    def query(self, points: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(closest (P, 3), face_id (P,), bary (P, 3), distance (P,))``, as :func:`closest_point`."""
+        v, f = self.verts, self.faces
+        p = np.asarray(_to_numpy(points), dtype=np.float64).reshape(-1, 3)
+        if not np.isfinite(p).all():
+            raise ValueError(f"closest_point: {int((~np.isfinite(p)).any(axis=1).sum())} query points are NaN/inf")
+        if len(p) == 0:
+            return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
+        dist, nearest = self._tree.query(p)
+        is_near = dist <= self._reach[nearest]
+        on, face_id = np.empty_like(p), np.empty(len(p), dtype=np.int64)
+        for idx, per_query in ((np.flatnonzero(is_near), min(len(f), 64)), (np.flatnonzero(~is_near), len(f))):
+            step = max(1, MAX_CLOSEST_POINT_PAIRS // per_query)
+            for sel in (idx[i : i + step] for i in range(0, len(idx), step)):
+                on[sel], _, face_id[sel] = trimesh.proximity.closest_point(self.mesh, p[sel])
+        tri = v[f[face_id]]
+        bary = _barycentric(tri, on)
+        closest = np.einsum("pk,pkd->pd", bary, tri)
+        return closest, face_id, bary, np.linalg.norm(p - closest, axis=1)
+
+
 def closest_point(
     verts: ArrayLike, faces: ArrayLike, points: ArrayLike
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -223,32 +265,10 @@ def closest_point(
         barycentric combination of ``verts[faces[face_id]]``.
 
     Memory stays bounded (see :data:`MAX_CLOSEST_POINT_PAIRS`) however far the
-    queries are; queries far from the surface are slower.
+    queries are; queries far from the surface are slower. For many queries on
+    one surface, build a :class:`ClosestPointIndex` once.
     """
-    v, f = _as_mesh_arrays(verts, faces, "closest_point surface")
-    p = np.asarray(_to_numpy(points), dtype=np.float64).reshape(-1, 3)
-    if not np.isfinite(p).all():
-        raise ValueError(f"closest_point: {int((~np.isfinite(p)).any(axis=1).sum())} query points are NaN/inf")
-    if len(p) == 0:
-        return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
-    mesh = trimesh.Trimesh(v, f, process=False)
-    # trimesh tests every face whose box meets a box around the query reaching its
-    # nearest vertex: ~10 faces on average (so 64 is safe) if that vertex is within
-    # its longest edge of the query, but up to all F for a far query. Chunk by that.
-    reach = np.zeros(len(v))
-    np.maximum.at(reach, mesh.edges_unique.reshape(-1), np.repeat(mesh.edges_unique_length, 2))
-    used = np.unique(f)
-    dist, nearest = cKDTree(v[used]).query(p)
-    is_near = dist <= reach[used[nearest]]
-    on, face_id = np.empty_like(p), np.empty(len(p), dtype=np.int64)
-    for idx, per_query in ((np.flatnonzero(is_near), min(len(f), 64)), (np.flatnonzero(~is_near), len(f))):
-        step = max(1, MAX_CLOSEST_POINT_PAIRS // per_query)
-        for sel in (idx[i : i + step] for i in range(0, len(idx), step)):
-            on[sel], _, face_id[sel] = trimesh.proximity.closest_point(mesh, p[sel])
-    tri = v[f[face_id]]
-    bary = _barycentric(tri, on)
-    closest = np.einsum("pk,pkd->pd", bary, tri)
-    return closest, face_id, bary, np.linalg.norm(p - closest, axis=1)
+    return ClosestPointIndex(verts, faces).query(points)
 
 
 def project_to_surface(

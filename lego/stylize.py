@@ -129,8 +129,13 @@ class Stylizer:
         from lego.synthetic import load_tiny_head
         from lego.utils import data_dir
 
-        ds, _ = load_network(data_dir() / "ds_tiny.pt")
-        return cls(load_tiny_head(), ds.eval(), load_mage(ds=ds))
+        model = load_tiny_head()  # first: a missing data folder is reported with how to rebuild it
+        path = data_dir() / "ds_tiny.pt"
+        if not path.is_file():
+            raise FileNotFoundError(f"the shipped D_S is missing ({path}); restore it from git or retrain it "
+                                    "with `lego pretrain --preset tiny --force`")
+        ds, _ = load_network(path)
+        return cls(model, ds.eval(), load_mage(ds=ds))
 
     def style(self, name_or_path: str | PathLike | SurfaceDeformationNetwork) -> SurfaceDeformationNetwork:
         """A D_T: a shipped style's name, a D_T file (checked against this D_S), or a network as is."""

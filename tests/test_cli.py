@@ -23,19 +23,25 @@ def test_build_data_reproduces_the_shipped_file(tmp_path, capsys):
         assert_same_data(tmp_path / "exemplars" / name, shipped / name)
 
 
-def test_demo_writes_pictures_meshes_and_summary(tmp_path):
+def test_demo_runs_the_main_job(tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--size", "96"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["vertices"] == 2289 and summary["identity_components"] >= 20
+    assert summary["vertices"] == 2289 and len(summary["styles"]) == 5
     for name in summary["files"]:
         assert (out / name).stat().st_size > 0, name
     names = set(summary["files"])
-    assert {"template.obj", "identities.png", "expressions.png", "topologies.png", "topology_loop2.obj"} <= names
-    assert summary["topologies"]["loop1"]["faces"] == 4 * summary["faces"]
+    assert {"styles.png", "blend.png", "talk.gif", "topologies.png", "face2_input_cloud.ply", "face1_goblin.obj"} <= names
+    assert [f["input"] for f in summary["faces"]] == ["template", "simplified", "cloud"]
     from lego.mesh import load_mesh
 
-    assert load_mesh(out / "identity_0.obj").verts.shape == (2289, 3)
+    assert load_mesh(out / "face2_elf.obj").verts.shape == (2289, 3)
+    assert load_mesh(out / "face2_input_cloud.ply").faces is None
+    # Every stylized face is scored against the ground truth, and is closer to it than the unstyled input.
+    fractions = [s["fraction"] for f in summary["faces"] for s in f["styles"].values()]
+    assert len(fractions) == 15 and max(fractions) < 1.0
+    page = (out / "index.html").read_text()
+    assert all(f'src="{name}"' in page for name in ("styles.png", "blend.png", "talk.gif", "topologies.png"))
 
 
 def test_failed_demo_leaves_nothing_behind(tmp_path, monkeypatch, capsys):

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from lego.cli import main
-from lego.export import DEMO_OWNER
+from lego.demo import DEMO_OWNER
 from lego.exemplar import make_exemplar
 from lego.mesh import save_mesh
 from lego.utils import OUTPUT_MARKER, atomic_dir, atomic_path, check_output_dir, data_dir

@@ -198,6 +198,7 @@ class MAGE(nn.Module):
                 raise ValueError(f"MAGE: template_anchors must be ({n}, {config.anchor_channels}), "
                                  f"got {tuple(anchors.shape)}")
             self.register_buffer("template_anchors", anchors.clone())
+        self._index: tuple[Any, Any] | None = None  # the template's closest-point index, built on first use
         if config.template_offset and config.projection:
             # Starts at zero: the DiffusionNet branches alone, until a warm start fits it.
             self.projection = nn.Linear(config.anchor_channels + 1, self.z_dim)
@@ -291,12 +292,17 @@ class MAGE(nn.Module):
         there barycentrically, so both are smooth over the surface and the same
         for any sampling of it.
         """
-        from lego.remesh import closest_point
+        from lego.remesh import ClosestPointIndex
 
-        tv = self.template_verts.detach().cpu().double().numpy()
-        tf = self.template_faces.detach().cpu().numpy().astype(np.int64)
+        # Built once, and again only if the buffers were replaced or written (load_state_dict).
+        stamp = tuple((b.data_ptr(), b._version) for b in (self.template_verts, self.template_faces))
+        if self._index is None or self._index[0] != stamp:
+            self._index = (stamp, ClosestPointIndex(self.template_verts.detach().cpu().double().numpy(),
+                                                    self.template_faces.detach().cpu().numpy().astype(np.int64)))
+        index = self._index[1]
+        tv, tf = index.verts, index.faces
         p = verts.detach().cpu().double().numpy()
-        c, fid, bary, _ = closest_point(tv, tf, p)
+        c, fid, bary, _ = index.query(p)
         tri = tv[tf[fid]]
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)

@@ -1,0 +1,133 @@
+"""Animating a stylized face: expression clips through D_T, the jaw through the model's skinning.
+
+A clip is a sequence of frames, each ``(psi, jaw)``: expression coefficients
+of the morphable model and a jaw opening in radians. A frame of a stylized
+face is D_T at the template's vertices with the face's own identity latent
+``z_s`` and ``z_e = M_exp(psi)`` (LeGO keeps D_S's latent space, so the
+model's expressions drive the style), then the model's linear blend skinning
+with the jaw rotated (:meth:`~lego.morphable.MorphableModel.pose_vertices`)::
+
+    clip = make_clip("talk", model)                  # (T, E) psi and (T,) jaw
+    frames = animate(stylizer, face, "goblin", clip) # (T, N, 3) meters
+    save_gif("talk.gif", [render_mesh(f, model.faces) for f in frames])
+
+Named clips (:data:`CLIPS`) are built from the expression components by name
+(``model.component_names["expression"]``), so they mean the same on the tiny
+head and on any model with those names; a user's own array works on any model.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["Clip", "CLIPS", "make_clip", "animate", "JAW_JOINT"]
+
+#: Named clips of :func:`make_clip`.
+CLIPS = ("talk", "smile", "surprise", "jaw")
+#: The jaw's joint in FLAME's layout (global, neck, jaw, left eye, right eye).
+JAW_JOINT = 2
+
+
+@dataclass(frozen=True)
+class Clip:
+    """``psi (T, E)`` expression coefficients and ``jaw (T,)`` radians, one row per frame."""
+
+    psi: Tensor
+    jaw: Tensor
+
+    def __post_init__(self) -> None:
+        if self.psi.ndim != 2 or self.jaw.shape != (self.psi.shape[0],) or self.psi.shape[0] < 1:
+            raise ValueError(f"Clip: psi must be (T, E) and jaw (T,) with T >= 1, got {tuple(self.psi.shape)} "
+                             f"and {tuple(self.jaw.shape)}")
+        if not (torch.isfinite(self.psi).all() and torch.isfinite(self.jaw).all()):
+            raise ValueError("Clip: psi and jaw must be finite")
+
+    def __len__(self) -> int:
+        return int(self.psi.shape[0])
+
+
+def _component(model: Any, name: str) -> int | None:
+    names = model.component_names.get("expression", [])
+    return names.index(name) if name in names else None
+
+
+def make_clip(name: str | Any, model: Any, frames: int = 24) -> Clip:
+    """A named clip (:data:`CLIPS`) on ``model``'s expression basis, or a user's array.
+
+    Args:
+        name: ``"talk"`` (the mouth and jaw open and close three times),
+            ``"smile"``, ``"surprise"`` (brows up, jaw drops), ``"jaw"`` (the jaw
+            alone, by skinning); or an array ``(T, E)`` of psi, or ``(T, E + 1)``
+            whose last column is the jaw in radians.
+        frames: frames of a named clip.
+
+    Raises:
+        ValueError: an unknown name, or an array of the wrong width.
+    """
+    e = model.n_expr
+    if not isinstance(name, str):
+        a = torch.as_tensor(np.asarray(name, dtype=np.float32))
+        if a.ndim != 2 or a.shape[1] not in (e, e + 1):
+            raise ValueError(f"a clip array must be (T, {e}) psi or (T, {e + 1}) psi + jaw, got {tuple(a.shape)}")
+        jaw = a[:, e] if a.shape[1] == e + 1 else torch.zeros(len(a))
+        return Clip(a[:, :e].contiguous(), jaw.contiguous())
+    if name not in CLIPS:
+        raise ValueError(f"unknown clip {name!r}: one of {', '.join(CLIPS)}, or a (T, E) array")
+    if frames < 2:
+        raise ValueError(f"a named clip needs at least 2 frames, got {frames}")
+    t = torch.linspace(0, 1, frames)
+    envelope = torch.sin(math.pi * t)  # starts and ends at rest, so the clip loops
+    psi, jaw = torch.zeros(frames, e), torch.zeros(frames)
+
+    def drive(component: str, curve: Tensor) -> None:
+        i = _component(model, component)
+        if i is not None:
+            psi[:, i] = curve
+
+    if name == "talk":
+        syllables = torch.sin(3 * 2 * math.pi * t).abs()
+        drive("jaw open", 1.5 * syllables)
+        drive("pucker", 0.8 * torch.sin(3 * 2 * math.pi * t + 1.0) * envelope)
+        jaw[:] = 0.12 * syllables
+    elif name == "smile":
+        drive("smile", 2.5 * envelope)
+        drive("squint", 0.8 * envelope)
+    elif name == "surprise":
+        drive("brow raise", 2.5 * envelope)
+        drive("jaw open", 1.5 * envelope)
+        jaw[:] = 0.15 * envelope
+    else:  # jaw
+        jaw[:] = 0.3 * envelope
+    return Clip(psi, jaw)
+
+
+def animate(stylizer: Any, face: Any, style: Any, clip: Clip | str, *, z: Tensor | None = None) -> Tensor:
+    """Frames ``(T, N, 3)`` meters of ``face`` stylized by ``style`` and driven by ``clip``, in template topology.
+
+    Args:
+        stylizer: a :class:`lego.stylize.Stylizer` (model, D_S, MAGE).
+        face: a :class:`~lego.mesh.Mesh` (any topology, or a cloud); ignored when ``z`` is given.
+        style: a style name, a D_T file or network (a blend).
+        clip: a :class:`Clip` or a name of :data:`CLIPS`.
+        z: the face's latent, if already encoded (only its ``z_s`` is used).
+    """
+    model, ds = stylizer.model, stylizer.ds
+    clip = make_clip(clip, model) if isinstance(clip, str) else clip
+    if clip.psi.shape[1] != model.n_expr:
+        raise ValueError(f"the clip drives {clip.psi.shape[1]} expression components, the model has {model.n_expr}")
+    dt = stylizer.style(style)
+    with torch.no_grad():
+        z = stylizer.encode(face.verts, face.faces) if z is None else z
+        k = stylizer.mage.z_shape
+        z_e = ds.encode(torch.zeros(len(clip), model.n_shape), clip.psi)[:, k:]
+        zz = torch.cat([z[:, :k].expand(len(clip), -1), z_e], -1)
+        rest = dt.deform_template(model, zz)
+        pose = torch.zeros(len(clip), 3 * model.n_joints)
+        pose[:, 3 * JAW_JOINT] = clip.jaw
+        return model.pose_vertices(rest, pose)
