@@ -11,6 +11,10 @@
                                     a face in any topology (mesh or point cloud), stylized
     lego blend FACE --styles A,B --weights 0.5,0.5 --out OUT.obj
                                     the same with a blend of styles
+    lego animate FACE --style NAME --clip talk --out OUT.gif
+                                    a stylized face driven by an expression clip (GIF, or MP4)
+    lego export-rig FACE --style NAME --out DIR
+                                    the stylized neutral and one target per expression (OBJ, GLB morphs)
 
 Every command checks its inputs and that its output can be written before any
 work, never replaces an existing output without ``--force`` (``--resume`` for
@@ -85,6 +89,23 @@ def _run_stylize(args: argparse.Namespace) -> None:
                          expression=args.expression, align=args.align, force=args.force)
     secs = ", ".join(f"{k} {v:.2f} s" for k, v in report["seconds"].items())
     print(f"wrote {report['path']} ({report['vertices']} vertices, {report['topology']} topology; {secs})")
+
+
+def _run_animate(args: argparse.Namespace) -> None:
+    from lego.animate import run_animation
+
+    report = run_animation(args.input, args.out, style=args.style, clip=args.clip, frames=args.frames,
+                           size=args.size, fps=args.fps, meshes_dir=args.meshes, force=args.force)
+    print(f"wrote {report['path']} ({report['frames']} frames) in {report['seconds']} s")
+
+
+def _run_export_rig(args: argparse.Namespace) -> None:
+    from lego.export import run_export_rig
+
+    report = run_export_rig(args.input, args.out, style=args.style, amplitude=args.amplitude,
+                            jaw_angle=args.jaw)
+    print(f"wrote {len(report['files'])} files to {args.out}: neutral.obj, {len(report['targets'])} targets "
+          "as OBJ, and rig.glb with them as morph targets")
 
 
 def _run_finetune(args: argparse.Namespace) -> None:
@@ -169,6 +190,24 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--align", action="store_true", help="first align the face to the template (other frame or unit)")
         p.add_argument("--force", action="store_true", help=force_help)
         p.set_defaults(func=_run_stylize)
+    p = sub.add_parser("animate", help="a stylized face driven by an expression clip, as a GIF or MP4")
+    p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
+    p.add_argument("--style", required=True, help="a shipped style or a D_T file")
+    p.add_argument("--clip", default="talk", help="talk, smile, surprise, jaw, or a .npy (T, E[+1]) array")
+    p.add_argument("--out", type=Path, required=True, help="output .gif (or .mp4 with imageio-ffmpeg)")
+    p.add_argument("--frames", type=int, default=24, help="frames of a named clip")
+    p.add_argument("--size", type=int, default=256, help="picture size in pixels")
+    p.add_argument("--fps", type=float, default=12)
+    p.add_argument("--meshes", type=Path, default=None, help="also write every frame as OBJ into this folder")
+    p.add_argument("--force", action="store_true", help=force_help)
+    p.set_defaults(func=_run_animate)
+    p = sub.add_parser("export-rig", help="a stylized blend-shape rig: OBJ targets and a GLB with morph targets")
+    p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
+    p.add_argument("--style", required=True, help="a shipped style or a D_T file")
+    p.add_argument("--out", type=Path, required=True, help="output folder (new, empty, or an earlier rig's)")
+    p.add_argument("--amplitude", type=float, default=2.0, help="each expression target's coefficient (std units)")
+    p.add_argument("--jaw", type=float, default=0.3, help="the jaw target's opening, radians")
+    p.set_defaults(func=_run_export_rig)
     p = sub.add_parser("finetune", help="one-shot fine-tuning of D_S into a style (D_T)")
     p.add_argument("--model", default="tiny", help=model_help + "; with a FLAME model give --ds and --exemplar")
     p.add_argument("--style", default=None, help="a procedural style: cartoon, goblin, ogre, alien, elf")

@@ -55,7 +55,14 @@ def write_demo(out: Path, *, seed: int = 0, size: int = 256, blend_pair: tuple[s
     from lego.remesh import remesh_template
     from lego.styles import STYLES, apply_style
     from lego.stylize import Stylizer, blend
-    from lego.viz import gl_available, image_grid, render_mesh, render_points, save_gif, save_png
+    from lego.viz import (
+        gl_available,
+        image_grid,
+        render_mesh,
+        render_points,
+        save_gif,
+        save_png,
+    )
 
     out = Path(out)
     check_output_dir(out, owner=DEMO_OWNER)

@@ -22,11 +22,26 @@ from tqdm.auto import tqdm
 
 from lego.checkpoints import load_network, read_checkpoint, save_checkpoint, weights_id
 from lego.exemplar import Exemplar, check_exemplar_scale
-from lego.losses import STYLE_MODES, LossWeights, image_losses, style_loss, vert_loss, weigh
+from lego.losses import (
+    STYLE_MODES,
+    LossWeights,
+    image_losses,
+    style_loss,
+    vert_loss,
+    weigh,
+)
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
-from lego.utils import (check_new_output, check_writable, data_dir, frozen, on_device, resolve_device,
-                        seed_everything, step_generator)
+from lego.utils import (
+    check_new_output,
+    check_writable,
+    data_dir,
+    frozen,
+    on_device,
+    resolve_device,
+    seed_everything,
+    step_generator,
+)
 
 TRAINABLE = ("hyper", "hyper_bias", "hyper_last", "deform")
 

@@ -8,9 +8,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from lego.remesh import remesh_template
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
+from lego.remesh import remesh_template
 from lego.sampling import SurfaceSamples
 
 #: The four topologies of the paper's Table 2, all lying on the template surface.
@@ -157,7 +157,11 @@ def separation_report(encoder: "ImageEncoder", model: MorphableModel, rig, *, id
       its view (other jitter included) is the same mesh's other jitter,
     * ``retrieval_all_views``: the same with each mesh's views concatenated.
     """
-    from lego.encoders.train import render_pairs, sample_meshes, view_info_nce  # lazy: metrics stays light
+    from lego.encoders.train import (  # lazy: metrics stays light
+        render_pairs,
+        sample_meshes,
+        view_info_nce,
+    )
     from lego.styles import apply_style
 
     normalize = torch.nn.functional.normalize

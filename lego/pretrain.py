@@ -28,9 +28,18 @@ from lego.checkpoints import load_network, read_checkpoint, save_checkpoint
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 from lego.sampling import make_sampler
-from lego.utils import (TrainingInterrupted, check_new_output, check_writable, data_dir, deferred_interrupts, frozen,
-                        on_device, seed_everything,
-                        step_generator, warmup_cosine_lr)  # step_generator: re-exported, it lived here
+from lego.utils import (
+    TrainingInterrupted,
+    check_new_output,
+    check_writable,
+    data_dir,
+    deferred_interrupts,
+    frozen,
+    on_device,
+    seed_everything,
+    step_generator,  # step_generator: re-exported, it lived here
+    warmup_cosine_lr,
+)
 
 
 @dataclass(frozen=True)
@@ -266,7 +275,12 @@ def run_pretraining(out: Path | None, preset: str, sampler: str, steps: int | No
     silently. Checkpoints every ``checkpoint_every`` steps (default: the preset's) and
     on Ctrl-C / SIGTERM.
     """
-    from lego.metrics import displacement_rms_mm, held_out_coefficients, reconstruction_errors, template_topologies
+    from lego.metrics import (
+        displacement_rms_mm,
+        held_out_coefficients,
+        reconstruction_errors,
+        template_topologies,
+    )
     from lego.morphable import load_model
 
     seed_everything(seed)

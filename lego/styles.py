@@ -29,7 +29,6 @@ from torch import Tensor
 
 from lego.morphable import MorphableModel
 
-
 # -- the Gaussian-falloff toolkit ------------------------------------------------------------------
 
 

@@ -427,7 +427,10 @@ def build_data(out: Path | None = None, *, force: bool = False) -> list[Path]:
     Existing files are replaced only with ``force``: the regenerated data equals
     the shipped data to a micrometre, not bit for bit on every CPU.
     """
-    from lego.exemplar import exemplar_dir, write_exemplars  # lazy: exemplar builds on this module
+    from lego.exemplar import (  # lazy: exemplar builds on this module
+        exemplar_dir,
+        write_exemplars,
+    )
     from lego.styles import STYLES
     from lego.utils import check_new_output
 

@@ -19,7 +19,12 @@ import torch
 from torch import Tensor, nn
 
 from lego.checkpoints import FORMAT, describe_kind
-from lego.encoders.base import EncoderModule, output_embeddings, resize_images, standardize
+from lego.encoders.base import (
+    EncoderModule,
+    output_embeddings,
+    resize_images,
+    standardize,
+)
 from lego.utils import default_device
 
 # The tiny encoder's own format before it became a lego checkpoint: still recognized as a lego file.

@@ -23,7 +23,12 @@ import torch
 from torch import Tensor, nn
 
 from lego.checkpoints import FORMAT, check_state, load_state, read_module, save_module
-from lego.encoders.base import EncoderModule, output_embeddings, resize_images, standardize
+from lego.encoders.base import (
+    EncoderModule,
+    output_embeddings,
+    resize_images,
+    standardize,
+)
 from lego.utils import data_dir
 
 TINY_ENCODER_KIND = "tiny_encoder"

@@ -30,7 +30,12 @@ from tqdm.auto import tqdm
 from lego.encoders.tiny import TinyEncoderArch, TinyImageEncoder
 from lego.morphable import MorphableModel
 from lego.styles import WarpConfig, random_style_warp
-from lego.utils import check_new_output, seed_everything, step_generator, warmup_cosine_lr
+from lego.utils import (
+    check_new_output,
+    seed_everything,
+    step_generator,
+    warmup_cosine_lr,
+)
 
 # Independent random streams per step: 0 the bank's meshes, 1..bank_jitters its jitters (rendering
 # chunk `step`), _BATCH_STREAM the training batch of `step`.

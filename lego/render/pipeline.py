@@ -24,8 +24,22 @@ from torch import Tensor
 
 from .cameras import Cameras, _as_float_tensor, _cams_for, _check_verts
 from .interpolate import _face_tables, _Interp
-from .raster import Fragments, RasterSettings, _check_faces, _check_sample_offset, _rasterize
-from .shade import DEFAULT_ALBEDO, DEFAULT_BACKGROUND, Light, _albedo, _composite, _rgb, _shade
+from .raster import (
+    Fragments,
+    RasterSettings,
+    _check_faces,
+    _check_sample_offset,
+    _rasterize,
+)
+from .shade import (
+    DEFAULT_ALBEDO,
+    DEFAULT_BACKGROUND,
+    Light,
+    _albedo,
+    _composite,
+    _rgb,
+    _shade,
+)
 from .silhouette import MeshTopology, _soft_band
 
 __all__ = ["RenderOutput", "render"]

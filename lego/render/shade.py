@@ -18,7 +18,14 @@ import torch
 from torch import Tensor
 
 from .cameras import Cameras, _as_float_tensor, _to_camera
-from .interpolate import _affine_rows, _attribute_rows, _attribute_table, _corner_rows, _FaceTables, _scatter_row
+from .interpolate import (
+    _affine_rows,
+    _attribute_rows,
+    _attribute_table,
+    _corner_rows,
+    _FaceTables,
+    _scatter_row,
+)
 from .raster import Fragments
 
 __all__ = ["Light", "DEFAULT_ALBEDO", "DEFAULT_BACKGROUND"]

@@ -18,7 +18,12 @@ import numpy as np
 
 from lego.viz.geometry import _prepare_mesh, _spheres, _wire_geom
 from lego.viz.gl import gl_available, gl_context
-from lego.viz.inputs import ArrayLike, _check_point_size, _check_size, _points_and_colors
+from lego.viz.inputs import (
+    ArrayLike,
+    _check_point_size,
+    _check_size,
+    _points_and_colors,
+)
 from lego.viz.matplotlib_backend import _render_matplotlib
 from lego.viz.pyrender_backend import _render_pyrender
 from lego.viz.scene import _make_view, _world_radius
