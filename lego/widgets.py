@@ -83,3 +83,186 @@ def morphable_panel(model: MorphableModel, n_shape: int = 6, n_expr: int = 6, si
     controls = w.VBox([w.HTML("<b>identity</b>"), *id_sliders, w.HTML("<b>expression</b>"), *ex_sliders,
                        w.HTML("<b>pose and view</b>"), jaw, yaw, azimuth])
     return w.HBox([controls, image])
+
+
+# -- the style studio ------------------------------------------------------------------------------
+
+
+class StudioSession:
+    """What the style studio keeps between updates, so one update costs a D_T pass and a render.
+
+    Caches the current face's MAGE latent and, for ``topology="input"``, where
+    its vertices sit on MAGE's reconstruction; and blended D_T by weights.
+    """
+
+    def __init__(self, stylizer, styles: Sequence[str]) -> None:
+        if not 1 <= len(styles) <= 3:
+            raise ValueError(f"the studio blends one to three styles, got {list(styles)}")
+        self.stylizer, self.styles = stylizer, list(styles)
+        for s in self.styles:
+            stylizer.style(s)  # load and check each D_T up front
+        self.face = None
+        self._z = None
+        self._input_map = None
+        self._blends: dict[tuple[float, ...], object] = {}
+
+    def set_face(self, face) -> None:
+        """Use ``face`` (a :class:`~lego.mesh.Mesh`, any topology or a cloud) from now on."""
+        self.face = face
+        self._z = self.stylizer.encode(face.verts, face.faces)
+        self._input_map = None
+
+    def random_face(self, seed: int) -> None:
+        """A random identity with a neutral expression (seeded), in the template topology."""
+        from lego.mesh import Mesh
+
+        model = self.stylizer.model
+        beta, _ = model.sample_coefficients(1, generator=torch.Generator().manual_seed(int(seed)))
+        with torch.no_grad():
+            self.set_face(Mesh(model(beta)[0], model.faces))
+
+    def style_for(self, weights: Sequence[float]):
+        """The D_T of these weights over ``styles`` (normalized to sum 1; a single style as is)."""
+        from lego.stylize import blend
+
+        w = np.clip(np.asarray(weights, dtype=np.float64), 0.0, None)
+        if len(w) != len(self.styles) or not w.sum() > 0:
+            raise ValueError(f"give {len(self.styles)} non-negative weights, not all zero; got {list(weights)}")
+        key = tuple(np.round(w / w.sum(), 4))
+        if key not in self._blends:
+            nets = [self.stylizer.style(s) for s in self.styles]
+            self._blends[key] = blend(nets, list(key)) if sum(k > 0 for k in key) > 1 else nets[int(np.argmax(key))]
+        return self._blends[key]
+
+    def update(self, weights: Sequence[float], expression: Sequence[float] = (), jaw: float = 0.0,
+               topology: str = "template") -> tuple[np.ndarray, np.ndarray | None]:
+        """The stylized face for slider values: ``(verts (M, 3), faces or None)``.
+
+        ``expression``: the first psi coefficients (the rest zero; none given: neutral);
+        ``jaw``: radians; ``topology``: ``"template"`` or ``"input"`` (the face's own vertices).
+        """
+        from lego.animate import JAW_JOINT
+        from lego.remesh import closest_point
+
+        if self.face is None:
+            raise ValueError("no face yet: call random_face(seed) or set_face(mesh) first")
+        if topology not in ("template", "input"):
+            raise ValueError(f"topology must be 'template' or 'input', got {topology!r}")
+        st, model = self.stylizer, self.stylizer.model
+        dt = self.style_for(weights)
+        psi = torch.zeros(1, model.n_expr)
+        psi[0, : len(expression)] = torch.as_tensor(list(expression), dtype=torch.float32)[: model.n_expr]
+        k = st.mage.z_shape
+        with torch.no_grad():
+            z_e = st.ds.encode(torch.zeros(1, model.n_shape), psi)[:, k:]
+            z = torch.cat([self._z[:, :k], z_e], -1)
+            styled = dt.deform_template(model, z)
+            pose = torch.zeros(1, 3 * model.n_joints)
+            pose[0, 3 * JAW_JOINT] = float(jaw)
+            styled = model.pose_vertices(styled, pose)[0].numpy()
+            if topology == "template":
+                return styled, model.faces.numpy()
+            if self._input_map is None:  # once per face: the input's vertices on MAGE's reconstruction
+                recon = st.ds.deform_template(model, self._z)[0].double().numpy()
+                _, fid, bary, _ = closest_point(recon, model.faces.numpy(), self.face.verts)
+                self._input_map = (recon, fid, bary)
+            recon, fid, bary = self._input_map
+            tri = model.faces.numpy()[fid]
+            offset = ((styled - recon)[tri] * bary[:, :, None]).sum(1)
+            return (self.face.verts + offset).astype(np.float32), self.face.faces
+
+
+def render_studio(session: StudioSession, weights: Sequence[float], expression: Sequence[float] = (),
+                  jaw: float = 0.0, topology: str = "template", *, azimuth: float = 25.0,
+                  size: int = 256) -> np.ndarray:
+    """The picture the studio shows: ``(size, size, 3)`` uint8 (a cloud is drawn as points)."""
+    from lego.viz import render_mesh, render_points
+
+    verts, faces = session.update(weights, expression, jaw, topology)
+    if faces is None:
+        return render_points(verts, size=size, azimuth=azimuth, point_size=2)
+    return render_mesh(verts, faces, size=size, azimuth=azimuth)
+
+
+def style_studio(stylizer=None, styles: Sequence[str] = ("goblin", "elf", "cartoon"), *, n_expr: int = 4,
+                 size: int = 256, seed: int = 0):
+    """The style studio: pick a face, blend up to three styles, drive expressions and the jaw, export.
+
+    Controls: a seed (random identity) or a file path (OBJ/PLY/GLB, any
+    topology); one weight slider per style; the first ``n_expr`` expression
+    sliders and the jaw; the output topology; an export button writing the
+    current face to ``studio_face.obj`` (or the path typed beside it).
+    Returns an ``ipywidgets`` box; the update logic is :meth:`StudioSession.update`.
+    """
+    import io
+
+    import ipywidgets as w
+    from PIL import Image
+
+    from lego.stylize import Stylizer
+
+    stylizer = stylizer or Stylizer.default()
+    session = StudioSession(stylizer, styles)
+    session.random_face(seed)
+    model = stylizer.model
+    names = model.component_names.get("expression", [f"psi {i}" for i in range(model.n_expr)])
+    lay = {"description_width": "110px"}
+    seed_box = w.IntText(seed, description="face seed", style=lay)
+    path_box = w.Text("", placeholder="or a face file (OBJ/PLY/GLB)", description="face file", style=lay)
+    load_button = w.Button(description="load file")
+    weights = [w.FloatSlider(1.0 if i == 0 else 0.0, min=0, max=1, step=0.05, description=s, style=lay)
+               for i, s in enumerate(styles)]
+    expr = [w.FloatSlider(0.0, min=-3, max=3, step=0.1, description=names[i], style=lay)
+            for i in range(min(n_expr, model.n_expr))]
+    jaw = w.FloatSlider(0.0, min=0.0, max=0.4, step=0.02, description="jaw (rad)", style=lay)
+    topology = w.ToggleButtons(options=["template", "input"], description="output", style=lay)
+    azimuth = w.FloatSlider(25.0, min=-90, max=90, step=5, description="camera azimuth", style=lay)
+    out_box = w.Text("studio_face.obj", description="export to", style=lay)
+    export_button = w.Button(description="export")
+    status = w.HTML("")
+    image = w.Image(format="png", width=size, height=size)
+
+    def values():
+        ws = [s.value for s in weights]
+        return (ws if sum(ws) > 0 else [1.0] + [0.0] * (len(ws) - 1)), [s.value for s in expr], jaw.value, topology.value
+
+    def update(*_):
+        pic = render_studio(session, *values(), azimuth=azimuth.value, size=size)
+        buf = io.BytesIO()
+        Image.fromarray(pic).save(buf, format="PNG")
+        image.value = buf.getvalue()
+
+    def on_seed(change):
+        session.random_face(change["new"])
+        update()
+
+    def on_load(_):
+        from lego.mesh import load_mesh
+
+        try:
+            session.set_face(load_mesh(path_box.value))
+            status.value = f"loaded {path_box.value}"
+        except (ValueError, FileNotFoundError) as exc:
+            status.value = f"<span style='color:#b00'>{exc}</span>"
+            return
+        update()
+
+    def on_export(_):
+        from lego.mesh import save_mesh
+
+        verts, faces = session.update(*values())
+        status.value = f"wrote {save_mesh(out_box.value, verts, faces)}"
+
+    seed_box.observe(on_seed, names="value")
+    load_button.on_click(on_load)
+    export_button.on_click(on_export)
+    for s in (*weights, *expr, jaw, topology, azimuth):
+        s.observe(update, names="value")
+    update()
+    controls = w.VBox([w.HTML("<b>face</b>"), seed_box, w.HBox([path_box, load_button]),
+                       w.HTML("<b>style weights</b> (normalized)"), *weights,
+                       w.HTML("<b>expression</b>"), *expr, jaw, topology, azimuth,
+                       w.HBox([out_box, export_button]), status])
+    panel = w.HBox([controls, image])
+    panel.session = session  # for tests and for users who want the numbers behind the picture
+    return panel

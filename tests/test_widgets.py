@@ -32,3 +32,67 @@ def test_panel_builds_and_updates(head):
     slider = [c for c in controls.children if getattr(c, "description", "") == "jaw (rad)"][0]
     slider.value = 0.4
     assert image.value != first and image.value[:4] == b"\x89PNG"
+
+
+def test_studio_session_updates_are_the_library_results():
+    from lego.mesh import Mesh
+    from lego.stylize import Stylizer, blend
+    from lego.widgets import StudioSession
+
+    s = Stylizer.default()
+    session = StudioSession(s, ["goblin", "elf"])
+    session.random_face(3)
+    verts, faces = session.update([1.0, 0.0])
+    same = s.stylize(session.face, "goblin", expression=np.zeros(s.model.n_expr))
+    np.testing.assert_allclose(verts, same.verts, atol=1e-6)
+    assert np.array_equal(faces, s.model.faces.numpy())
+    mixed, _ = session.update([2.0, 2.0])  # normalized: an even blend
+    even = s.stylize(session.face, blend([s.style("goblin"), s.style("elf")], [0.5, 0.5]),
+                     expression=np.zeros(s.model.n_expr))
+    np.testing.assert_allclose(mixed, even.verts, atol=1e-6)
+    smile, _ = session.update([1.0, 0.0], expression=[0, 0, 0, 0, 0, 2.5], jaw=0.2)
+    assert np.abs(smile - verts).max() > 1e-3
+    cloud = Mesh(session.face.verts[::3], None)
+    session.set_face(cloud)
+    pts, none = session.update([0.0, 1.0], topology="input")
+    assert none is None and pts.shape == cloud.verts.shape
+
+
+def test_studio_rejects_bad_settings():
+    import pytest
+
+    from lego.stylize import Stylizer
+    from lego.widgets import StudioSession
+
+    s = Stylizer.default()
+    with pytest.raises(ValueError, match="one to three"):
+        StudioSession(s, ["goblin", "elf", "ogre", "alien"])
+    session = StudioSession(s, ["goblin"])
+    with pytest.raises(ValueError, match="no face"):
+        session.update([1.0])
+    session.random_face(0)
+    with pytest.raises(ValueError, match="weights"):
+        session.update([0.0])
+    with pytest.raises(ValueError, match="topology"):
+        session.update([1.0], topology="loop2")
+
+
+def test_style_studio_panel_builds_updates_and_exports(tmp_path):
+    from lego.widgets import style_studio
+
+    panel = style_studio(styles=("goblin", "elf"), n_expr=2, size=64)
+    controls, image = panel.children
+    first = image.value
+    sliders = {getattr(c, "description", ""): c for c in controls.children}
+    sliders["elf"].value = 0.7
+    assert image.value != first and image.value[:4] == b"\x89PNG"
+    second = image.value
+    sliders["jaw (rad)"].value = 0.3
+    assert image.value != second
+    row = [c for c in controls.children if hasattr(c, "children") and any(
+        getattr(x, "description", "") == "export" for x in c.children)][0]
+    row.children[0].value = str(tmp_path / "mine.obj")
+    row.children[1].click()
+    from lego.mesh import load_mesh
+
+    assert load_mesh(tmp_path / "mine.obj").verts.shape == (2289, 3)
