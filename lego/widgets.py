@@ -131,7 +131,8 @@ class StudioSession:
         key = tuple(np.round(w / w.sum(), 4))
         if key not in self._blends:
             nets = [self.stylizer.style(s) for s in self.styles]
-            self._blends[key] = blend(nets, list(key)) if sum(k > 0 for k in key) > 1 else nets[int(np.argmax(key))]
+            exact = [k / sum(key) for k in key]  # the rounded key, renormalized: sums to 1 to rounding
+            self._blends[key] = blend(nets, exact) if sum(k > 0 for k in key) > 1 else nets[int(np.argmax(key))]
         return self._blends[key]
 
     def update(self, weights: Sequence[float], expression: Sequence[float] = (), jaw: float = 0.0,

@@ -56,14 +56,24 @@ def test_save_load_round_trip(setup, face, tmp_path):
     torch.testing.assert_close(z0, z1)
 
 
-def test_shipped_mage_loads_and_encodes(setup, face):
+def test_shipped_mage_loads_and_encodes(setup):
+    from lego.metrics import held_out_coefficients
+
     model, ds = setup
     mage = load_mage()
-    z = mage.encode(face, model.faces.numpy())
-    assert z.shape == (1, ds.cfg.z_shape + ds.cfg.z_expr)
-    rec = ds.deform_template(model, z)[0].detach().numpy()
-    # A held-out face moves ~6 mm from the template; the shipped encoder must do far better than the mean.
-    assert np.sqrt(((rec - face) ** 2).sum(1).mean()) < 0.004
+    shape, expression = held_out_coefficients(model, 4, expression_std=0.5)
+    ratios = []
+    for b in range(4):
+        face = model(shape[b:b + 1], expression[b:b + 1])[0].detach().double().numpy()
+        z = mage.encode(face, model.faces.numpy())
+        assert z.shape == (1, ds.cfg.z_shape + ds.cfg.z_expr)
+        with torch.no_grad():
+            rec = ds.deform_template(model, z)[0].numpy()
+            mean = ds.deform_template(model, mage.z_mean[None])[0].numpy()
+        err, err_mean = (np.sqrt(((r - face) ** 2).sum(1).mean()) for r in (rec, mean))
+        ratios.append(err / err_mean)
+    # Held-out faces, mild expressions: far better than answering the mean latent.
+    assert np.mean(ratios) < 0.5, ratios  # measured 0.42, 0.27, 0.24, 0.22
 
 
 def test_load_refuses_another_ds_and_other_files(setup, tmp_path):

@@ -96,3 +96,13 @@ def test_style_studio_panel_builds_updates_and_exports(tmp_path):
     from lego.mesh import load_mesh
 
     assert load_mesh(tmp_path / "mine.obj").verts.shape == (2289, 3)
+
+
+def test_studio_blends_weights_that_do_not_round_to_one():
+    from lego.stylize import Stylizer
+    from lego.widgets import StudioSession
+
+    session = StudioSession(Stylizer.default(), ["goblin", "elf", "cartoon"])
+    session.random_face(0)
+    verts, _ = session.update([0.5, 0.5, 0.1])  # normalized: 0.4545..., rounded keys sum to 0.9999
+    assert np.isfinite(verts).all()
