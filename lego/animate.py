@@ -92,9 +92,9 @@ def make_clip(name: str | Any, model: Any, frames: int = 24) -> Clip:
 
     if name == "talk":
         syllables = torch.sin(3 * 2 * math.pi * t).abs()
-        drive("jaw open", 1.5 * syllables)
+        drive("jaw open", 1.0 * syllables)
         drive("pucker", 0.8 * torch.sin(3 * 2 * math.pi * t + 1.0) * envelope)
-        jaw[:] = 0.12 * syllables
+        jaw[:] = 0.06 * syllables
     elif name == "smile":
         drive("smile", 2.5 * envelope)
         drive("squint", 0.8 * envelope)
