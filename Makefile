@@ -10,10 +10,10 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.lego-installed
 TORCH ?= torch==2.14.1 torchvision==0.29.1
-EXTRAS ?= test,clip
+EXTRAS ?= test,clip,lab
 export PYTHONHASHSEED := 0
 
-.PHONY: setup demo test unit notebooks data clean
+.PHONY: setup demo test unit notebooks data clean lab browser-test
 
 setup: $(STAMP)
 
@@ -27,9 +27,25 @@ $(STAMP): pyproject.toml Makefile
 demo: $(STAMP)
 	$(BIN)/lego demo --out demo_out
 
+# The course in JupyterLab, from the repository root (open notebooks/ in the file browser).
+lab: $(STAMP)
+	$(BIN)/jupyter lab --notebook-dir=. $$( [ "$$(id -u)" = 0 ] && echo --allow-root )
+
+# The style studio driven in headless Chromium (tests/browser). Installs Debian's
+# chromium and chromium-driver with apt-get when run as root and they are missing;
+# otherwise the test says it was skipped and why.
+browser-test: $(STAMP)
+	@if ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver \
+	      || echo "browser-test: apt-get could not install chromium; the test will be skipped"; \
+	  else echo "browser-test: chromium/chromedriver missing and not root; the test will be skipped"; fi; \
+	fi
+	$(BIN)/python -m pytest -q -rs tests/browser
+
 # Unit tests and every notebook under nbval, in one pytest run.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q tests notebooks --nbval-lax --nbval-current-env \
+	$(BIN)/python -m pytest -q -rs tests notebooks --nbval-lax --nbval-current-env \
 		--nbval-sanitize-with tests/nbval_sanitize.cfg
 
 unit: $(STAMP)

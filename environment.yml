@@ -10,4 +10,4 @@ dependencies:
   - pip:
       - torch==2.14.1
       - torchvision==0.29.1
-      - -e .[test,clip]
+      - -e .[test,clip,lab]

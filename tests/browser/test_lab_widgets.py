@@ -1,0 +1,169 @@
+"""The style studio in a real browser: JupyterLab on a free localhost port, headless Chromium, notebook 06.
+
+Opens ``notebooks/06_applications.ipynb`` in JupyterLab, runs all cells from the
+Run menu, waits until every code cell has run, moves a style slider and an
+expression slider of the studio (typing into their readouts, as a user can),
+and checks that the studio's picture changed after each and that no cell shows
+an error.
+
+Needs Debian's ``chromium`` and ``chromium-driver`` (``make browser-test``
+installs them with apt-get when it can), and jupyterlab and selenium (the
+``lab`` and ``browser`` extras). Without them the test is skipped and says which
+is missing. Nothing is downloaded: selenium is given the system chromedriver,
+so its driver manager never runs.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+NOTEBOOK = "notebooks/06_applications.ipynb"
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMEDRIVER = shutil.which("chromedriver") or (
+    "/usr/bin/chromedriver" if os.path.exists("/usr/bin/chromedriver") else None)
+
+
+def _missing() -> str | None:
+    try:
+        import jupyterlab  # noqa: F401
+        import selenium  # noqa: F401
+    except ImportError as exc:
+        return f"{exc.name} is not installed (pip install -e '.[lab,browser]', or make browser-test)"
+    if not CHROMIUM or not CHROMEDRIVER:
+        return ("Debian's chromium and chromium-driver are not installed (apt-get install chromium "
+                "chromium-driver, or make browser-test as root)")
+    return None
+
+
+pytestmark = [pytest.mark.browser, pytest.mark.skipif(_missing() is not None, reason=_missing() or "")]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    port, token = _free_port(), "lego-browser-test"
+    runtime = tmp_path_factory.mktemp("jupyter-runtime")
+    env = {**os.environ, "JUPYTER_RUNTIME_DIR": str(runtime), "LEGO_THREADS": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "jupyterlab", "--no-browser", f"--port={port}", "--ServerApp.ip=127.0.0.1",
+         f"--IdentityProvider.token={token}", f"--ServerApp.root_dir={REPO}",
+         "--LabApp.news_url=", "--LabApp.check_for_updates_class=jupyterlab.NeverCheckForUpdate",
+         *(["--allow-root"] if hasattr(os, "geteuid") and os.geteuid() == 0 else [])],
+        cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.time() + 90
+    while True:
+        try:
+            urllib.request.urlopen(f"{base}/api/status?token={token}", timeout=2)
+            break
+        except OSError:
+            if proc.poll() is not None or time.time() > deadline:
+                proc.kill()
+                pytest.fail("JupyterLab did not start within 90 s")
+            time.sleep(0.5)
+    yield base, token
+    proc.terminate()
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--window-size=1600,1200",
+                "--disable-gpu"):
+        options.add_argument(arg)
+    driver = webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=options)
+    yield driver
+    driver.quit()
+
+
+def _wait(predicate, timeout: float, what: str, step: float = 0.5):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(step)
+    pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def _menu(driver, top: str, item: str) -> None:
+    from selenium.webdriver.common.by import By
+
+    bar = _wait(lambda: [e for e in driver.find_elements(By.CSS_SELECTOR, ".lm-MenuBar-itemLabel")
+                         if e.text.strip() == top], 60, f"the {top} menu")
+    bar[0].click()
+    entry = _wait(lambda: [e for e in driver.find_elements(By.CSS_SELECTOR, ".lm-Menu-itemLabel")
+                           if e.text.strip() == item], 10, f"the {item!r} menu entry")
+    entry[0].click()
+
+
+def _studio_image(driver) -> str:
+    """The src of the last widget image on the page (the studio's picture)."""
+    from selenium.webdriver.common.by import By
+
+    images = driver.find_elements(By.CSS_SELECTOR, ".widget-image")
+    return images[-1].get_attribute("src") if images else ""
+
+
+def _set_slider(driver, label: str, value: float) -> None:
+    """Type ``value`` into the readout of the last slider labelled ``label`` and press Enter."""
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+
+    sliders = [s for s in driver.find_elements(By.CSS_SELECTOR, ".widget-slider")
+               if s.find_elements(By.CSS_SELECTOR, ".widget-label")
+               and s.find_element(By.CSS_SELECTOR, ".widget-label").text.strip() == label]
+    assert sliders, f"no slider labelled {label!r} on the page"
+    readout = sliders[-1].find_element(By.CSS_SELECTOR, ".widget-readout")
+    driver.execute_script("arguments[0].scrollIntoView({block: 'center'});", readout)
+    readout.click()
+    readout.send_keys(Keys.CONTROL, "a")
+    readout.send_keys(f"{value}", Keys.ENTER)
+
+
+def test_studio_sliders_change_the_picture(lab, browser):
+    from selenium.webdriver.common.by import By
+
+    base, token = lab
+    browser.get(f"{base}/lab/tree/{NOTEBOOK}?token={token}")
+    _wait(lambda: browser.find_elements(By.CSS_SELECTOR, ".jp-Notebook .jp-Cell"), 120, "the notebook to open")
+    _wait(lambda: "Idle" in browser.find_element(By.CSS_SELECTOR, "body").text
+          or browser.find_elements(By.CSS_SELECTOR, ".jp-Notebook"), 60, "the kernel")
+    _menu(browser, "Run", "Run All Cells")
+
+    def all_ran() -> bool:
+        prompts = [p.text.strip() for p in browser.find_elements(By.CSS_SELECTOR, ".jp-CodeCell .jp-InputPrompt")]
+        return bool(prompts) and all(p.startswith("[") and p[1:-2].isdigit() for p in prompts)
+
+    _wait(all_ran, 420, "every code cell to run", step=2)
+    errors = browser.find_elements(By.CSS_SELECTOR, '[data-mime-type="application/vnd.jupyter.error"]')
+    assert not errors, f"a cell shows an error: {errors[0].text[:300]}"
+    first = _wait(lambda: _studio_image(browser), 60, "the studio's picture")
+    _set_slider(browser, "elf", 0.8)
+    second = _wait(lambda: (s := _studio_image(browser)) != first and s, 60, "the picture to follow the style slider")
+    _set_slider(browser, "jaw open", 2.5)
+    _wait(lambda: (s := _studio_image(browser)) != second and s, 60, "the picture to follow the expression slider")
+    assert not browser.find_elements(By.CSS_SELECTOR, '[data-mime-type="application/vnd.jupyter.error"]')
