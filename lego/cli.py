@@ -124,6 +124,45 @@ def _run_finetune(args: argparse.Namespace) -> None:
               f"expression displacement error {gt['expression_mm']:.2f} mm of {gt['expression_rms_mm']:.2f} mm")
 
 
+def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -> None:
+    """The commands of the main job: stylize, blend, animate, export-rig."""
+    for name in ("stylize", "blend"):
+        p = sub.add_parser(name, help="stylize a face in any topology (OBJ/PLY/GLB, mesh or point cloud)"
+                           if name == "stylize" else "stylize a face with a blend of styles")
+        p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
+        if name == "stylize":
+            p.add_argument("--style", default=None, help="a shipped style: cartoon, goblin, ogre, alien, elf")
+            p.add_argument("--dt", type=Path, default=None, help="a D_T file from lego finetune")
+        else:
+            p.add_argument("--styles", required=True, help="styles or D_T files, comma-separated: goblin,elf")
+            p.add_argument("--weights", default=None, help="one weight per style, summing to 1 (default: equal)")
+        p.add_argument("--out", type=Path, required=True, help="output mesh (.obj, .ply or .glb)")
+        p.add_argument("--topology", default="template",
+                       help="template (default), input (the face's own vertices), or a mesh file on the template")
+        p.add_argument("--expression", default=None, help="psi coefficients, comma-separated, replacing the face's")
+        p.add_argument("--align", action="store_true", help="first align the face to the template (other frame or unit)")
+        p.add_argument("--force", action="store_true", help=force_help)
+        p.set_defaults(func=_run_stylize)
+    p = sub.add_parser("animate", help="a stylized face driven by an expression clip, as a GIF or MP4")
+    p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
+    p.add_argument("--style", required=True, help="a shipped style or a D_T file")
+    p.add_argument("--clip", default="talk", help="talk, smile, surprise, jaw, or a .npy (T, E[+1]) array")
+    p.add_argument("--out", type=Path, required=True, help="output .gif (or .mp4 with imageio-ffmpeg)")
+    p.add_argument("--frames", type=int, default=24, help="frames of a named clip")
+    p.add_argument("--size", type=int, default=256, help="picture size in pixels")
+    p.add_argument("--fps", type=float, default=12)
+    p.add_argument("--meshes", type=Path, default=None, help="also write every frame as OBJ into this folder")
+    p.add_argument("--force", action="store_true", help=force_help)
+    p.set_defaults(func=_run_animate)
+    p = sub.add_parser("export-rig", help="a stylized blend-shape rig: OBJ targets and a GLB with morph targets")
+    p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
+    p.add_argument("--style", required=True, help="a shipped style or a D_T file")
+    p.add_argument("--out", type=Path, required=True, help="output folder (new, empty, or an earlier rig's)")
+    p.add_argument("--amplitude", type=float, default=2.0, help="each expression target's coefficient (std units)")
+    p.add_argument("--jaw", type=float, default=0.3, help="the jaw target's opening, radians")
+    p.set_defaults(func=_run_export_rig)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``lego`` argument parser; each command's ``func`` is one library call."""
     from lego.finetune import TRAINABLE
@@ -173,41 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ds", type=Path, default=None, help="the D_S checkpoint (default data/synthetic/ds_tiny.pt)")
     p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(func=_run_train_mage)
-    for name in ("stylize", "blend"):
-        p = sub.add_parser(name, help="stylize a face in any topology (OBJ/PLY/GLB, mesh or point cloud)"
-                           if name == "stylize" else "stylize a face with a blend of styles")
-        p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
-        if name == "stylize":
-            p.add_argument("--style", default=None, help="a shipped style: cartoon, goblin, ogre, alien, elf")
-            p.add_argument("--dt", type=Path, default=None, help="a D_T file from lego finetune")
-        else:
-            p.add_argument("--styles", required=True, help="styles or D_T files, comma-separated: goblin,elf")
-            p.add_argument("--weights", default=None, help="one weight per style, summing to 1 (default: equal)")
-        p.add_argument("--out", type=Path, required=True, help="output mesh (.obj, .ply or .glb)")
-        p.add_argument("--topology", default="template",
-                       help="template (default), input (the face's own vertices), or a mesh file on the template")
-        p.add_argument("--expression", default=None, help="psi coefficients, comma-separated, replacing the face's")
-        p.add_argument("--align", action="store_true", help="first align the face to the template (other frame or unit)")
-        p.add_argument("--force", action="store_true", help=force_help)
-        p.set_defaults(func=_run_stylize)
-    p = sub.add_parser("animate", help="a stylized face driven by an expression clip, as a GIF or MP4")
-    p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
-    p.add_argument("--style", required=True, help="a shipped style or a D_T file")
-    p.add_argument("--clip", default="talk", help="talk, smile, surprise, jaw, or a .npy (T, E[+1]) array")
-    p.add_argument("--out", type=Path, required=True, help="output .gif (or .mp4 with imageio-ffmpeg)")
-    p.add_argument("--frames", type=int, default=24, help="frames of a named clip")
-    p.add_argument("--size", type=int, default=256, help="picture size in pixels")
-    p.add_argument("--fps", type=float, default=12)
-    p.add_argument("--meshes", type=Path, default=None, help="also write every frame as OBJ into this folder")
-    p.add_argument("--force", action="store_true", help=force_help)
-    p.set_defaults(func=_run_animate)
-    p = sub.add_parser("export-rig", help="a stylized blend-shape rig: OBJ targets and a GLB with morph targets")
-    p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
-    p.add_argument("--style", required=True, help="a shipped style or a D_T file")
-    p.add_argument("--out", type=Path, required=True, help="output folder (new, empty, or an earlier rig's)")
-    p.add_argument("--amplitude", type=float, default=2.0, help="each expression target's coefficient (std units)")
-    p.add_argument("--jaw", type=float, default=0.3, help="the jaw target's opening, radians")
-    p.set_defaults(func=_run_export_rig)
+    _add_application_parsers(sub, force_help)
     p = sub.add_parser("finetune", help="one-shot fine-tuning of D_S into a style (D_T)")
     p.add_argument("--model", default="tiny", help=model_help + "; with a FLAME model give --ds and --exemplar")
     p.add_argument("--style", default=None, help="a procedural style: cartoon, goblin, ogre, alien, elf")

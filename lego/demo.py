@@ -42,6 +42,116 @@ def _rms_mm(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sqrt(((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2).sum(1).mean())) * 1000
 
 
+class _Writer:
+    """The staged folder, the summary's file list and the page's captions."""
+
+    def __init__(self, stage: Path, summary: dict) -> None:
+        self.stage, self.summary, self.captions = stage, summary, []
+
+    def png(self, name: str, image: np.ndarray, caption: str | None = None) -> None:
+        from lego.viz import save_png
+
+        save_png(self.stage / name, image)
+        self._add(name, caption)
+
+    def mesh(self, name: str, mesh: Mesh) -> None:
+        save_mesh(self.stage / name, mesh.verts, mesh.faces)
+        self._add(name, None)
+
+    def _add(self, name: str, caption: str | None) -> None:
+        self.summary["files"].append(name)
+        if caption:
+            self.captions.append((name, caption))
+
+
+def _stylize_faces(stylizer, out: _Writer, styles: list[str], seed: int, size: int) -> list:
+    """The five styles on three unseen faces in three input topologies; returns their latents."""
+    from lego.mage.quality import evaluation_inputs
+    from lego.metrics import held_out_coefficients
+    from lego.styles import apply_style
+    from lego.viz import image_grid, render_mesh, render_points
+
+    model = stylizer.model
+    tf = model.faces.numpy()
+    shape, expression = held_out_coefficients(model, len(DEMO_TOPOLOGIES), seed=10_000 + seed, expression_std=0.5)
+    with torch.no_grad():
+        truth = model(shape, expression)
+    inputs = evaluation_inputs(model, kinds=DEMO_TOPOLOGIES, seed=seed)
+    rng = np.random.default_rng(seed)
+    tiles, labels, latents = [], [], []
+    for i, kind in enumerate(DEMO_TOPOLOGIES):
+        inp = inputs[kind]
+        face = Mesh(inp.verts_on(tf, truth[i].double().numpy(), rng), inp.faces)
+        out.mesh(f"face{i}_input_{kind}.{'ply' if face.faces is None else 'obj'}", face)
+        t_enc = time.perf_counter()
+        z = stylizer.encode(face.verts, face.faces)
+        latents.append(z)
+        with torch.no_grad():
+            recon = stylizer.ds.deform_template(model, z)[0].numpy()
+        record = {"input": kind, "input_vertices": int(len(face.verts)),
+                  "mage_seconds": round(time.perf_counter() - t_enc, 3),
+                  "reconstruction_mm": _rms_mm(recon, truth[i].numpy()), "styles": {}}
+        tiles.append(render_points(face.verts, size=size, azimuth=25, point_size=2) if face.faces is None
+                     else render_mesh(face.verts, face.faces, size=size, azimuth=25))
+        labels.append(f"face {i}: {kind}, {len(face.verts)} v")
+        for name in styles:
+            result = stylizer.stylize(face, name, z=z)
+            out.mesh(f"face{i}_{name}.obj", result.mesh())
+            with torch.no_grad():
+                target = apply_style(name, model, truth[i:i + 1])[0].numpy()
+            err, style_mm = _rms_mm(result.verts, target), _rms_mm(target, truth[i].numpy())
+            record["styles"][name] = {"error_mm": round(err, 3), "style_mm": round(style_mm, 3),
+                                      "fraction": round(err / style_mm, 3)}
+            tiles.append(render_mesh(result.verts, tf, size=size, azimuth=25))
+            labels.append(f"{name}: {err:.1f} of {style_mm:.1f} mm" if i == 0 else f"{err:.1f} of {style_mm:.1f} mm")
+        out.summary["faces"].append(record)
+    out.png("styles.png", image_grid(tiles, ncols=len(styles) + 1, labels=labels),
+            "Three unseen faces, given as the template mesh, a 25 % simplification and a 3k-point cloud (left), "
+            "each encoded by MAGE and stylized by the five shipped D_T. Labels: RMS error against the procedural "
+            "ground truth, of the style's own displacement.")
+    return latents
+
+
+def _blend_strip(stylizer, out: _Writer, z: torch.Tensor, pair: tuple[str, str], size: int) -> None:
+    from lego.stylize import blend
+    from lego.viz import image_grid, render_mesh
+
+    a, b = pair
+    weights = np.linspace(0.0, 1.0, 5)
+    tf = stylizer.model.faces.numpy()
+    strip = [render_mesh(stylizer.stylize(None, blend([stylizer.style(a), stylizer.style(b)], [1.0 - w, w]),
+                                          z=z).verts, tf, size=size, azimuth=25) for w in weights]
+    out.png("blend.png", image_grid(strip, ncols=len(strip), labels=[f"{1 - w:.2f} {a} + {w:.2f} {b}" for w in weights]),
+            f"Style interpolation on face 0: the weights of the {a} and {b} D_T blended (both fine-tuned from one D_S).")
+
+
+def _talk_gif(stylizer, out: _Writer, z: torch.Tensor, style: str, frames: int, size: int) -> None:
+    from lego.animate import animate, make_clip
+    from lego.viz import render_mesh, save_gif
+
+    tf = stylizer.model.faces.numpy()
+    verts = animate(stylizer, None, style, make_clip("talk", stylizer.model, frames=frames), z=z)
+    save_gif(out.stage / "talk.gif", [render_mesh(v, tf, size=min(size, 192), azimuth=25) for v in verts], fps=12)
+    out._add("talk.gif", f"Face 0 as {style}, talking: the model's expressions through D_T (z_e = M_exp(psi)) "
+             "and the jaw by the model's skinning.")
+
+
+def _topologies(model, out: _Writer, size: int) -> None:
+    from lego.remesh import remesh_template
+    from lego.viz import image_grid, render_mesh
+
+    tiles, labels, remeshed = [], [], {}
+    for kind in ("original", "loop1", "loop2", "simplified"):
+        verts, f, _, _ = remesh_template(model.v_template.numpy(), model.faces.numpy(), kind)
+        remeshed[kind] = {"vertices": int(len(verts)), "faces": int(len(f))}
+        tiles.append(render_mesh(verts, f, size=size, azimuth=25, checkerboard=True, wireframe=True))
+        labels.append(f"{kind}: {len(verts)} v")
+    out.summary["topologies"] = remeshed
+    out.png("topologies.png", image_grid(tiles, ncols=4, labels=labels),
+            "The template in four topologies: D_T can be evaluated at the vertices of any mesh on the template "
+            "surface (the desired topology).")
+
+
 def write_demo(out: Path, *, seed: int = 0, size: int = 256, blend_pair: tuple[str, str] = ("goblin", "elf"),
                gif_frames: int = 24) -> dict:
     """Run the main job and write ``out/`` (see the module docstring); return the summary.
@@ -49,128 +159,39 @@ def write_demo(out: Path, *, seed: int = 0, size: int = 256, blend_pair: tuple[s
     ``out`` must be new, empty, or an earlier demo's folder (checked before any work);
     anything else of the user's is left alone.
     """
-    from lego.animate import animate, make_clip
-    from lego.mage.quality import evaluation_inputs
-    from lego.metrics import held_out_coefficients
-    from lego.remesh import remesh_template
-    from lego.styles import STYLES, apply_style
-    from lego.stylize import Stylizer, blend
-    from lego.viz import (
-        gl_available,
-        image_grid,
-        render_mesh,
-        render_points,
-        save_gif,
-        save_png,
-    )
+    from lego.styles import STYLES
+    from lego.stylize import Stylizer
+    from lego.viz import gl_available
 
     out = Path(out)
     check_output_dir(out, owner=DEMO_OWNER)
     start = time.perf_counter()
     seed_everything(seed)
     stylizer = Stylizer.default()
-    model = stylizer.model
-    tf = model.faces.numpy()
     styles = list(STYLES)
     for name in (*styles, *blend_pair):
         stylizer.style(name)  # every D_T loads (and is checked against D_S) before any output
-    summary: dict = {"model": model.name, "vertices": model.n_verts, "styles": styles, "seed": seed,
-                     "renderer": "pyrender" if gl_available() else "matplotlib", "files": [], "faces": [],
-                     "seconds": {}}
-    captions: list[tuple[str, str]] = []
-
-    def timed(stage: str, t0: float) -> None:
-        summary["seconds"][stage] = round(time.perf_counter() - t0, 2)
-
+    summary: dict = {"model": stylizer.model.name, "vertices": stylizer.model.n_verts, "styles": styles,
+                     "seed": seed, "renderer": "pyrender" if gl_available() else "matplotlib", "files": [],
+                     "faces": [], "seconds": {}}
     with atomic_dir(out, owner=DEMO_OWNER) as stage:
-        def write(name: str, image: np.ndarray | None = None, mesh: Mesh | None = None) -> None:
-            if image is not None:
-                save_png(stage / name, image)
-            elif mesh is not None:
-                save_mesh(stage / name, mesh.verts, mesh.faces)
-            summary["files"].append(name)
+        writer = _Writer(stage, summary)
 
-        t0 = time.perf_counter()
-        shape, expression = held_out_coefficients(model, len(DEMO_TOPOLOGIES), seed=10_000 + seed,
-                                                  expression_std=0.5)
-        with torch.no_grad():
-            truth = model(shape, expression)
-        inputs = evaluation_inputs(model, kinds=DEMO_TOPOLOGIES, seed=seed)
-        rng = np.random.default_rng(seed)
-        tiles, labels, latents = [], [], []
-        for i, kind in enumerate(DEMO_TOPOLOGIES):
-            inp = inputs[kind]
-            face = Mesh(inp.verts_on(tf, truth[i].double().numpy(), rng), inp.faces)
-            write(f"face{i}_input_{kind}.{'ply' if face.faces is None else 'obj'}", mesh=face)
-            t_enc = time.perf_counter()
-            z = stylizer.encode(face.verts, face.faces)
-            latents.append(z)
-            record = {"input": kind, "input_vertices": int(len(face.verts)),
-                      "mage_seconds": round(time.perf_counter() - t_enc, 3),
-                      "reconstruction_mm": _rms_mm(stylizer.ds.deform_template(model, z)[0].detach().numpy(),
-                                                   truth[i].numpy()), "styles": {}}
-            tiles.append(render_points(face.verts, size=size, azimuth=25, point_size=2) if face.faces is None
-                         else render_mesh(face.verts, face.faces, size=size, azimuth=25))
-            labels.append(f"face {i}: {kind}, {len(face.verts)} v")
-            for name in styles:
-                result = stylizer.stylize(face, name, z=z)
-                write(f"face{i}_{name}.obj", mesh=result.mesh())
-                with torch.no_grad():
-                    target = apply_style(name, model, truth[i:i + 1])[0].numpy()
-                err = _rms_mm(result.verts, target)
-                style_mm = _rms_mm(target, truth[i].numpy())
-                record["styles"][name] = {"error_mm": round(err, 3), "style_mm": round(style_mm, 3),
-                                          "fraction": round(err / style_mm, 3)}
-                tiles.append(render_mesh(result.verts, tf, size=size, azimuth=25))
-                labels.append(f"{name}: {err:.1f} of {style_mm:.1f} mm" if i == 0 else f"{err:.1f} of {style_mm:.1f} mm")
-            summary["faces"].append(record)
-        write("styles.png", image_grid(tiles, ncols=len(styles) + 1, labels=labels))
-        captions.append(("styles.png", "Three unseen faces, given as the template mesh, a 25 % simplification "
-                         "and a 3k-point cloud (left), each encoded by MAGE and stylized by the five shipped D_T. "
-                         "Labels: RMS error against the procedural ground truth, of the style's own displacement."))
-        timed("stylize", t0)
+        def timed(section: str, run):
+            t0 = time.perf_counter()
+            result = run()
+            summary["seconds"][section] = round(time.perf_counter() - t0, 2)
+            return result
 
-        t0 = time.perf_counter()
-        a, b = blend_pair
-        weights = np.linspace(0.0, 1.0, 5)
-        strip = []
-        for w in weights:
-            dt = blend([stylizer.style(a), stylizer.style(b)], [1.0 - w, w])
-            strip.append(render_mesh(stylizer.stylize(Mesh(truth[0], tf), dt, z=latents[0]).verts, tf,
-                                     size=size, azimuth=25))
-        write("blend.png", image_grid(strip, ncols=len(strip),
-                                      labels=[f"{1 - w:.2f} {a} + {w:.2f} {b}" for w in weights]))
-        captions.append(("blend.png", f"Style interpolation on face 0: the weights of the {a} and {b} D_T "
-                         "blended (both fine-tuned from one D_S)."))
-        timed("blend", t0)
-
-        t0 = time.perf_counter()
-        frames = animate(stylizer, None, a, make_clip("talk", model, frames=gif_frames), z=latents[0])
-        gif_size = min(size, 192)
-        save_gif(stage / "talk.gif", [render_mesh(f, tf, size=gif_size, azimuth=25) for f in frames], fps=12)
-        summary["files"].append("talk.gif")
-        captions.append(("talk.gif", f"Face 0 as {a}, talking: the model's expressions through D_T "
-                         "(z_e = M_exp(psi)) and the jaw by the model's skinning."))
-        timed("animate", t0)
-
-        t0 = time.perf_counter()
-        tiles, labels, remeshed = [], [], {}
-        for kind in ("original", "loop1", "loop2", "simplified"):
-            verts, f, _, _ = remesh_template(model.v_template.numpy(), tf, kind)
-            remeshed[kind] = {"vertices": int(len(verts)), "faces": int(len(f))}
-            tiles.append(render_mesh(verts, f, size=size, azimuth=25, checkerboard=True, wireframe=True))
-            labels.append(f"{kind}: {len(verts)} v")
-        write("topologies.png", image_grid(tiles, ncols=4, labels=labels))
-        summary["topologies"] = remeshed
-        captions.append(("topologies.png", "The template in four topologies: D_T can be evaluated at the "
-                         "vertices of any mesh on the template surface (the desired topology)."))
-        timed("topologies", t0)
-
+        latents = timed("stylize", lambda: _stylize_faces(stylizer, writer, styles, seed, size))
+        timed("blend", lambda: _blend_strip(stylizer, writer, latents[0], blend_pair, size))
+        timed("animate", lambda: _talk_gif(stylizer, writer, latents[0], blend_pair[0], gif_frames, size))
+        timed("topologies", lambda: _topologies(stylizer.model, writer, size))
         errors = [s["fraction"] for f in summary["faces"] for s in f["styles"].values()]
         summary["mean_fraction_of_style"] = round(float(np.mean(errors)), 3)
         summary["seconds"]["total"] = round(time.perf_counter() - start, 2)
         (stage / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        (stage / "index.html").write_text(_index_html(summary, captions))
+        (stage / "index.html").write_text(_index_html(summary, writer.captions))
     return summary
 
 
