@@ -135,7 +135,9 @@ def test_refine_latent_lowers_surface_error(setup, face):
     model, ds = setup
     mage = MAGE.for_network(ds, model, SMALL)
     z0 = mage.z_mean[None].clone()
-    z = refine_latent(ds, model, z0, face, steps=40, z_std=mage.z_std)
+    # From the mean latent, with only a light pull back toward it (the default pulls harder toward
+    # MAGE's own prediction, which a real call starts from).
+    z = refine_latent(ds, model, z0, face, steps=40, z_std=mage.z_std, prior=1e-4)
     tv = model.faces.numpy()
 
     def surface_rms(zz):

@@ -86,14 +86,28 @@ def test_gradients_reach_both_diffusionnets(setup, coarse, tmp_path):
 def test_short_training_lowers_l_enc(setup):
     model, ds = setup
     torch.manual_seed(0)
-    # Small decimations only: the operators are recomputed per example and dominate the step time.
-    cfg = MAGETrainConfig.tiny(steps=30, batch=1, lr=3e-3, kinds=("decimated",), pool_per_kind=2,
-                               decimate_range=(0.08, 0.1), warm_start=0)  # the loop alone, no ridge fit
+    # Small decimations only, so that a few steps take seconds.
+    cfg = MAGETrainConfig.tiny(steps=10, batch=1, lr=3e-3, kinds=("decimated",), pool_per_kind=2,
+                               decimate_range=(0.08, 0.1), bank_faces=2, warm_start=60, ridge=1e-2)
     pool = topology_pool(model, cfg)
     assert {t.kind for t in pool} == {"decimated"}
     mage = MAGE.for_network(ds, model, SMALL)
     before = evaluate_mage(mage, ds, model, pool, count=4, config=cfg)
     history = train_mage(mage, ds, model, cfg, progress=False, pool=pool)
     after = evaluate_mage(mage, ds, model, pool, count=4, config=cfg)
-    assert len(history["loss"]) == 30 and all(np.isfinite(history["loss"]))
-    assert after < before / 1.2, (before, after)
+    assert len(history["loss"]) == 10 and all(np.isfinite(history["loss"]))
+    assert np.isfinite(history["warm_start_loss"][0]) and history["bank_time"][0] > 0
+    # The ridge warm start does most of it (notebook 05 and the README give the figures).
+    assert after < before / 1.4, (before, after)
+
+
+def test_gradient_steps_move_the_branches(setup):
+    model, ds = setup
+    cfg = MAGETrainConfig.tiny(steps=3, batch=1, kinds=("decimated",), pool_per_kind=1,
+                               decimate_range=(0.08, 0.1), bank_faces=1, warm_start=0)
+    mage = MAGE.for_network(ds, model, SMALL)
+    torch.nn.init.normal_(mage.mapper[-1].weight, std=0.1)  # let gradients reach the DiffusionNets
+    before = {k: v.clone() for k, v in mage.id_net.state_dict().items()}
+    train_mage(mage, ds, model, cfg, progress=False)
+    moved = [k for k, v in mage.id_net.state_dict().items() if not torch.equal(v, before[k])]
+    assert moved, "no identity-branch parameter changed in 3 Adam steps"
