@@ -174,7 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="folder to write into (default: data/synthetic)")
     p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(func=_run_build_data)
-    p = sub.add_parser("demo", help="run the demo on the embedded synthetic model")
+    p = sub.add_parser("demo", help="the main job on the shipped models: unseen faces in three topologies, five styles, "
+                       "a blend, a talking GIF, index.html")
     p.add_argument("--out", type=Path, default=Path("demo_out"),
                    help="output folder: new, empty, or an earlier demo's (replaced atomically)")
     p.add_argument("--seed", type=int, default=0)
