@@ -1,6 +1,6 @@
 """MAGE's reconstruction quality per input kind, against the true faces; writes data/synthetic/mage_quality.json.
 
-    python benchmarks/mage_quality.py [--faces 10] [--refine-steps 60] [--mage FILE] [--no-write]
+    python benchmarks/mage_quality.py [--faces 10] [--refine-steps 60] [--mage FILE] [--no-write] [--l-enc]
 
 Held-out identities (``lego.metrics.held_out_coefficients``: coefficients no
 training drew), neutral and with expressions, each given to the shipped MAGE
@@ -48,12 +48,33 @@ def fit_latent_mm(ds, model, shape, expression) -> float:
     return float(np.mean(errs))
 
 
+def l_enc_figures(ds, model, shipped) -> dict:
+    """Held-out L_enc (held-out faces in held-out topologies, as ``lego train-mage`` reports it)."""
+    from dataclasses import replace
+
+    from lego.mage import MAGE, MAGEConfig, MAGETrainConfig, evaluate_mage, topology_pool, warm_start_projection
+
+    cfg = MAGETrainConfig.tiny(seed=0)
+    held_out = topology_pool(model, replace(cfg, seed=1000))
+    count = 2 * len(held_out)
+    fresh = MAGE.for_network(ds, model, MAGEConfig.tiny(), seed=0)
+    figures = {"mean_latent": evaluate_mage(fresh, ds, model, held_out, count=count, config=cfg)}
+    warm_start_projection(fresh, ds, model, topology_pool(model, cfg), cfg)
+    figures["warm_start_only"] = evaluate_mage(fresh, ds, model, held_out, count=count, config=cfg)
+    figures["shipped"] = evaluate_mage(shipped, ds, model, held_out, count=count, config=cfg)
+    print("\nheld-out L_enc: " + ", ".join(f"{k} {v:.3f}" for k, v in figures.items()))
+    return figures
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--faces", type=int, default=10, help="held-out faces per condition")
     parser.add_argument("--refine-steps", type=int, default=60)
     parser.add_argument("--mage", type=Path, default=None, help="a MAGE file (default: the shipped one)")
     parser.add_argument("--no-write", action="store_true", help="print only")
+    parser.add_argument("--l-enc", action="store_true",
+                        help="also print held-out L_enc of the mean latent, the ridge warm start alone and the "
+                             "shipped MAGE (about 2 more minutes)")
     args = parser.parse_args()
 
     model = load_tiny_head()
@@ -74,6 +95,8 @@ def main() -> None:
             refined = f"{r['refined_mm']:8.2f}" if "refined_mm" in r else f"{'-':>8s}"
             print(f"{kind:11s} {r['vertices']:6d} {r['mage_mm']:8.2f} {refined} {goal:6.2f} "
                   f"{r['expression_mm']:8.2f} {r['seconds']:7.3f}")
+    if args.l_enc:
+        report["l_enc"] = l_enc_figures(ds, model, mage)
     report["seconds"] = round(time.perf_counter() - start, 1)
     print(f"\n{report['seconds']} s in all (torch threads: {torch.get_num_threads()})")
     if not args.no_write:
