@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["Clip", "CLIPS", "make_clip", "animate", "JAW_JOINT", "write_video", "run_animation"]
+__all__ = ["Clip", "CLIPS", "make_clip", "animate", "open_jaw", "JAW_JOINT", "write_video", "run_animation"]
 
 #: Named clips of :func:`make_clip`.
 CLIPS = ("talk", "smile", "surprise", "jaw")
@@ -107,6 +107,13 @@ def make_clip(name: str | Any, model: Any, frames: int = 24) -> Clip:
     return Clip(psi, jaw)
 
 
+def open_jaw(model: Any, verts: Tensor, jaw: Tensor | float) -> Tensor:
+    """``(B, N, 3)`` template-topology vertices with the jaw turned by ``jaw`` radians (``(B,)`` or one value)."""
+    pose = torch.zeros(len(verts), 3 * model.n_joints)
+    pose[:, 3 * JAW_JOINT] = torch.as_tensor(jaw, dtype=pose.dtype)
+    return model.pose_vertices(verts, pose)
+
+
 def animate(stylizer: Any, face: Any, style: Any, clip: Clip | str, *, z: Tensor | None = None) -> Tensor:
     """Frames ``(T, N, 3)`` meters of ``face`` stylized by ``style`` and driven by ``clip``, in template topology.
 
@@ -117,20 +124,15 @@ def animate(stylizer: Any, face: Any, style: Any, clip: Clip | str, *, z: Tensor
         clip: a :class:`Clip` or a name of :data:`CLIPS`.
         z: the face's latent, if already encoded (only its ``z_s`` is used).
     """
-    model, ds = stylizer.model, stylizer.ds
+    model = stylizer.model
     clip = make_clip(clip, model) if isinstance(clip, str) else clip
     if clip.psi.shape[1] != model.n_expr:
         raise ValueError(f"the clip drives {clip.psi.shape[1]} expression components, the model has {model.n_expr}")
     dt = stylizer.style(style)
     with torch.no_grad():
         z = stylizer.encode(face.verts, face.faces) if z is None else z
-        k = stylizer.mage.z_shape
-        z_e = ds.encode(torch.zeros(len(clip), model.n_shape), clip.psi)[:, k:]
-        zz = torch.cat([z[:, :k].expand(len(clip), -1), z_e], -1)
-        rest = dt.deform_template(model, zz)
-        pose = torch.zeros(len(clip), 3 * model.n_joints)
-        pose[:, 3 * JAW_JOINT] = clip.jaw
-        return model.pose_vertices(rest, pose)
+        rest = dt.deform_template(model, stylizer.with_expression(z, clip.psi))
+        return open_jaw(model, rest, clip.jaw)
 
 
 def _require_mp4_writer() -> None:

@@ -104,25 +104,21 @@ def export_blendshapes(stylizer: Any, face: Any, style: Any, out: str | Path, *,
 
     The folder is new, empty or an earlier rig's; it appears only when complete.
     """
-    from lego.animate import JAW_JOINT
+    from lego.animate import open_jaw
 
     out = Path(out)
     check_output_dir(out, owner=RIG_OWNER)
     if not (np.isfinite(amplitude) and np.isfinite(jaw_angle)):
         raise ValueError("export_blendshapes: amplitude and jaw_angle must be finite")
-    model, ds = stylizer.model, stylizer.ds
+    model = stylizer.model
     dt = stylizer.style(style)
     e = model.n_expr
     names = model.component_names.get("expression", [f"psi{i}" for i in range(e)])
     with torch.no_grad():
         z = stylizer.encode(face.verts, face.faces) if z is None else z
-        k = stylizer.mage.z_shape
         psi = torch.cat([torch.zeros(1, e), amplitude * torch.eye(e)])
-        z_e = ds.encode(torch.zeros(e + 1, model.n_shape), psi)[:, k:]
-        shapes = dt.deform_template(model, torch.cat([z[:, :k].expand(e + 1, -1), z_e], -1))
-        pose = torch.zeros(1, 3 * model.n_joints)
-        pose[0, 3 * JAW_JOINT] = jaw_angle
-        jaw = model.pose_vertices(shapes[:1], pose)[0]
+        shapes = dt.deform_template(model, stylizer.with_expression(z, psi))
+        jaw = open_jaw(model, shapes[:1], jaw_angle)[0]
     neutral = shapes[0].numpy()
     faces = model.faces.numpy()
     target_names = [n.replace(" ", "_") for n in names] + ["jaw_open_pose"]

@@ -40,7 +40,7 @@ from lego.mesh import Mesh, load_mesh
 from lego.nets import SurfaceDeformationNetwork
 from lego.remesh import closest_point
 
-__all__ = ["Stylized", "Stylizer", "blend", "TOPOLOGIES"]
+__all__ = ["Stylized", "Stylizer", "blend", "TOPOLOGIES", "locate_points", "displace_points"]
 
 #: The named output topologies of :meth:`Stylizer.stylize` (a :class:`Mesh` is the third way).
 TOPOLOGIES = ("template", "input")
@@ -157,18 +157,26 @@ class Stylizer:
             self._styles[key] = load_finetuned(path, self.ds)[0].eval()
         return self._styles[key]
 
+    def expression_latent(self, expression: Any) -> Tensor:
+        """``z_e = M_exp(psi)``: ``(B, <=E)`` (or ``(<=E,)``) coefficients, the rest zero -> ``(B, z_e)``."""
+        psi = torch.as_tensor(np.asarray(expression, dtype=np.float32))
+        psi = psi.reshape(1, -1) if psi.ndim < 2 else psi
+        if psi.shape[1] > self.model.n_expr:
+            raise ValueError(f"expression has {psi.shape[1]} coefficients, the model {self.model.n_expr}")
+        psi = torch.nn.functional.pad(psi, (0, self.model.n_expr - psi.shape[1]))
+        with torch.no_grad():
+            return self.ds.encode(torch.zeros(len(psi), self.model.n_shape), psi)[:, self.mage.z_shape:]
+
+    def with_expression(self, z: Tensor, expression: Any) -> Tensor:
+        """``(B, Z)``: the identity part of ``z (1, Z)`` with ``z_e`` from each row of ``expression``."""
+        z_e = self.expression_latent(expression)
+        return torch.cat([z[:, :self.mage.z_shape].expand(len(z_e), -1), z_e], -1)
+
     def encode(self, verts: Any, faces: Any = None, expression: Any = None) -> Tensor:
         """``(1, Z)``: MAGE's latent of a face, with ``z_e`` replaced by ``M_exp(expression)`` if given."""
         with torch.no_grad():
             z = self.mage.encode(verts, faces)
-            if expression is not None:
-                psi = torch.as_tensor(expression, dtype=torch.float32).reshape(1, -1)
-                if psi.shape[1] > self.model.n_expr:
-                    raise ValueError(f"expression has {psi.shape[1]} coefficients, the model {self.model.n_expr}")
-                psi = torch.nn.functional.pad(psi, (0, self.model.n_expr - psi.shape[1]))
-                z_e = self.ds.encode(torch.zeros(1, self.model.n_shape), psi)[:, self.mage.z_shape:]
-                z = torch.cat([z[:, :self.mage.z_shape], z_e], -1)
-        return z
+        return z if expression is None else self.with_expression(z, expression)
 
     def stylize(self, face: Mesh | str | PathLike, style: Any, *, topology: str | Mesh = "template",
                 expression: Any = None, z: Tensor | None = None) -> Stylized:
@@ -216,9 +224,21 @@ class Stylizer:
         recon = self.ds.deform_template(self.model, z)[0].double().numpy()
         styled = dt.deform_template(self.model, z)[0].double().numpy()
         tf = self.model.faces.numpy()
-        _, fid, bary, _ = closest_point(recon, tf, face.verts.astype(np.float64))
-        offset = ((styled - recon)[tf[fid]] * bary[:, :, None]).sum(1)
-        return (face.verts.astype(np.float64) + offset).astype(np.float32)
+        return displace_points(face.verts, locate_points(recon, tf, face.verts), styled - recon, tf)
+
+
+def locate_points(surface: np.ndarray, faces: np.ndarray, points: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``(face_id (P,), bary (P, 3))``: where each point's closest point lies on a template-topology surface."""
+    _, fid, bary, _ = closest_point(surface, faces, np.asarray(points, dtype=np.float64))
+    return fid, bary
+
+
+def displace_points(points: Any, located: tuple[np.ndarray, np.ndarray], offsets: np.ndarray,
+                    faces: np.ndarray) -> np.ndarray:
+    """``(P, 3)`` float32: ``points`` moved by per-template-vertex ``offsets (N, 3)`` interpolated where ``located``."""
+    fid, bary = located
+    offset = (np.asarray(offsets, dtype=np.float64)[faces[fid]] * bary[:, :, None]).sum(1)
+    return (np.asarray(points, dtype=np.float64) + offset).astype(np.float32)
 
 
 def _parse_floats(text: str | None, what: str) -> list[float] | None:

@@ -142,8 +142,8 @@ class StudioSession:
         ``expression``: the first psi coefficients (the rest zero; none given: neutral);
         ``jaw``: radians; ``topology``: ``"template"`` or ``"input"`` (the face's own vertices).
         """
-        from lego.animate import JAW_JOINT
-        from lego.remesh import closest_point
+        from lego.animate import open_jaw
+        from lego.stylize import displace_points, locate_points
 
         if self.face is None:
             raise ValueError("no face yet: call random_face(seed) or set_face(mesh) first")
@@ -151,26 +151,17 @@ class StudioSession:
             raise ValueError(f"topology must be 'template' or 'input', got {topology!r}")
         st, model = self.stylizer, self.stylizer.model
         dt = self.style_for(weights)
-        psi = torch.zeros(1, model.n_expr)
-        psi[0, : len(expression)] = torch.as_tensor(list(expression), dtype=torch.float32)[: model.n_expr]
-        k = st.mage.z_shape
+        tf = model.faces.numpy()
         with torch.no_grad():
-            z_e = st.ds.encode(torch.zeros(1, model.n_shape), psi)[:, k:]
-            z = torch.cat([self._z[:, :k], z_e], -1)
-            styled = dt.deform_template(model, z)
-            pose = torch.zeros(1, 3 * model.n_joints)
-            pose[0, 3 * JAW_JOINT] = float(jaw)
-            styled = model.pose_vertices(styled, pose)[0].numpy()
+            z = st.with_expression(self._z, list(expression)[: model.n_expr] if len(expression) else [0.0])
+            styled = open_jaw(model, dt.deform_template(model, z), float(jaw))[0].numpy()
             if topology == "template":
-                return styled, model.faces.numpy()
+                return styled, tf
             if self._input_map is None:  # once per face: the input's vertices on MAGE's reconstruction
                 recon = st.ds.deform_template(model, self._z)[0].double().numpy()
-                _, fid, bary, _ = closest_point(recon, model.faces.numpy(), self.face.verts)
-                self._input_map = (recon, fid, bary)
-            recon, fid, bary = self._input_map
-            tri = model.faces.numpy()[fid]
-            offset = ((styled - recon)[tri] * bary[:, :, None]).sum(1)
-            return (self.face.verts + offset).astype(np.float32), self.face.faces
+                self._input_map = (recon, locate_points(recon, tf, self.face.verts))
+            recon, located = self._input_map
+            return displace_points(self.face.verts, located, styled - recon, tf), self.face.faces
 
 
 def render_studio(session: StudioSession, weights: Sequence[float], expression: Sequence[float] = (),

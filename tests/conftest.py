@@ -63,6 +63,23 @@ def head() -> MorphableModel:
 
 
 @pytest.fixture(scope="session")
+def shipped_ds():
+    """The shipped D_S (``data/synthetic/ds_tiny.pt``); tests that change weights load their own copy."""
+    from lego.checkpoints import load_network
+    from lego.utils import data_dir
+
+    return load_network(data_dir() / "ds_tiny.pt")[0]
+
+
+@pytest.fixture(scope="session")
+def stylizer():
+    """The shipped pipeline (``Stylizer.default()``): head, D_S, MAGE, D_T loaded on demand."""
+    from lego.stylize import Stylizer
+
+    return Stylizer.default()
+
+
+@pytest.fixture(scope="session")
 def surface(head: MorphableModel) -> tuple[np.ndarray, np.ndarray]:
     """The head's template surface as float64 vertices and int64 faces."""
     v = head.v_template.numpy().astype(np.float64)

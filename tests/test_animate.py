@@ -9,12 +9,11 @@ import torch
 from lego.animate import CLIPS, Clip, animate, make_clip
 from lego.mesh import Mesh
 from lego.metrics import held_out_coefficients
-from lego.stylize import Stylizer
 
 
 @pytest.fixture(scope="module")
-def setup():
-    s = Stylizer.default()
+def setup(stylizer):
+    s = stylizer
     shape, _ = held_out_coefficients(s.model, 1, expression_std=0.0)
     face = Mesh(s.model(shape)[0].detach(), s.model.faces)
     return s, face, s.encode(face.verts, face.faces)

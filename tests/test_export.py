@@ -12,12 +12,11 @@ from lego.cli import main
 from lego.export import export_blendshapes, read_rig_glb
 from lego.mesh import Mesh, load_mesh, save_mesh
 from lego.metrics import held_out_coefficients
-from lego.stylize import Stylizer
 
 
 @pytest.fixture(scope="module")
-def setup():
-    s = Stylizer.default()
+def setup(stylizer):
+    s = stylizer
     shape, _ = held_out_coefficients(s.model, 1, expression_std=0.0)
     return s, Mesh(s.model(shape)[0].detach(), s.model.faces)
 

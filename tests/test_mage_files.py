@@ -8,7 +8,6 @@ import torch
 from scipy.spatial.transform import Rotation
 
 import lego.checkpoints
-import lego.synthetic
 import lego.utils
 from lego.mage import (
     DiffusionNetConfig,
@@ -27,10 +26,8 @@ SMALL = MAGEConfig.tiny(net=DiffusionNetConfig.tiny(width=16, k=16), feature_dim
 
 
 @pytest.fixture(scope="module")
-def setup():
-    model = lego.synthetic.load_tiny_head()
-    ds, _ = lego.checkpoints.load_network(lego.utils.data_dir() / "ds_tiny.pt")
-    return model, ds
+def setup(head, shipped_ds):
+    return head, shipped_ds
 
 
 @pytest.fixture(scope="module")

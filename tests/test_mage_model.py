@@ -6,9 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-import lego.checkpoints
-import lego.synthetic
-import lego.utils
 from lego.mage import DiffusionNetConfig
 from lego.mage.model import MAGE, MAGEConfig
 from lego.mage.train import MAGETrainConfig, evaluate_mage, topology_pool, train_mage
@@ -21,10 +18,8 @@ SMALL = MAGEConfig.tiny(net=DiffusionNetConfig.tiny(width=16, k=16), feature_dim
 
 
 @pytest.fixture(scope="module")
-def setup():
-    model = lego.synthetic.load_tiny_head()
-    ds, _ = lego.checkpoints.load_network(lego.utils.data_dir() / "ds_tiny.pt")
-    return model, ds
+def setup(head, shipped_ds):
+    return head, shipped_ds
 
 
 @pytest.fixture(scope="module")

@@ -12,12 +12,7 @@ from lego.mesh import Mesh, load_mesh, save_mesh
 from lego.metrics import held_out_coefficients
 from lego.remesh import closest_point, remesh_template
 from lego.styles import apply_style
-from lego.stylize import Stylizer, blend
-
-
-@pytest.fixture(scope="module")
-def stylizer():
-    return Stylizer.default()
+from lego.stylize import blend
 
 
 @pytest.fixture(scope="module")
