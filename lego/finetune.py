@@ -11,6 +11,7 @@ D_T(z^samp)), ``hierarchical=False`` (one canonical view).
 from __future__ import annotations
 
 import copy
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from os import PathLike
@@ -44,6 +45,7 @@ from lego.utils import (
 )
 
 TRAINABLE = ("hyper", "hyper_bias", "hyper_last", "deform")
+INITS = ("ds", "copy")
 
 #: The paper's Table 1 ablations as ``FinetuneConfig`` overrides.
 ABLATIONS: dict[str, dict[str, Any]] = {
@@ -77,14 +79,26 @@ class FinetuneConfig:
     log_every: int = 5
     fit_steps: int = 300  # fitting z_ref through frozen D_S, for a user's pair (no Phi_ref)
     weights: LossWeights = field(default_factory=LossWeights.tiny)
+    # Beyond the paper: "copy" first fits D_T(z) to D_S(z) + (M_T - M_S) on sampled faces
+    # (warm_start_from_offset), so the losses start from the exemplar's displacement on every
+    # face instead of from no style at all. "ds" is the paper's start, D_T = D_S.
+    init: str = "ds"
+    init_steps: int = 400
+    init_lr: float = 1e-4
 
     def __post_init__(self) -> None:
         if self.style not in STYLE_MODES:
             raise ValueError(f"style must be one of {STYLE_MODES}, got {self.style!r}")
         if self.train not in TRAINABLE:
             raise ValueError(f"train must be one of {TRAINABLE}, got {self.train!r}")
-        if self.steps < 1 or self.samples_per_step < 1 or not self.lr > 0 or self.fit_steps < 1:
-            raise ValueError("steps, samples_per_step and fit_steps must be >= 1 and lr > 0")
+        if self.steps < 0 or self.samples_per_step < 1 or not self.lr > 0 or self.fit_steps < 1:
+            raise ValueError("steps must be >= 0, samples_per_step and fit_steps >= 1 and lr > 0")
+        if self.init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
+        if self.init == "copy" and (self.init_steps < 1 or not self.init_lr > 0):
+            raise ValueError("init='copy' needs init_steps >= 1 and init_lr > 0")
+        if self.init == "ds" and self.steps < 1:
+            raise ValueError("steps must be >= 1 (only init='copy' may skip the losses' steps)")
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> "FinetuneConfig":
@@ -196,6 +210,40 @@ def compute_losses(
     return weigh(raw, weights)
 
 
+def warm_start_from_offset(dt: SurfaceDeformationNetwork, ds: SurfaceDeformationNetwork, model: MorphableModel,
+                           source: torch.Tensor, target: torch.Tensor, z_ref: torch.Tensor,
+                           params: list[torch.nn.Parameter], config: FinetuneConfig,
+                           progress: bool = False) -> list[float]:
+    """Fit ``D_T(z)`` to ``D_S(z) + (M_T - M_S)`` on sampled faces and ``D_T(z_ref)`` to M_T (in place).
+
+    The exemplar's displacement copied onto every face is the best guess before any
+    loss has looked at another face (``lego.baselines.ExemplarOffset``); starting the
+    fine-tuning there, the losses only have to correct how the style changes with the
+    face. ``config.init_steps`` Adam steps at ``config.init_lr`` (cosine to zero),
+    ``config.samples_per_step`` faces per step drawn with seeds apart from the main loop's.
+    Returns the loss (normalized frame, mean squared distance) of every step.
+    """
+    offset = (target - source)[None]
+    optimizer = torch.optim.Adam(params, lr=config.init_lr)
+    history = []
+    for step in tqdm(range(config.init_steps), desc="warm start D_T (copy)", disable=not progress, leave=False):
+        for group in optimizer.param_groups:
+            group["lr"] = config.init_lr * 0.5 * (1 + math.cos(math.pi * step / config.init_steps))
+        g = step_generator(config.seed + 7919, step + 1)  # a stream apart from the main loop's draws
+        beta, psi = model.sample_coefficients(config.samples_per_step, shape_std=config.shape_std,
+                                              expression_std=config.expression_std, generator=g)
+        with torch.no_grad():
+            z = ds.encode(beta, psi)
+            want = ds.deform_template(model, z) + offset
+        loss = vert_loss(target[None], dt.deform_template(model, z_ref), float(ds.scale)) + \
+            ((dt.deform_template(model, z) - want) / ds.scale).square().sum(-1).mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        history.append(float(loss.detach()))
+    return history
+
+
 def reference_latent(ds: SurfaceDeformationNetwork, model: MorphableModel, exemplar: Exemplar,
                      fit_steps: int = 300) -> torch.Tensor:
     """z_ref: from Phi_ref through the frozen mapping networks, or fitted through frozen D_S."""
@@ -245,9 +293,12 @@ def finetune(
         for p in params:
             p.requires_grad_(True)
         z_ref = reference_latent(ds, model, exemplar, fit_steps=config.fit_steps)
+        history: dict[str, list[float]] = {"step": []}
+        if config.init == "copy":
+            history["warm_start"] = warm_start_from_offset(dt, ds, model, source, target, z_ref, params, config,
+                                                           progress=progress)
         # A fresh optimizer: never a pretraining optimizer's state or learning rate.
         optimizer = torch.optim.Adam(params, lr=config.lr)
-        history: dict[str, list[float]] = {"step": []}
         for step in tqdm(range(config.steps), desc=f"fine-tune D_T ({exemplar.style})", disable=not progress,
                          leave=False):
             # Per-step seeds from (seed, step): no epoch replays the same samples, and reruns repeat exactly.

@@ -82,7 +82,8 @@ def displacement_rms_mm(model: MorphableModel, shape: torch.Tensor, expression: 
 
 @torch.no_grad()
 def stylization_errors(net: SurfaceDeformationNetwork, model: MorphableModel, style: str, *, n: int = 10,
-                       seed: int = HELD_OUT_SEED + 1, expression_std: float = 1.0) -> dict[str, float]:
+                       seed: int = HELD_OUT_SEED + 1, expression_std: float = 1.0,
+                       ds: SurfaceDeformationNetwork | None = None) -> dict[str, float]:
     """Ground-truth error of a stylizing network on held-out identities (procedural styles only).
 
     Returns millimetre RMS figures over ``n`` unseen identities:
@@ -92,6 +93,13 @@ def stylization_errors(net: SurfaceDeformationNetwork, model: MorphableModel, st
     ``expression_mm``: error of the expression displacement ``net(z_s, z_e(psi)) - net(z_s, z_e(0))``
     against the ground truth's ``style(FLAME(beta, psi)) - style(FLAME(beta, 0))``, and
     ``expression_rms_mm`` the ground truth displacement's own size.
+
+    With ``ds`` (the D_S the method stylizes), also the same errors against
+    ``style(D_S(z))`` instead of ``style(FLAME)``: ``neutral_vs_ds_frac`` /
+    ``expressive_vs_ds_frac`` (and ``_mm``). They take D_S's own reconstruction
+    error out and leave the transfer's; ``floor_neutral_frac`` / ``floor_expressive_frac``
+    are that D_S floor itself, ``style(D_S(z))`` against ``style(FLAME)``: what a
+    perfect transfer on this D_S would still cost.
     """
     from lego.styles import apply_style
 
@@ -112,6 +120,35 @@ def stylization_errors(net: SurfaceDeformationNetwork, model: MorphableModel, st
     }
     out["neutral_frac"] = out["neutral_mm"] / style_rms
     out["expressive_frac"] = out["expressive_mm"] / style_rms
+    if ds is not None:
+        for name, p, pred in (("neutral", zero, pred_neutral), ("expressive", psi, pred_expr)):
+            z = ds.encode(beta, p)
+            styled_ds = apply_style(style, model, ds.deform_template(model, z))
+            out[f"{name}_vs_ds_mm"] = rms(pred - styled_ds)
+            out[f"{name}_vs_ds_frac"] = out[f"{name}_vs_ds_mm"] / style_rms
+            truth = gt_neutral if name == "neutral" else gt_expr
+            out[f"floor_{name}_frac"] = rms(styled_ds - truth) / style_rms
+    return out
+
+
+@torch.no_grad()
+def stylization_error_maps(net: SurfaceDeformationNetwork, model: MorphableModel, style: str, *, n: int = 10,
+                           seed: int = HELD_OUT_SEED + 1, expression_std: float = 1.0) -> dict[str, torch.Tensor]:
+    """Where a stylizing network errs: per-vertex distances to the ground truth, meters.
+
+    The same ``n`` held-out faces as :func:`stylization_errors` (same seed, same draws).
+    Returns ``{"neutral": (n, N), "expressive": (n, N)}``: ``|net(z) - style(FLAME(beta, psi))|``
+    at every template vertex, with psi = 0 and random. The RMS over a row is that face's
+    error; over everything, ``stylization_errors``'s ``neutral_mm`` / ``expressive_mm`` (in m).
+    """
+    from lego.styles import apply_style
+
+    g = torch.Generator().manual_seed(seed)
+    beta, psi = model.sample_coefficients(n, expression_std=expression_std, generator=g)
+    out = {}
+    for name, p in (("neutral", torch.zeros_like(psi)), ("expressive", psi)):
+        truth = apply_style(style, model, model(beta, p))
+        out[name] = (net.deform_template(model, net.encode(beta, p)) - truth).norm(dim=-1)
     return out
 
 
@@ -197,3 +234,72 @@ def separation_report(encoder: "ImageEncoder", model: MorphableModel, rig, *, id
 
 
 # ===================================== end of separation_report =====================================
+
+
+# =====================================================================================================
+# Image scores of the paper's Table 1: CLIP-SP (style preservation) and CLIP-IP (identity preservation).
+# =====================================================================================================
+
+
+def _view_cosines(emb_a: torch.Tensor, emb_b: torch.Tensor) -> torch.Tensor:
+    """``(B, V, D), (B|1, V, D) -> (B,)``: cosine of the two embeddings per view, mean over views."""
+    normalize = torch.nn.functional.normalize
+    return (normalize(emb_a.float(), dim=-1) * normalize(emb_b.float(), dim=-1)).sum(-1).mean(-1)
+
+
+@torch.no_grad()
+def clip_scores(encoder: "ImageEncoder", rig, faces: torch.Tensor, stylized: torch.Tensor,
+                exemplar_target: torch.Tensor, inputs: torch.Tensor, *, chunk: int = 8) -> dict[str, torch.Tensor]:
+    """CLIP-SP and CLIP-IP as LeGO's Table 1 defines them, for any ``ImageEncoder``.
+
+    Every mesh is rendered from the rig's canonical (unjittered) views and embedded:
+
+    * ``clip_sp``: cosine of a stylized face's embedding and the exemplar M_T's
+      (does the output look like the style?),
+    * ``clip_ip``: cosine of a stylized face's embedding and its own input face's
+      (is it still that person?).
+
+    Both are the mean over the rig's views. With the tiny encoder they are the course's
+    stand-in; with a real CLIP (``lego.encoders.OpenCLIPEncoder``) the paper's numbers.
+
+    Args:
+        encoder: ``encode((B, H, W, 3)) -> (B, D)``.
+        rig: ``HierarchicalRig`` (``render(verts, faces, generator=None)`` gives the canonical views).
+        faces: ``(F, 3)`` triangles shared by every mesh.
+        stylized: ``(B, N, 3)`` stylized faces, meters.
+        exemplar_target: ``(N, 3)`` M_T, meters.
+        inputs: ``(B, N, 3)`` the faces that were stylized, meters.
+    Returns:
+        ``{"clip_sp": (B,), "clip_ip": (B,)}`` cosines in [-1, 1].
+    Raises:
+        ValueError: meshes of different shapes.
+    """
+    if stylized.ndim != 3 or inputs.shape != stylized.shape or exemplar_target.shape != stylized.shape[1:]:
+        raise ValueError(f"stylized and inputs must be (B, N, 3) and exemplar_target (N, 3) of one topology, got "
+                         f"{tuple(stylized.shape)}, {tuple(inputs.shape)}, {tuple(exemplar_target.shape)}")
+    from lego.finetune import embed_renders
+
+    def embed(verts: torch.Tensor) -> torch.Tensor:
+        return torch.cat([embed_renders(encoder, rig.render(verts[i:i + chunk], faces))
+                          for i in range(0, len(verts), chunk)])
+
+    e_styl, e_in, e_t = embed(stylized), embed(inputs), embed(exemplar_target[None])
+    return {"clip_sp": _view_cosines(e_styl, e_t), "clip_ip": _view_cosines(e_styl, e_in)}
+
+
+@torch.no_grad()
+def stylization_scores(net: SurfaceDeformationNetwork, model: MorphableModel, exemplar, encoder: "ImageEncoder",
+                       rig, *, n: int = 10, seed: int = HELD_OUT_SEED + 1) -> dict[str, float]:
+    """Mean CLIP-SP, CLIP-IP and their mean over the ``n`` neutral held-out faces of
+    :func:`stylization_errors` (the same identities), for a stylizing network.
+
+    Needs no ground truth: it is what the paper reports and what a user's own pair allows.
+    """
+    g = torch.Generator().manual_seed(seed)
+    beta, psi = model.sample_coefficients(n, generator=g)  # the draws stylization_errors makes
+    zero = torch.zeros_like(psi)
+    faces_in = model(beta, zero)
+    stylized = net.deform_template(model, net.encode(beta, zero))
+    s = clip_scores(encoder, rig, model.faces, stylized, exemplar.target.to(stylized), faces_in)
+    sp, ip = float(s["clip_sp"].mean()), float(s["clip_ip"].mean())
+    return {"clip_sp": sp, "clip_ip": ip, "clip_mean": (sp + ip) / 2}

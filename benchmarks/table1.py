@@ -1,0 +1,174 @@
+"""The paper's Table 1 analogue: LeGO, its ablations and the baselines, on every shipped style.
+
+Rows, each a stylizing method measured on the 10 held-out identities of
+``lego.metrics.stylization_errors`` (the same faces for every row):
+
+- ``LeGO (shipped D_T)``: ``data/synthetic/styles/dt_STYLE_tiny.pt``;
+- the paper's three ablations, fine-tuned here with the shipped file's own recipe
+  (its stored ``finetune_config``) and one switch changed: ``w/o L_style``,
+  ``direct L_style``, ``w/o hierarchical``;
+- with ``--paper``, the paper's recipe (``FinetuneConfig.preset("paper")``: the whole
+  hypernetwork, the official weights), cut to ``--paper-steps`` steps on a CPU;
+- when the shipped recipe goes beyond the paper, ``LeGO, paper start (D_T = D_S)``:
+  the shipped recipe without its extra (``init="ds"``);
+- ``Deformation Transfer`` (Sumner & Popovic 2004) and the ``copy M_T - M_S`` baselines
+  of ``lego.baselines``, and ``D_S (no style)``;
+- ``LeGO via MAGE (KIND)``: the shipped D_T on the latent MAGE reads from the face given
+  as a simplified mesh or a 3k noisy point cloud (no 3DMM coefficients, foreign topology).
+
+Columns: ``clip_sp``, ``clip_ip`` and their mean (``lego.metrics.stylization_scores``,
+the tiny encoder, neutral faces; higher is better), and the ground truth
+(``stylization_errors``): neutral / expressive vertex error as a fraction of the
+style's own displacement against style(true face) (``neutral_frac``) and against
+style(D_S(z)) (``neutral_vs_ds_frac``: the transfer alone), and the expression
+displacement's error as a fraction of its size (``expression_frac``; lower is better).
+
+    python benchmarks/table1.py [--styles goblin,elf] [--paper] [--no-ablations] [--out FILE | --no-write]
+
+Writes ``data/synthetic/table1.json`` by default. About 2 minutes per fine-tuning run
+on 2 CPU cores, so about 35 minutes for all five styles with the ablations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import time
+from pathlib import Path
+
+import torch
+
+from lego.baselines import DeformationTransferNetwork, ExemplarOffset
+from lego.checkpoints import load_network
+from lego.encoders import load_tiny_encoder
+from lego.exemplar import load_exemplar
+from lego.finetune import ABLATIONS, FinetuneConfig, finetune, finetuned_path, load_finetuned
+from lego.mage import load_mage
+from lego.mage.quality import evaluation_inputs
+from lego.metrics import stylization_errors, stylization_scores
+from lego.render import HierarchicalRig
+from lego.styles import STYLES
+from lego.synthetic import load_tiny_head
+from lego.utils import data_dir, seed_everything
+
+MAGE_KINDS = ("simplified", "cloud")
+
+
+class ThroughMAGE(torch.nn.Module):
+    """A stylizing network fed by MAGE: ``encode(beta, psi)`` builds each true face, gives it to
+    MAGE as one input kind of ``lego.mage.quality`` (foreign topology or a cloud) and returns
+    MAGE's latent; ``deform_template`` is the network's. The coefficients never reach D_T."""
+
+    def __init__(self, net: torch.nn.Module, mage, model, kind: str, seed: int = 0) -> None:
+        super().__init__()
+        self.net, self.mage, self.model = net, mage, model
+        self.input = evaluation_inputs(model, (kind,), seed=seed)[kind]
+        self.seed = seed
+
+    @torch.no_grad()
+    def encode(self, shape: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
+        import numpy as np
+
+        rng = np.random.default_rng(self.seed)
+        faces = self.model.faces.cpu().numpy()
+        truth = self.model(shape, expression).double().cpu().numpy()
+        return torch.cat([self.mage.encode(self.input.verts_on(faces, v, rng), self.input.faces) for v in truth])
+
+    def deform_template(self, model, z: torch.Tensor) -> torch.Tensor:
+        return self.net.deform_template(model, z)
+
+
+def measure(net, model, style, exemplar, encoder, rig, ds) -> dict[str, float]:
+    start = time.perf_counter()
+    e = stylization_errors(net, model, style, ds=ds)
+    row = {**stylization_scores(net, model, exemplar, encoder, rig),
+           **{k: e[k] for k in ("neutral_frac", "expressive_frac", "neutral_vs_ds_frac", "expressive_vs_ds_frac",
+                                "floor_neutral_frac", "floor_expressive_frac", "neutral_mm", "expressive_mm",
+                                "style_rms_mm")},
+           "expression_frac": e["expression_mm"] / e["expression_rms_mm"]}
+    row = {k: round(float(v), 4) for k, v in row.items()}
+    row["eval_seconds"] = round(time.perf_counter() - start, 1)
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--styles", default=",".join(STYLES), help="comma-separated style names")
+    parser.add_argument("--no-ablations", action="store_true", help="skip the fine-tuned ablation rows")
+    parser.add_argument("--paper", action="store_true", help="add the paper's recipe (fine-tuned here)")
+    parser.add_argument("--paper-steps", type=int, default=300, help="steps of the --paper row (preset: 2000)")
+    parser.add_argument("--no-mage", action="store_true", help="skip the rows through MAGE")
+    parser.add_argument("--out", type=Path, default=data_dir() / "table1.json")
+    parser.add_argument("--no-write", action="store_true", help="print only")
+    args = parser.parse_args()
+    seed_everything(0)
+    model = load_tiny_head()
+    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    encoder = load_tiny_encoder()
+    mage = None if args.no_mage else load_mage(ds=ds)
+    table: dict[str, dict[str, dict[str, float]]] = {}
+    recipes: dict[str, dict] = {}
+    t0 = time.perf_counter()
+    for style in args.styles.split(","):
+        exemplar = load_exemplar(style)
+        dt, payload = load_finetuned(finetuned_path(style), ds)
+        shipped = FinetuneConfig.from_dict(payload["extra"]["finetune_config"])
+        rig = HierarchicalRig.default(model, image_size=64)
+        eval_rig = HierarchicalRig.default(model, image_size=64, jitter=None)
+        recipes[style] = shipped.to_dict()
+        methods: dict[str, torch.nn.Module] = {"LeGO (shipped D_T)": dt}
+        runs: dict[str, FinetuneConfig] = {}
+        if not args.no_ablations:
+            runs.update({name: dataclasses.replace(shipped, **change) for name, change in ABLATIONS.items()})
+            if shipped.init != "ds":
+                runs["LeGO, paper start (D_T = D_S)"] = dataclasses.replace(shipped, init="ds")
+        if args.paper:
+            runs[f"paper recipe ({args.paper_steps} steps)"] = FinetuneConfig.preset("paper", steps=args.paper_steps,
+                                                                                     seed=shipped.seed)
+        fit_seconds = {}
+        for name, config in runs.items():
+            start = time.perf_counter()
+            methods[name] = finetune(ds, exemplar, rig, encoder, config, model=model, progress=False)[0]
+            fit_seconds[name] = round(time.perf_counter() - start, 1)
+        methods["Deformation Transfer"] = DeformationTransferNetwork(ds, exemplar, model.faces)
+        methods["copy M_T - M_S"] = ExemplarOffset(ds, exemplar)
+        methods["D_S (no style)"] = ds
+        if mage is not None:
+            for kind in MAGE_KINDS:
+                methods[f"LeGO via MAGE ({kind})"] = ThroughMAGE(dt, mage, model, kind)
+        rows = {}
+        for name, net in methods.items():
+            rows[name] = measure(net, model, style, exemplar, encoder, eval_rig, ds)
+            if name in fit_seconds:
+                rows[name]["fit_seconds"] = fit_seconds[name]
+        table[style] = rows
+        print(f"\n{style}: style displacement {rows['D_S (no style)']['style_rms_mm']:.2f} mm RMS", flush=True)
+        print_rows(rows)
+    mean = {name: {k: round(sum(table[s][name][k] for s in table) / len(table), 4)
+                   for k in next(iter(table.values()))[name] if k not in ("eval_seconds", "fit_seconds")}
+            for name in next(iter(table.values()))}
+    print("\nmean over styles:")
+    print_rows(mean)
+    if not args.no_write:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.out.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"styles": table, "mean": mean, "recipes": recipes, "faces": 10,
+                                   "encoder": "tiny", "seconds": round(time.perf_counter() - t0, 1),
+                                   "torch": torch.__version__, "machine": platform.machine()}, indent=1))
+        tmp.replace(args.out)
+        print(f"\nwrote {args.out}")
+
+
+def print_rows(rows: dict[str, dict[str, float]]) -> None:
+    print(f"  {'':32s} {'SP':>6s} {'IP':>6s} {'mean':>6s} | {'neutral':>7s} {'expr':>6s} | "
+          f"{'vs D_S n':>8s} {'e':>6s} | {'expr.':>6s}")
+    for name, r in rows.items():
+        print(f"  {name:32s} {r['clip_sp']:6.3f} {r['clip_ip']:6.3f} {r['clip_mean']:6.3f} | "
+              f"{r['neutral_frac']:7.3f} {r['expressive_frac']:6.3f} | {r['neutral_vs_ds_frac']:8.3f} "
+              f"{r['expressive_vs_ds_frac']:6.3f} | {r['expression_frac']:6.3f}")
+
+
+if __name__ == "__main__":
+    main()
