@@ -23,7 +23,7 @@ style's own displacement against style(true face) (``neutral_frac``) and against
 style(D_S(z)) (``neutral_vs_ds_frac``: the transfer alone), and the expression
 displacement's error as a fraction of its size (``expression_frac``; lower is better).
 
-    python benchmarks/table1.py [--styles goblin,elf] [--paper] [--no-ablations] [--out FILE | --no-write]
+    python benchmarks/table1.py [--styles goblin,elf] [--paper] [--no-ablations] [--out FILE | --no-write] [--resume]
 
 Writes ``data/synthetic/table1.json`` by default. About 2 minutes per fine-tuning run
 on 2 CPU cores, so about 35 minutes for all five styles with the ablations.
@@ -102,7 +102,10 @@ def main() -> None:
     parser.add_argument("--no-mage", action="store_true", help="skip the rows through MAGE")
     parser.add_argument("--out", type=Path, default=data_dir() / "table1.json")
     parser.add_argument("--no-write", action="store_true", help="print only")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the styles already measured in OUT.partial.json (written after each style)")
     args = parser.parse_args()
+    partial = args.out.with_suffix(".partial.json")
     seed_everything(0)
     model = load_tiny_head()
     ds, _ = load_network(data_dir() / "ds_tiny.pt")
@@ -111,7 +114,13 @@ def main() -> None:
     table: dict[str, dict[str, dict[str, float]]] = {}
     recipes: dict[str, dict] = {}
     t0 = time.perf_counter()
+    if args.resume and partial.exists():
+        done = json.loads(partial.read_text())
+        table, recipes = done["styles"], done["recipes"]
+        print(f"resuming: {sorted(table)} already measured", flush=True)
     for style in args.styles.split(","):
+        if style in table:
+            continue
         exemplar = load_exemplar(style)
         dt, payload = load_finetuned(finetuned_path(style), ds)
         shipped = FinetuneConfig.from_dict(payload["extra"]["finetune_config"])
@@ -144,6 +153,8 @@ def main() -> None:
             if name in fit_seconds:
                 rows[name]["fit_seconds"] = fit_seconds[name]
         table[style] = rows
+        if not args.no_write:
+            partial.write_text(json.dumps({"styles": table, "recipes": recipes}, indent=1))
         print(f"\n{style}: style displacement {rows['D_S (no style)']['style_rms_mm']:.2f} mm RMS", flush=True)
         print_rows(rows)
     mean = {name: {k: round(sum(table[s][name][k] for s in table) / len(table), 4)
@@ -158,6 +169,7 @@ def main() -> None:
                                    "encoder": "tiny", "seconds": round(time.perf_counter() - t0, 1),
                                    "torch": torch.__version__, "machine": platform.machine()}, indent=1))
         tmp.replace(args.out)
+        partial.unlink(missing_ok=True)
         print(f"\nwrote {args.out}")
 
 

@@ -64,8 +64,14 @@ class ExemplarOffset(torch.nn.Module):
 
     def __init__(self, ds: SurfaceDeformationNetwork, exemplar) -> None:
         super().__init__()
+        source, target = torch.as_tensor(exemplar.source), torch.as_tensor(exemplar.target)
+        if source.shape != target.shape or source.ndim != 2 or source.shape[-1] != 3:
+            raise ValueError(f"the exemplar pair must be two (N, 3) meshes of one topology, got "
+                             f"{tuple(source.shape)} and {tuple(target.shape)}")
+        if not (torch.isfinite(source).all() and torch.isfinite(target).all()):
+            raise ValueError("the exemplar pair has NaN or infinite coordinates")
         self.ds = ds
-        self.register_buffer("offset", (exemplar.target - exemplar.source).detach().clone())
+        self.register_buffer("offset", (target - source).detach().clone())
 
     def encode(self, shape: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
         return self.ds.encode(shape, expression)

@@ -157,3 +157,15 @@ def test_network_baselines(head):
     assert dt.shape == base.shape and dt.dtype == base.dtype and torch.isfinite(dt).all()
     expected = DeformationTransfer(ex.source, ex.target, head.faces).transfer(base)
     assert torch.equal(dt, expected)
+
+
+def test_copy_refuses_a_pair_of_two_topologies(shipped_ds):
+    from types import SimpleNamespace
+
+    ex = load_exemplar("elf")
+    with pytest.raises(ValueError, match="one topology"):
+        ExemplarOffset(shipped_ds, SimpleNamespace(source=ex.source, target=ex.target[:-1]))
+    bad = ex.target.clone()
+    bad[3, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        ExemplarOffset(shipped_ds, SimpleNamespace(source=ex.source, target=bad))
