@@ -491,6 +491,33 @@ def test_image_grid_sizes():
         viz.image_grid(imgs, ncols=0)
     with pytest.raises(ValueError):
         viz.image_grid(imgs, labels=["a"])
+    with pytest.raises(ValueError):
+        viz.image_grid(imgs, labels=[str(i) for i in range(5)], label_size=0)
+
+
+def _ink_rows(strip: np.ndarray) -> int:
+    """How many pixel rows of a label strip hold dark (text) pixels."""
+    return int((strip.min(axis=(1, 2)) < 128).sum())
+
+
+def test_image_grid_labels_are_readable():
+    # A real TrueType font at the requested size: PIL's bitmap default is ~8 px of ink,
+    # unreadable once a notebook scales the figure (issue 14).
+    imgs = [np.full((160, 160, 3), 255, dtype=np.uint8)] * 2
+    g = viz.image_grid(imgs, labels=["Ag front", "Ag profile"], pad=4)
+    strip = g.shape[0] - 160 - 2 * 4
+    assert strip >= 16 and _ink_rows(g[4 : 4 + strip, 4 : 4 + 160]) >= 12
+    big = viz.image_grid(imgs, labels=["Ag", "Ag"], label_size=24)
+    assert big.shape[0] - 160 - 8 > strip
+    # "\n" gives a second line: the strip grows by one line height for every label.
+    two = viz.image_grid(imgs, labels=["first\nsecond", "one line"], pad=4)
+    strip2 = two.shape[0] - 160 - 2 * 4
+    assert strip2 > strip + 12
+    lower = two[4 + strip : 4 + strip2, 4 : 4 + 160]
+    assert (lower < 128).any()  # the second line is drawn below the first
+    # A line wider than its tile is cut, never drawn into the neighbour.
+    long = viz.image_grid([np.full((40, 40, 3), 255, np.uint8)] * 2, labels=["x" * 60, ""], pad=4)
+    assert not (long[:, 4 + 40 + 4 :] < 128).any()
 
 
 # --------------------------------------------------------------------------- saving, show
@@ -542,4 +569,46 @@ def test_show():
     assert ax.get_title() == "x" and not ax.axison
     fig, ax2 = plt.subplots()
     assert viz.show(np.zeros((10, 12), np.uint8), ax=ax2) is ax2
+    plt.close("all")
+
+
+def test_show_keeps_the_image_pixels():
+    # One image pixel per figure pixel and axes without margins: a wide grid is not shrunk
+    # (the old 8-inch cap and default subplot margins made 10-view rows ~60 px per tile).
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    image = np.zeros((200, 1400, 3), np.uint8)
+    ax = viz.show(image)
+    fig = ax.figure
+    w, h = fig.get_size_inches() * fig.dpi
+    assert (round(w), round(h)) == (1400, 200)
+    assert tuple(ax.get_position().bounds) == (0.0, 0.0, 1.0, 1.0)
+    huge = viz.show(np.zeros((100, 4000, 3), np.uint8), max_px=1600).figure
+    assert round(huge.get_size_inches()[0] * huge.dpi) == 1600
+    plt.close("all")
+
+
+def test_show_colorbar():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ax = viz.show(np.zeros((160, 320, 3), np.uint8), colorbar="error (mm)", vmax=8.0)
+    fig = ax.figure
+    assert len(fig.axes) == 2
+    cax = fig.axes[1]
+    assert cax.get_ylabel() == "error (mm)" and cax.get_ylim() == (0.0, 8.0)
+    # The image keeps its 320 x 160 pixels; the bar is added beside it.
+    assert round(ax.get_position().width * fig.get_size_inches()[0] * fig.dpi) == 320
+    fig2, ax2 = plt.subplots()
+    viz.show(np.zeros((16, 16, 3), np.uint8), ax=ax2, colorbar="weight", vmax=1.0, cmap="viridis")
+    assert len(fig2.axes) == 2
+    with pytest.raises(ValueError):
+        viz.show(np.zeros((16, 16, 3), np.uint8), colorbar="mm")  # no vmax
+    with pytest.raises(ValueError):
+        viz.show(np.zeros((16, 16, 3), np.uint8), colorbar="mm", vmax=1.0, cmap="not-a-map")
     plt.close("all")

@@ -7,6 +7,7 @@ picture, can be gridded, saved and shown the same way.
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
@@ -98,35 +99,54 @@ def _to_rgb(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def _label_font() -> tuple[ImageFont.ImageFont, int]:
-    """PIL's default font and the label strip height in pixels for it."""
+#: Label height in pixels when ``image_grid`` is not told one: about matplotlib's 10 pt
+#: at 100 dpi, so grid labels read like the axis labels of the plots beside them.
+LABEL_SIZE = 14
+
+
+@functools.lru_cache(maxsize=8)
+def _label_font(size: int = LABEL_SIZE) -> tuple[ImageFont.ImageFont, int]:
+    """A TrueType font ``size`` px high and the height in pixels of one label line for it.
+
+    The font is DejaVu Sans, which matplotlib bundles (so it is there wherever the
+    plots work); PIL's bitmap default is about 11 px and cannot be scaled. If the
+    file cannot be read, PIL's own scalable default font is used at the same size.
+    """
+    from matplotlib import font_manager
     from PIL import Image, ImageDraw, ImageFont
 
-    font = ImageFont.load_default()
+    try:
+        path = font_manager.findfont(font_manager.FontProperties(family="DejaVu Sans"), fallback_to_default=True)
+        font = ImageFont.truetype(path, size)
+    except (OSError, ValueError):
+        font = ImageFont.load_default(size=size)
     probe = ImageDraw.Draw(Image.new("RGB", (8, 8)))
     box = probe.textbbox((0, 0), "Ag|", font=font)
-    return font, int(box[3] - box[1]) + 6
+    return font, int(box[3] - box[1]) + 4
 
 
 def _draw_labels(
-    grid: np.ndarray, labels: Sequence[str], font: ImageFont.ImageFont, ncols: int, cell: tuple[int, int, int], pad: int
+    grid: np.ndarray, labels: Sequence[str], font: ImageFont.ImageFont, ncols: int, cell: tuple[int, int, int, int], pad: int
 ) -> np.ndarray:
-    """Write each label centred in the strip above its cell; ``cell`` is (label height, h, w) px."""
+    """Write each label centred in the strip above its cell, one line per ``\\n``.
+
+    ``cell`` is (strip height, line height, h, w) in pixels.
+    """
     from PIL import Image, ImageDraw
 
-    lh, h, w = cell
+    lh, line, h, w = cell
     pil = Image.fromarray(grid)
     draw = ImageDraw.Draw(pil)
-    for i, text in enumerate(labels):
+    for i, label in enumerate(labels):
         r, c = divmod(i, ncols)
-        text = str(text)
-        # Shorten labels that would spill into the neighbouring cell.
-        while text and draw.textlength(text, font=font) > w:
-            text = text[:-2] + "…" if len(text) > 1 else ""
-        tw = draw.textlength(text, font=font)
-        x = pad + c * (w + pad) + (w - tw) / 2
-        y = pad + r * (lh + h + pad) + 2
-        draw.text((x, y), text, fill=(20, 20, 20), font=font)
+        for k, text in enumerate(str(label).split("\n")):
+            # Shorten lines that would spill into the neighbouring cell.
+            while text and draw.textlength(text, font=font) > w:
+                text = text[:-2] + "…" if len(text) > 1 else ""
+            tw = draw.textlength(text, font=font)
+            x = pad + c * (w + pad) + (w - tw) / 2
+            y = pad + r * (lh + h + pad) + 2 + k * line
+            draw.text((x, y), text, fill=(20, 20, 20), font=font)
     return np.asarray(pil).copy()
 
 
@@ -136,20 +156,26 @@ def image_grid(
     labels: Sequence[str] | None = None,
     pad: int = 4,
     background: tuple[int, int, int] = (255, 255, 255),
+    label_size: int = LABEL_SIZE,
 ) -> np.ndarray:
     """Tile images into one RGB image, optionally with a text label above each tile.
 
     Cells are the size of the largest image (tiles are centred in their cell).
-    With ``h, w`` the cell size, ``L`` the label strip height (0 without labels)
-    and ``R = ceil(n / ncols)`` rows, the result is
-    ``(R * (L + h) + (R + 1) * pad, ncols * w + (ncols + 1) * pad, 3)``.
+    With ``h, w`` the cell size, ``L`` the label strip height (0 without labels;
+    as many lines as the longest label has) and ``R = ceil(n / ncols)`` rows,
+    the result is ``(R * (L + h) + (R + 1) * pad, ncols * w + (ncols + 1) * pad, 3)``.
+
+    For a picture a student can read, keep tiles at least 160 px and rows at most
+    about 5 tiles of that size: use more rows rather than smaller tiles.
 
     Args:
         images: list of (H, W), (H, W, 3) or (H, W, 4) images (uint8, or float in [0, 1]).
         ncols: tiles per row; ``None`` puts all in one row.
-        labels: one string per image (PIL's default font), or ``None``.
+        labels: one string per image, or ``None``; ``"\\n"`` starts a second line. A line
+            wider than its tile is shortened with an ellipsis.
         pad: pixels between tiles and around the border.
         background: RGB uint8 fill.
+        label_size: label font height in pixels (DejaVu Sans).
 
     Returns:
         (H_grid, W_grid, 3) uint8.
@@ -169,7 +195,10 @@ def image_grid(
     nrows = -(-n // ncols)
     h = max(im.shape[0] for im in imgs)
     w = max(im.shape[1] for im in imgs)
-    font, lh = _label_font() if labels is not None else (None, 0)
+    if isinstance(label_size, bool) or not isinstance(label_size, (int, np.integer)) or label_size < 1:
+        raise ValueError(f"label_size must be a positive int, got {label_size!r}")
+    font, line = _label_font(int(label_size)) if labels is not None else (None, 0)
+    lh = 2 + line * max(str(t).count("\n") + 1 for t in labels) if labels is not None else 0
 
     H = nrows * (lh + h) + (nrows + 1) * pad
     W = ncols * w + (ncols + 1) * pad
@@ -181,7 +210,7 @@ def image_grid(
         x0 = pad + c * (w + pad) + (w - im.shape[1]) // 2
         grid[y0 : y0 + im.shape[0], x0 : x0 + im.shape[1]] = im
     if labels is not None:
-        grid = _draw_labels(grid, labels, font, ncols, (lh, h, w), pad)
+        grid = _draw_labels(grid, labels, font, ncols, (lh, line, h, w), pad)
     return grid
 
 
@@ -237,24 +266,65 @@ def save_gif(path: str | os.PathLike, frames: Sequence[ArrayLike], fps: float = 
     return path
 
 
-def show(image: ArrayLike, ax: matplotlib.axes.Axes | None = None, title: str | None = None) -> matplotlib.axes.Axes:
+def show(
+    image: ArrayLike,
+    ax: matplotlib.axes.Axes | None = None,
+    title: str | None = None,
+    *,
+    colorbar: str | None = None,
+    vmin: float = 0.0,
+    vmax: float | None = None,
+    cmap: str = "magma",
+    max_px: int = 1600,
+) -> matplotlib.axes.Axes:
     """Show an image in a notebook (imshow, no axes); returns the Axes.
+
+    Without ``ax``, the figure is the image's own size: one image pixel is one
+    pixel of the figure at its dpi (the axes fill the figure, no margins), so
+    a 160 px tile stays 160 px in the notebook's stored output. Only an image
+    larger than ``max_px`` on a side is scaled down.
 
     Args:
         image: (H, W), (H, W, 3) or (H, W, 4); uint8 or float in [0, 1].
-        ax: draw here; None makes a new figure sized to the image's pixels
-            (at 100 dpi, capped at 8 inches).
+        ax: draw here; None makes a new figure sized to the image's pixels.
         title: optional axes title.
+        colorbar: the label (with units) of a colorbar drawn beside the image, for
+            pictures coloured by :func:`error_colormap`; ``vmin``, ``vmax`` and ``cmap``
+            must be the values the colours were made with. None: no colorbar.
+        vmin, vmax, cmap: the colorbar's scale (``vmax`` is required with ``colorbar``).
+        max_px: largest side, in figure pixels, before the image is scaled down.
     """
     import matplotlib.pyplot as plt
 
     a = _as_image(image)
+    if colorbar is not None and (vmax is None or not np.isfinite(vmax) or not np.isfinite(vmin) or vmax <= vmin):
+        raise ValueError(f"a colorbar needs finite vmin < vmax, got vmin={vmin!r}, vmax={vmax!r}")
+    cax = None
     if ax is None:
         h, w = a.shape[:2]
-        scale = min(1.0, 8.0 / (max(h, w) / 100.0))
-        _, ax = plt.subplots(figsize=(w / 100.0 * scale, h / 100.0 * scale))
+        dpi = float(plt.rcParams["figure.dpi"])
+        scale = min(1.0, max_px / max(h, w))
+        iw, ih = w * scale / dpi, h * scale / dpi  # inches
+        # The colorbar gets its own strip to the right, so the image keeps its pixels.
+        extra = 0.95 if colorbar is not None else 0.0
+        fig = plt.figure(figsize=(iw + extra, ih), dpi=dpi)
+        ax = fig.add_axes((0.0, 0.0, iw / (iw + extra), 1.0))
+        if colorbar is not None:
+            cax = fig.add_axes(((iw + 0.1) / (iw + extra), 0.08, 0.14 / (iw + extra), 0.84))
     ax.imshow(a, cmap="gray" if a.ndim == 2 else None, vmin=0, vmax=255, interpolation="antialiased")
     ax.set_axis_off()
     if title is not None:
         ax.set_title(title)
+    if colorbar is not None:
+        import matplotlib
+
+        try:
+            colormap = matplotlib.colormaps[cmap]
+        except KeyError as exc:
+            raise ValueError(f"unknown colormap {cmap!r}") from exc
+        mappable = matplotlib.cm.ScalarMappable(matplotlib.colors.Normalize(vmin, vmax), colormap)
+        if cax is None:  # the caller's axes: take the bar's room from them, as matplotlib does
+            ax.figure.colorbar(mappable, ax=ax, label=colorbar, fraction=0.046, pad=0.02)
+        else:
+            ax.figure.colorbar(mappable, cax=cax, label=colorbar)
     return ax
