@@ -12,6 +12,10 @@ Samplers:
   under-represented the way they are by the vertices alone;
 * :func:`vertex_samples` — exactly the mesh vertices;
 * :func:`hybrid` — all vertices plus ``0.1 * N`` area-uniform points.
+
+How evenly a sampler covers the surface: :func:`equal_area_bands` cuts the
+faces, in their stored order, into bands of equal total area, and
+:func:`band_fractions` counts the samples per band (notebook 01, section 3).
 """
 
 from __future__ import annotations
@@ -25,7 +29,8 @@ import torch
 from lego.mesh import _to_numpy, face_areas, validate_mesh
 from lego.remesh import vertex_face_barycentrics
 
-__all__ = ["SurfaceSamples", "sims", "vertex_samples", "hybrid", "make_sampler", "SAMPLERS"]
+__all__ = ["SurfaceSamples", "sims", "vertex_samples", "hybrid", "make_sampler", "SAMPLERS", "equal_area_bands",
+           "band_fractions"]
 
 GeneratorLike = torch.Generator | int | None
 ArrayLike = np.ndarray | torch.Tensor
@@ -245,3 +250,35 @@ def sample_point_cloud(
     bary /= bary.sum(axis=1, keepdims=True)
     points = np.einsum("pk,pkd->pd", bary, v[f[face_id]])
     return points.astype(dtype), face_id, bary.astype(dtype)
+
+
+def equal_area_bands(verts: ArrayLike, faces: ArrayLike, n_bands: int = 8) -> np.ndarray:
+    """``(F,)`` int64 band index of every face: consecutive faces, ``n_bands`` bands of equal total area.
+
+    Bands follow the faces' stored order. On the tiny head the face grid runs from
+    the crown to the neck, so the bands are horizontal slices of the head, each with
+    ``1 / n_bands`` of the area: an area-uniform sampler puts about that fraction of
+    its points in each (notebook 01).
+    """
+    if isinstance(n_bands, bool) or not isinstance(n_bands, (int, np.integer)) or n_bands < 1:
+        raise ValueError(f"n_bands must be a positive int, got {n_bands!r}")
+    v, f = _inputs(verts, faces)
+    areas = face_areas(v.detach().cpu().double(), f.cpu()).numpy()
+    total = areas.sum()
+    if not np.isfinite(total) or total <= 0:
+        raise ValueError("cannot cut the surface into bands: total face area is zero")
+    # A face belongs to the band its cumulative area ends in; the last face is clipped into the last band.
+    return np.minimum((np.cumsum(areas) / total * n_bands).astype(np.int64), n_bands - 1)
+
+
+def band_fractions(samples: SurfaceSamples, bands: np.ndarray) -> np.ndarray:
+    """``(n_bands,)`` fraction of ``samples`` in each band of :func:`equal_area_bands` (sums to 1)."""
+    bands = np.asarray(bands)
+    if bands.ndim != 1 or len(bands) == 0 or not np.issubdtype(bands.dtype, np.integer) or bands.min() < 0:
+        raise ValueError("bands must be a (F,) array of non-negative band indices (see equal_area_bands)")
+    face_id = samples.face_id.cpu().numpy()
+    if len(face_id) == 0:
+        raise ValueError("no samples to count")
+    if face_id.max() >= len(bands):
+        raise ValueError(f"samples refer to face {face_id.max()}, but bands cover {len(bands)} faces")
+    return np.bincount(bands[face_id], minlength=int(bands.max()) + 1) / len(face_id)

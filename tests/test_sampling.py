@@ -9,7 +9,8 @@ import torch
 import trimesh
 
 from lego import mesh as M
-from lego.sampling import SAMPLERS, SurfaceSamples, hybrid, make_sampler, sims, vertex_samples
+from lego.sampling import (SAMPLERS, SurfaceSamples, band_fractions, equal_area_bands, hybrid, make_sampler, sims,
+                           vertex_samples)
 
 
 # -- real meshes (same fallback logic as test_mesh) ---------------------------
@@ -205,3 +206,21 @@ def test_sampling_rejects_point_clouds(surface):
     v, _ = surface
     with pytest.raises(ValueError, match="no faces"):
         sims(v, np.zeros((0, 3), np.int64))
+
+
+def test_equal_area_bands_and_fractions(cylinder):
+    v, f = cylinder
+    bands = equal_area_bands(v, f, 4)
+    areas = trimesh.Trimesh(v, f, process=False).area_faces
+    assert bands.shape == (len(f),) and bands.min() == 0 and bands.max() == 3
+    assert np.all(np.diff(bands) >= 0)  # consecutive faces
+    # Each band holds 1/4 of the area up to the one face that straddles a boundary.
+    per_band = np.bincount(bands, weights=areas) / areas.sum()
+    assert np.abs(per_band - 0.25).max() <= areas.max() / areas.sum()
+    frac = band_fractions(sims(v, f, 40_000, generator=0), bands)
+    assert frac.shape == (4,) and abs(frac.sum() - 1) < 1e-12
+    assert np.abs(frac - per_band).max() < 0.02
+    with pytest.raises(ValueError):
+        equal_area_bands(v, f, 0)
+    with pytest.raises(ValueError):
+        band_fractions(sims(v, f, 10, generator=0), bands[:2])
