@@ -28,8 +28,15 @@ demo: $(STAMP)
 	$(BIN)/lego demo --out demo_out
 
 # The course in JupyterLab, from the repository root (open notebooks/ in the file browser).
+# ipykernel >= 7.3 warns "Kernel is running over TCP without encryption" at every kernel start
+# unless the server hands it CurveZMQ keys; transport_encryption=auto does that whenever
+# the kernelspec supports it. pyzmq without libsodium cannot, and "auto" would then refuse
+# to start kernels, so the flag is only passed where zmq.has("curve").
+# (make test / make notebooks print nothing: nbval sends the kernel's stderr to /dev/null.)
+LAB_CURVE = $$($(BIN)/python -c 'import zmq; print("--MappingKernelManager.transport_encryption=auto" if zmq.has("curve") else "")')
+
 lab: $(STAMP)
-	$(BIN)/jupyter lab --notebook-dir=. $$( [ "$$(id -u)" = 0 ] && echo --allow-root )
+	$(BIN)/jupyter lab --notebook-dir=. $(LAB_CURVE) $$( [ "$$(id -u)" = 0 ] && echo --allow-root )
 
 # The style studio driven in headless Chromium (tests/browser). Installs Debian's
 # chromium and chromium-driver with apt-get when run as root and they are missing;
