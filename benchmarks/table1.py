@@ -44,7 +44,13 @@ from lego.baselines import DeformationTransferNetwork, ExemplarOffset
 from lego.checkpoints import load_network
 from lego.encoders import load_tiny_encoder
 from lego.exemplar import load_exemplar
-from lego.finetune import ABLATIONS, FinetuneConfig, finetune, finetuned_path, load_finetuned
+from lego.finetune import (
+    ABLATIONS,
+    FinetuneConfig,
+    finetune,
+    finetuned_path,
+    load_finetuned,
+)
 from lego.mage import load_mage
 from lego.mage.quality import evaluation_inputs
 from lego.metrics import stylization_errors, stylization_scores
@@ -113,7 +119,6 @@ def main() -> None:
     mage = None if args.no_mage else load_mage(ds=ds)
     table: dict[str, dict[str, dict[str, float]]] = {}
     recipes: dict[str, dict] = {}
-    t0 = time.perf_counter()
     if args.resume and partial.exists():
         done = json.loads(partial.read_text())
         table, recipes = done["styles"], done["recipes"]
@@ -166,7 +171,10 @@ def main() -> None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         tmp = args.out.with_suffix(".tmp")
         tmp.write_text(json.dumps({"styles": table, "mean": mean, "recipes": recipes, "faces": 10,
-                                   "encoder": "tiny", "seconds": round(time.perf_counter() - t0, 1),
+                                   "encoder": "tiny",
+                                   # summed over rows, so a resumed run reports the whole table's cost
+                                   "seconds": round(sum(r.get("eval_seconds", 0) + r.get("fit_seconds", 0)
+                                                        for rows in table.values() for r in rows.values()), 1),
                                    "torch": torch.__version__, "machine": platform.machine()}, indent=1))
         tmp.replace(args.out)
         partial.unlink(missing_ok=True)

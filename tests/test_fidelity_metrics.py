@@ -10,7 +10,12 @@ from lego.baselines import ExemplarOffset
 from lego.encoders import load_tiny_encoder
 from lego.exemplar import load_exemplar
 from lego.finetune import FinetuneConfig, finetune
-from lego.metrics import clip_scores, stylization_error_maps, stylization_errors, stylization_scores
+from lego.metrics import (
+    clip_scores,
+    stylization_error_maps,
+    stylization_errors,
+    stylization_scores,
+)
 from lego.render import HierarchicalRig
 from lego.styles import apply_style
 
