@@ -11,7 +11,6 @@ D_T(z^samp)), ``hierarchical=False`` (one canonical view).
 from __future__ import annotations
 
 import copy
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from os import PathLike
@@ -42,6 +41,7 @@ from lego.utils import (
     resolve_device,
     seed_everything,
     step_generator,
+    warmup_cosine_lr,
 )
 
 TRAINABLE = ("hyper", "hyper_bias", "hyper_last", "deform")
@@ -228,15 +228,16 @@ def warm_start_from_offset(dt: SurfaceDeformationNetwork, ds: SurfaceDeformation
     history = []
     for step in tqdm(range(config.init_steps), desc="warm start D_T (copy)", disable=not progress, leave=False):
         for group in optimizer.param_groups:
-            group["lr"] = config.init_lr * 0.5 * (1 + math.cos(math.pi * step / config.init_steps))
+            group["lr"] = warmup_cosine_lr(step, config.init_steps, 0, config.init_lr, 0.0)
         g = step_generator(config.seed + 7919, step + 1)  # a stream apart from the main loop's draws
         beta, psi = model.sample_coefficients(config.samples_per_step, shape_std=config.shape_std,
                                               expression_std=config.expression_std, generator=g)
         with torch.no_grad():
             z = ds.encode(beta, psi)
             want = ds.deform_template(model, z) + offset
-        loss = vert_loss(target[None], dt.deform_template(model, z_ref), float(ds.scale)) + \
-            ((dt.deform_template(model, z) - want) / ds.scale).square().sum(-1).mean()
+        scale = float(ds.scale)
+        loss = vert_loss(target, dt.deform_template(model, z_ref), scale) + \
+            vert_loss(want, dt.deform_template(model, z), scale)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

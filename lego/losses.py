@@ -92,8 +92,8 @@ def _sq(x: Tensor) -> Tensor:
 
 
 def vert_loss(target: Tensor, pred: Tensor, scale: float) -> Tensor:
-    """``L_vert``: mean squared vertex distance between ``(N, 3)`` target and ``(B, N, 3)`` prediction,
-    in the network's normalized frame (meters / ``scale``)."""
+    """``L_vert``: mean squared vertex distance between an ``(N, 3)`` or ``(B, N, 3)`` target and a
+    ``(B, N, 3)`` prediction, in the network's normalized frame (meters / ``scale``)."""
     return ((target - pred) / scale).square().sum(-1).mean()
 
 

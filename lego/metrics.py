@@ -103,8 +103,7 @@ def stylization_errors(net: SurfaceDeformationNetwork, model: MorphableModel, st
     """
     from lego.styles import apply_style
 
-    g = torch.Generator().manual_seed(seed)
-    beta, psi = model.sample_coefficients(n, expression_std=expression_std, generator=g)
+    beta, psi = held_out_coefficients(model, n, seed=seed, expression_std=expression_std)
     zero = torch.zeros_like(psi)
     rms = lambda d: float(d.square().sum(-1).mean().sqrt()) * 1000  # noqa: E731
     gt_neutral = apply_style(style, model, model(beta, zero))
@@ -143,8 +142,7 @@ def stylization_error_maps(net: SurfaceDeformationNetwork, model: MorphableModel
     """
     from lego.styles import apply_style
 
-    g = torch.Generator().manual_seed(seed)
-    beta, psi = model.sample_coefficients(n, expression_std=expression_std, generator=g)
+    beta, psi = held_out_coefficients(model, n, seed=seed, expression_std=expression_std)
     out = {}
     for name, p in (("neutral", torch.zeros_like(psi)), ("expressive", psi)):
         truth = apply_style(style, model, model(beta, p))
@@ -295,8 +293,7 @@ def stylization_scores(net: SurfaceDeformationNetwork, model: MorphableModel, ex
 
     Needs no ground truth: it is what the paper reports and what a user's own pair allows.
     """
-    g = torch.Generator().manual_seed(seed)
-    beta, psi = model.sample_coefficients(n, generator=g)  # the draws stylization_errors makes
+    beta, psi = held_out_coefficients(model, n, seed=seed)  # the draws stylization_errors makes
     zero = torch.zeros_like(psi)
     faces_in = model(beta, zero)
     stylized = net.deform_template(model, net.encode(beta, zero))

@@ -24,6 +24,7 @@ def test_named_clips_start_at_rest_and_move(setup, name):
     s, _, _ = setup
     clip = make_clip(name, s.model, frames=12)
     assert clip.psi.shape == (12, s.model.n_expr) and clip.jaw.shape == (12,)
+    # Exact by construction: every named curve is a multiple of sin(pi t) or sin(6 pi t) at t = 0.
     assert torch.all(clip.psi[0] == 0) and clip.jaw[0] == 0  # loops from the rest pose
     assert clip.psi.abs().sum() + clip.jaw.abs().sum() > 0
 

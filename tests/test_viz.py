@@ -585,7 +585,7 @@ def test_show_keeps_the_image_pixels():
     fig = ax.figure
     w, h = fig.get_size_inches() * fig.dpi
     assert (round(w), round(h)) == (1400, 200)
-    assert tuple(ax.get_position().bounds) == (0.0, 0.0, 1.0, 1.0)
+    assert ax.get_position().bounds == pytest.approx((0.0, 0.0, 1.0, 1.0), abs=1e-9)
     huge = viz.show(np.zeros((100, 4000, 3), np.uint8), max_px=1600).figure
     assert round(huge.get_size_inches()[0] * huge.dpi) == 1600
     plt.close("all")
@@ -601,7 +601,7 @@ def test_show_colorbar():
     fig = ax.figure
     assert len(fig.axes) == 2
     cax = fig.axes[1]
-    assert cax.get_ylabel() == "error (mm)" and cax.get_ylim() == (0.0, 8.0)
+    assert cax.get_ylabel() == "error (mm)" and cax.get_ylim() == pytest.approx((0.0, 8.0), abs=1e-9)
     # The image keeps its 320 x 160 pixels; the bar is added beside it.
     assert round(ax.get_position().width * fig.get_size_inches()[0] * fig.dpi) == 320
     fig2, ax2 = plt.subplots()
