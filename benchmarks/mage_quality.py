@@ -1,15 +1,15 @@
 """MAGE's reconstruction quality per input kind, against the true faces; writes data/synthetic/mage_quality.json.
 
-    python benchmarks/mage_quality.py [--faces 10] [--refine-steps 60] [--mage FILE] [--no-write] [--l-enc]
+    python benchmarks/mage_quality.py [--faces 10] [--refine-steps 200] [--mage FILE] [--no-write] [--l-enc]
 
 Held-out identities (``lego.metrics.held_out_coefficients``: coefficients no
 training drew), neutral and with expressions, each given to the shipped MAGE
 in every input kind of :mod:`lego.mage.quality` (template, Loop-2, 25 %
 simplified, the face-mask crop scored on the face region, a noisy 3k-point
 cloud, and the ``midpoint`` remesh that training never saw). Printed per kind:
-the RMS error (mm, template vertices) of ``D_S(MAGE(input))``, of MAGE plus the
-optional :func:`lego.mage.refine_latent` polish, the expression-displacement
-error, the encode time; beside them ``fit_latent`` on the template mesh, which
+the RMS error (mm, template vertices) of ``D_S(MAGE(input))`` and of MAGE plus
+the :func:`lego.mage.refine_latent` polish (what ``lego stylize`` does), the
+expression-displacement error of each, the encode and refine times; beside them ``fit_latent`` on the template mesh, which
 knows the correspondence (D_S's floor), and the issue's goals (1.5x that
 anchor for meshes, 2x for masks and clouds).
 
@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from lego.checkpoints import load_network
-from lego.mage import load_mage
+from lego.mage import DEFAULT_REFINE_STEPS, load_mage
 from lego.mage.quality import evaluation_inputs, mage_errors
 from lego.metrics import held_out_coefficients
 from lego.pretrain import fit_latent
@@ -69,7 +69,7 @@ def l_enc_figures(ds, model, shipped) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--faces", type=int, default=10, help="held-out faces per condition")
-    parser.add_argument("--refine-steps", type=int, default=60)
+    parser.add_argument("--refine-steps", type=int, default=DEFAULT_REFINE_STEPS)
     parser.add_argument("--mage", type=Path, default=None, help="a MAGE file (default: the shipped one)")
     parser.add_argument("--no-write", action="store_true", help="print only")
     parser.add_argument("--l-enc", action="store_true",
@@ -89,12 +89,17 @@ def main() -> None:
         rows = mage_errors(mage, ds, model, shape, expression, inputs=inputs, refine_steps=args.refine_steps)
         report["conditions"][condition] = {"fit_latent_mm": anchor, "kinds": rows}
         print(f"\n{condition} faces ({args.faces}): fit_latent on the template mesh {anchor:.2f} mm")
-        print(f"{'input':11s} {'verts':>6s} {'MAGE mm':>8s} {'+refine':>8s} {'goal':>6s} {'expr mm':>8s} {'s/face':>7s}")
+        print(f"{'input':11s} {'verts':>6s} {'MAGE mm':>8s} {'+refine':>8s} {'goal':>6s} {'expr mm':>8s} "
+              f"{'+refine':>8s} {'s/face':>7s} {'+refine':>8s}")
         for kind, r in rows.items():
             goal = GOAL_FACTOR[kind] * anchor
-            refined = f"{r['refined_mm']:8.2f}" if "refined_mm" in r else f"{'-':>8s}"
-            print(f"{kind:11s} {r['vertices']:6d} {r['mage_mm']:8.2f} {refined} {goal:6.2f} "
-                  f"{r['expression_mm']:8.2f} {r['seconds']:7.3f}")
+
+            def cell(key: str, width: int = 8, digits: int = 2) -> str:
+                return f"{r[key]:{width}.{digits}f}" if key in r else f"{'-':>{width}s}"
+
+            print(f"{kind:11s} {r['vertices']:6d} {cell('mage_mm')} {cell('refined_mm')} {goal:6.2f} "
+                  f"{cell('expression_mm')} {cell('refined_expression_mm')} {cell('seconds', 7, 3)} "
+                  f"{cell('refine_seconds', 8, 3)}")
     if args.l_enc:
         report["l_enc"] = l_enc_figures(ds, model, mage)
     report["seconds"] = round(time.perf_counter() - start, 1)

@@ -86,7 +86,8 @@ def _run_stylize(args: argparse.Namespace) -> None:
             raise ValueError("give exactly one of --style NAME or --dt FILE")
         styles, weights = [args.style or str(args.dt)], None
     report = run_stylize(args.input, args.out, styles=styles, weights=weights, topology=args.topology,
-                         expression=args.expression, align=args.align, force=args.force)
+                         expression=args.expression, align=args.align, force=args.force,
+                         refine_steps=args.refine_steps)
     secs = ", ".join(f"{k} {v:.2f} s" for k, v in report["seconds"].items())
     print(f"wrote {report['path']} ({report['vertices']} vertices, {report['topology']} topology; {secs})")
 
@@ -141,6 +142,9 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
                        help="template (default), input (the face's own vertices), or a mesh file on the template")
         p.add_argument("--expression", default=None, help="psi coefficients, comma-separated, replacing the face's")
         p.add_argument("--align", action="store_true", help="first align the face to the template (other frame or unit)")
+        p.add_argument("--refine-steps", type=int, default=None,
+                       help="steps fitting MAGE's latent to the face itself (default: lego.mage.DEFAULT_REFINE_STEPS; "
+                            "0: MAGE alone, faster and about 5x less accurate)")
         p.add_argument("--force", action="store_true", help=force_help)
         p.set_defaults(func=_run_stylize)
     p = sub.add_parser("animate", help="a stylized face driven by an expression clip, as a GIF or MP4")

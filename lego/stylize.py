@@ -7,8 +7,10 @@
     out = s.stylize(mesh, "goblin", topology=loop2_mesh)   # a desired topology on the template surface
     dt = blend([s.style("goblin"), s.style("elf")], [0.5, 0.5])   # a new style between two
 
-The face goes through MAGE to a latent ``z`` (:mod:`lego.mage`), then D_T
-deforms the chosen topology with it:
+The face goes through MAGE to a latent ``z`` (:mod:`lego.mage`), polished on
+the face by :func:`lego.mage.refine_latent` (``refine_steps``, beyond the
+paper: five times closer to the true face, measured), then D_T deforms the
+chosen topology with it:
 
 * ``"template"``: D_T at the template's vertices;
 * a :class:`~lego.mesh.Mesh` lying on the template surface (a remesh of the
@@ -36,6 +38,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from lego.mage.fit import DEFAULT_REFINE_STEPS, refine_latent
 from lego.mesh import Mesh, load_mesh
 from lego.nets import SurfaceDeformationNetwork
 from lego.remesh import closest_point
@@ -114,15 +117,22 @@ class Stylizer:
         model: the morphable model (its template defines the head's frame).
         ds: the D_S the styles and MAGE belong to.
         mage: the encoder (bound to ``ds``).
-        styles_dir: where ``dt_NAME_PRESET.pt`` files live (default the shipped folder).
+        preset: the D_T files' preset (``dt_NAME_PRESET.pt``).
+        refine_steps: steps of :func:`lego.mage.refine_latent` after MAGE (0: MAGE
+            alone). Measured in ``benchmarks/mage_quality.py``: the refinement takes
+            a 2,289-vertex face from about 1.7 mm to 0.3 mm in about 2 s.
     """
 
-    def __init__(self, model: Any, ds: SurfaceDeformationNetwork, mage: Any, preset: str = "tiny") -> None:
+    def __init__(self, model: Any, ds: SurfaceDeformationNetwork, mage: Any, preset: str = "tiny",
+                 refine_steps: int = DEFAULT_REFINE_STEPS) -> None:
+        if refine_steps < 0:
+            raise ValueError(f"refine_steps must be >= 0, got {refine_steps}")
         self.model, self.ds, self.mage, self.preset = model, ds, mage, preset
+        self.refine_steps = refine_steps
         self._styles: dict[str, SurfaceDeformationNetwork] = {}
 
     @classmethod
-    def default(cls) -> Stylizer:
+    def default(cls, refine_steps: int = DEFAULT_REFINE_STEPS) -> Stylizer:
         """The shipped tiny head, ``ds_tiny.pt`` and ``mage_tiny.pt``."""
         from lego.checkpoints import load_network
         from lego.mage import load_mage
@@ -135,7 +145,7 @@ class Stylizer:
             raise FileNotFoundError(f"the shipped D_S is missing ({path}); restore it from git or retrain it "
                                     "with `lego pretrain --preset tiny --force`")
         ds, _ = load_network(path)
-        return cls(model, ds.eval(), load_mage(ds=ds))
+        return cls(model, ds.eval(), load_mage(ds=ds), refine_steps=refine_steps)
 
     def style(self, name_or_path: str | PathLike | SurfaceDeformationNetwork) -> SurfaceDeformationNetwork:
         """A D_T: a shipped style's name, a D_T file (checked against this D_S), or a network as is."""
@@ -173,9 +183,12 @@ class Stylizer:
         return torch.cat([z[:, :self.mage.z_shape].expand(len(z_e), -1), z_e], -1)
 
     def encode(self, verts: Any, faces: Any = None, expression: Any = None) -> Tensor:
-        """``(1, Z)``: MAGE's latent of a face, with ``z_e`` replaced by ``M_exp(expression)`` if given."""
+        """``(1, Z)``: MAGE's latent of a face, refined on the face (``refine_steps``), with
+        ``z_e`` replaced by ``M_exp(expression)`` if given."""
         with torch.no_grad():
             z = self.mage.encode(verts, faces)
+        if self.refine_steps:
+            z = refine_latent(self.ds, self.model, z, verts, faces, steps=self.refine_steps)
         return z if expression is None else self.with_expression(z, expression)
 
     def stylize(self, face: Mesh | str | PathLike, style: Any, *, topology: str | Mesh = "template",
@@ -255,7 +268,8 @@ def _parse_floats(text: str | None, what: str) -> list[float] | None:
 
 def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequence[str],
                 weights: Sequence[float] | str | None = None, topology: str = "template",
-                expression: str | None = None, align: bool = False, force: bool = False) -> dict[str, Any]:
+                expression: str | None = None, align: bool = False, force: bool = False,
+                refine_steps: int | None = None) -> dict[str, Any]:
     """``lego stylize`` / ``lego blend``: read a face, stylize it, write the result (OBJ, PLY or GLB).
 
     Every input is read and checked, and the output checked writable and new
@@ -283,7 +297,7 @@ def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequ
         if target.faces is None:
             raise ValueError(f"{topology}: a desired topology must be a mesh with faces, not a point cloud")
     psi = _parse_floats(expression, "--expression")
-    stylizer = Stylizer.default()
+    stylizer = Stylizer.default(DEFAULT_REFINE_STEPS if refine_steps is None else refine_steps)
     if len(styles) > 1:
         w = _parse_floats(weights, "--weights") if isinstance(weights, str) or weights is None else list(weights)
         if w is None:

@@ -145,6 +145,21 @@ def test_refine_latent_lowers_surface_error(setup, face):
     assert torch.equal(refine_latent(ds, model, z0, face, steps=0), z0)
 
 
+def test_refine_latent_rejects_bad_input(setup, face):
+    model, ds = setup
+    z0 = torch.zeros(1, ds.cfg.z_dim)
+    bad = face.copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        refine_latent(ds, model, z0, bad)
+    with pytest.raises(ValueError, match=r"\(P, 3\)"):
+        refine_latent(ds, model, z0, face[:, :2])
+    with pytest.raises(ValueError, match="one latent"):
+        refine_latent(ds, model, torch.zeros(2, ds.cfg.z_dim), face)
+    with pytest.raises(ValueError, match="steps"):
+        refine_latent(ds, model, z0, face, steps=-1)
+
+
 def test_warm_start_beats_the_mean(setup):
     model, ds = setup
     cfg = MAGETrainConfig.tiny(kinds=("original", "decimated"), pool_per_kind=1, warm_start=80, ridge=1e-2)

@@ -33,8 +33,9 @@ def test_template_output_is_stylized(stylizer, faces):
     style_mm = _rms_mm(goblin[0], truth[0])
     out = stylizer.stylize(Mesh(truth[0], tf), "goblin")
     assert out.verts.shape == truth[0].shape and np.array_equal(out.faces, tf) and out.topology == "template"
-    # Measured 1.85 mm on a 2.8 mm style; doing nothing would leave the whole style.
-    assert _rms_mm(out.verts, goblin[0]) < 0.8 * style_mm
+    # Measured 1.04 mm on a 2.9 mm style (1.87 mm with MAGE alone, refine_steps=0); doing
+    # nothing would leave the whole style.
+    assert _rms_mm(out.verts, goblin[0]) < 0.5 * style_mm
 
 
 def test_input_topology_keeps_the_input_and_moves_it_by_the_style(stylizer, faces):
@@ -45,7 +46,7 @@ def test_input_topology_keeps_the_input_and_moves_it_by_the_style(stylizer, face
     out = stylizer.stylize(face, "goblin", topology="input")
     assert out.verts.shape == face.verts.shape and np.array_equal(out.faces, face.faces)
     target = inp.verts_on(tf, goblin[1].double().numpy())
-    # Measured about 1 mm: the input's own geometry stays, only the style's displacement is added.
+    # Measured 0.93 mm of 2.6: the input's own geometry stays, only the style's displacement is added.
     assert _rms_mm(out.verts, target) < 0.5 * _rms_mm(face.verts, target)
 
 
@@ -63,6 +64,23 @@ def test_cloud_in_cloud_out_and_desired_topology(stylizer, faces):
     # The desired topology lies on the stylized template surface (D_T is one smooth deformation).
     dist = closest_point(template.verts, tf, desired.verts)[3]
     assert np.sqrt(np.mean(dist ** 2)) < 2e-4
+
+
+def test_refinement_brings_a_foreign_topology_to_the_face(stylizer, faces):
+    truth, _ = faces
+    model, tf = stylizer.model, stylizer.model.faces.numpy()
+    inp = evaluation_inputs(model, kinds=("simplified",))["simplified"]
+    verts = inp.verts_on(tf, truth[0].double().numpy())
+    z_mage = stylizer.mage.encode(verts, inp.faces)
+    z = stylizer.encode(verts, inp.faces)
+
+    def error_mm(zz):
+        return _rms_mm(stylizer.ds.deform_template(model, zz)[0].detach(), truth[0])
+
+    # Measured on this face: MAGE alone 1.69 mm, refined 0.35 mm (D_S's own floor is about 0.3 mm).
+    assert error_mm(z) < 0.5 * error_mm(z_mage) and error_mm(z) < 0.8
+    with pytest.raises(ValueError, match="refine_steps"):
+        type(stylizer)(model, stylizer.ds, stylizer.mage, refine_steps=-1)
 
 
 def test_expression_override_changes_only_the_expression(stylizer, faces):
@@ -120,4 +138,9 @@ def test_stylize_and_blend_commands(stylizer, faces, tmp_path, capsys):
     assert main(["stylize", str(tmp_path / "garbage.obj"), "--style", "goblin", "--out", str(tmp_path / "g.obj")]) == 2
     assert main(["blend", str(src), "--styles", "goblin", "--out", str(tmp_path / "b.obj")]) == 2
     assert main(["stylize", str(src), "--style", "goblin", "--dt", "x.pt", "--out", str(tmp_path / "c.obj")]) == 2
-    assert not any((tmp_path / n).exists() for n in ("g.obj", "b.obj", "c.obj"))
+    capsys.readouterr()
+    assert main(["stylize", str(src), "--style", "goblin", "--refine-steps", "-1", "--out", str(tmp_path / "r.obj")]) == 2
+    assert "refine_steps" in capsys.readouterr().err
+    assert not any((tmp_path / n).exists() for n in ("g.obj", "b.obj", "c.obj", "r.obj"))
+    assert main(["stylize", str(src), "--style", "goblin", "--refine-steps", "0", "--out", str(tmp_path / "m.obj")]) == 0
+    assert load_mesh(tmp_path / "m.obj").verts.shape == truth[0].shape

@@ -13,7 +13,7 @@ Learning on Surfaces", ACM TOG 2022), written here from the paper:
 * :mod:`lego.mage.train`: ``L_enc`` training over random topologies;
 * :mod:`lego.mage.files`: :func:`load_mage` (the shipped tiny one) and :func:`save_mage`;
 * :mod:`lego.mage.align`: :func:`align_to_template`, for faces in another frame or unit;
-* :mod:`lego.mage.fit`: :func:`refine_latent`, an optional polish of MAGE's latent on the input;
+* :mod:`lego.mage.fit`: :func:`refine_latent`, a polish of MAGE's latent on the input (beyond the paper);
 * :mod:`lego.mage.quality`: the per-input-kind errors of ``benchmarks/mage_quality.py``.
 
 The front door, for a face in any topology::
@@ -41,7 +41,7 @@ from lego.mage.files import (
     read_mage,
     save_mage,
 )
-from lego.mage.fit import refine_latent
+from lego.mage.fit import DEFAULT_REFINE_STEPS, refine_latent
 from lego.mage.layers import (
     DIFFUSION_METHODS,
     DiffusionNet,
@@ -92,5 +92,5 @@ __all__ = [
     "MAGEConfig", "MAGE", "MAGETrainConfig", "Topology", "topology_pool", "train_mage", "evaluate_mage",
     "MAGE_REMESH_KINDS", "operator_bank", "warm_start_projection", "run_mage_training", "lumped_mass",
     "load_mage", "save_mage", "read_mage", "mage_path", "MAGE_FILE", "MAGE_KIND",
-    "Alignment", "align_to_template", "refine_latent",
+    "Alignment", "align_to_template", "refine_latent", "DEFAULT_REFINE_STEPS",
 ]

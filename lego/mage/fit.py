@@ -4,22 +4,30 @@ MAGE predicts ``z`` in one pass; D_S is known and differentiable, so the
 prediction can be polished by minimizing how far the input's points are from
 the surface ``D_S(template; z)``, whatever the input's topology
 (:func:`refine_latent`). This is not in the paper, whose MAGE is feed-forward
-only; it is an option (``lego.mage.encode_face(..., refine_steps=...)``) and
-the benchmark reports both.
+only. ``lego.stylize.Stylizer`` (and so ``lego stylize``) refines by default
+(``refine_steps``; 0 gives MAGE alone), and ``benchmarks/mage_quality.py``
+reports both.
 
-The distance is point-to-plane against the nearest vertex of the current
-reconstruction (found by a k-d tree each step, without gradient), which,
-unlike the distance to the nearest vertex, is not biased by the template's
-vertex spacing. Two directions:
+Two distances, in two directions:
 
-* input -> reconstruction, for every input point (a face-mask crop is all inside the head);
-* reconstruction -> input, only for reconstruction vertices that have an
-  input point within ``coverage`` meters (so a mask does not pull the back
-  of the head onto its rim).
+* input -> reconstruction, for every input point (a face-mask crop is all
+  inside the head): the full distance to its closest point on the
+  reconstruction's triangles, re-matched every ``match_every`` steps;
+* reconstruction -> input, point-to-plane against the nearest input point, only
+  for reconstruction vertices that have an input point within ``coverage``
+  meters (so a mask does not pull the back of the head onto its rim).
 
-A prior on ``(z - z0) / z_std`` keeps ``z`` near MAGE's prediction: the
-surface distance cannot see the faces' sliding along themselves, which MAGE's
-prediction fixes.
+The closest *point* matters: the distance to the nearest reconstruction
+*vertex* is biased by the template's vertex spacing, and with it a Loop-2 mesh
+stopped at 0.84 mm where the closest point reaches 0.43 mm (4 held-out faces).
+
+The fit starts at MAGE's prediction. An optional prior on ``(z - z0) / z_std``
+holds ``z`` near it; it is off by default: measured on 4 held-out template
+meshes, a prior of 1e-2 with 60 steps at lr 0.02 (the first version) left
+1.58 mm where 200 free steps at lr 0.05 reached 0.33 mm; 300 steps, a cosine
+schedule or lr 0.03 changed nothing (within 0.02 mm), 100 steps at lr 0.1 lost
+0.2-0.4 mm. ``benchmarks/mage_quality.py`` gives the figures of the shipped
+default for every input kind.
 """
 
 from __future__ import annotations
@@ -32,16 +40,20 @@ from scipy.spatial import cKDTree
 from torch import Tensor, nn
 
 from lego.mesh import vertex_normals
+from lego.remesh import ClosestPointIndex
 from lego.utils import frozen
 
-__all__ = ["refine_latent", "MAX_FIT_POINTS"]
+__all__ = ["refine_latent", "MAX_FIT_POINTS", "DEFAULT_REFINE_STEPS"]
 
 #: At most this many input points take part (a random, seeded subset of larger inputs).
 MAX_FIT_POINTS = 6000
+#: Adam steps of a refinement (100 at twice the rate measured 0.2-0.4 mm worse).
+DEFAULT_REFINE_STEPS = 200
 
 
-def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, *, steps: int = 60, lr: float = 0.02,
-                  coverage: float = 0.004, prior: float = 1e-2, z_std: Tensor | None = None,
+def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, faces: Any = None, *,
+                  steps: int = DEFAULT_REFINE_STEPS, lr: float = 0.05, match_every: int = 5,
+                  coverage: float = 0.004, prior: float = 0.0, z_std: Tensor | None = None,
                   seed: int = 0) -> Tensor:
     """Polish a latent so that ``D_S(template; z)`` passes through ``points``.
 
@@ -49,7 +61,13 @@ def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, *, steps: 
         ds: the frozen D_S; model: its morphable model (template and faces).
         z0: ``(1, Z)`` the starting latent (MAGE's prediction).
         points: ``(P, 3)`` meters in the head's frame: a mesh's vertices or a cloud.
+        faces: the input mesh's ``(F, 3)`` faces, or None for a cloud. Accepted so
+            a mesh can be passed as it is; only its vertices are fitted (a coarse
+            mesh's triangles cut chords inside the surface, so sampling them
+            misleads: measured, 0.54 mm became 1.30 mm on the 25 % simplification).
         steps, lr: Adam steps and learning rate on ``z`` (latent units).
+        match_every: steps between recomputing each point's closest point on
+            the reconstruction (exact, :class:`~lego.remesh.ClosestPointIndex`).
         coverage: meters; reconstruction vertices farther than this from every
             input point are not pulled (parts the input does not show).
         prior: weight of ``mean(((z - z0) / z_std)^2)`` (``z_std`` default: ones).
@@ -57,38 +75,53 @@ def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, *, steps: 
 
     Returns:
         ``(1, Z)`` the refined latent (no gradient).
+
+    Raises:
+        ValueError: negative steps, ``match_every < 1``, a ``z0`` that is not
+            ``(1, Z)``, points that are not a finite ``(P, 3)`` array with ``P >= 3``.
     """
     if steps < 0:
         raise ValueError(f"refine_latent: steps must be >= 0, got {steps}")
+    if match_every < 1:
+        raise ValueError(f"refine_latent: match_every must be >= 1, got {match_every}")
+    if z0.ndim != 2 or len(z0) != 1:
+        raise ValueError(f"refine_latent: z0 must be one latent (1, Z), got shape {tuple(z0.shape)}")
     z0 = z0.detach()
+    p = np.asarray(points.detach().cpu().numpy() if isinstance(points, Tensor) else points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) < 3:
+        raise ValueError(f"refine_latent: points must be a (P, 3) array with P >= 3, got shape {p.shape}")
+    if not np.isfinite(p).all():
+        raise ValueError("refine_latent: points contain NaN or infinite values")
     if steps == 0:
         return z0
     device, dtype = z0.device, z0.dtype
-    p = np.asarray(points.detach().cpu().numpy() if isinstance(points, Tensor) else points, dtype=np.float64)
     if len(p) > MAX_FIT_POINTS:
         p = p[np.random.default_rng(seed).choice(len(p), MAX_FIT_POINTS, replace=False)]
     target = torch.as_tensor(p, dtype=dtype, device=device)
     input_tree = cKDTree(p)
-    faces = model.faces.to(device).long()
+    template_faces_np = model.faces.cpu().numpy().astype(np.int64)
+    template_faces = torch.as_tensor(template_faces_np, device=device)
     scale = float(ds.scale)
     z = z0.clone().requires_grad_(True)
     optimizer = torch.optim.Adam([z], lr=lr)
+    std = (torch.ones_like(z) if z_std is None else z_std.to(z)) if prior else None
     with frozen(ds):
-        for _ in range(steps):
+        for step in range(steps):
             recon = ds.deform_template(model, z)[0]
-            normals = vertex_normals(recon, faces, validate=False)
             r_np = recon.detach().cpu().double().numpy()
-            _, nearest_recon = cKDTree(r_np).query(p)
+            if step % match_every == 0:  # which triangle, where on it: held fixed between matches
+                _, face_id, bary, _ = ClosestPointIndex(r_np, template_faces_np).query(p)
+                corners = template_faces[torch.as_tensor(face_id, device=device)]
+                weights = torch.as_tensor(bary, dtype=dtype, device=device)[..., None]
+            on_surface = (recon[corners] * weights).sum(1)
+            forward = (target - on_surface).square().sum(-1).mean()
+            normals = vertex_normals(recon, template_faces, validate=False)
             dist_back, nearest_input = input_tree.query(r_np)
-            i = torch.as_tensor(nearest_recon, device=device)
-            forward = ((target - recon[i]) * normals[i]).sum(-1).square().mean()
             seen = torch.as_tensor(dist_back <= coverage, device=device)
-            j = torch.as_tensor(nearest_input, device=device)
-            back = ((recon - target[j]) * normals).sum(-1).square()
+            back = ((recon - target[torch.as_tensor(nearest_input, device=device)]) * normals).sum(-1).square()
             back = (back * seen).sum() / seen.sum().clamp_min(1)
             loss = (forward + back) / scale ** 2
             if prior:
-                std = torch.ones_like(z) if z_std is None else z_std.to(z)
                 loss = loss + prior * ((z - z0) / std).square().mean()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

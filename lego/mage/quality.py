@@ -111,8 +111,9 @@ def mage_errors(mage: MAGE, ds: nn.Module, model: Any, shape: Tensor, expression
         refine_steps: also score MAGE + :func:`~lego.mage.fit.refine_latent` (0: not).
 
     Returns:
-        ``{kind: {"mage_mm", "refined_mm" (if refined), "expression_mm",
-        "seconds", "vertices"}}``; ``expression_mm`` is the RMS error of the
+        ``{kind: {"mage_mm", "expression_mm", "seconds", "vertices"}}``, and
+        with ``refine_steps`` also ``"refined_mm"``, ``"refined_expression_mm"``
+        and ``"refine_seconds"``; ``expression_mm`` is the RMS error of the
         expression displacement ``D_S(z_s, z_e) - D_S(z_s, z_e(0))`` against
         the true ``FLAME(beta, psi) - FLAME(beta, 0)``.
     """
@@ -123,23 +124,30 @@ def mage_errors(mage: MAGE, ds: nn.Module, model: Any, shape: Tensor, expression
     z_e0 = ds.encode(shape[:1] * 0, torch.zeros_like(expression[:1]))[:, mage.z_shape:]
     face = model.regions["face"]
     rng = np.random.default_rng(seed)
+
+    def score(rows: dict[str, list[float]], prefix: str, z: Tensor, b: int, region: Any) -> None:
+        rec = ds.deform_template(model, z)[0]
+        neutral = ds.deform_template(model, torch.cat([z[:, :mage.z_shape], z_e0], -1))[0]
+        rows["refined_mm" if prefix else "mage_mm"].append(_rms_mm(rec[region], truth[b][region]))
+        rows[f"{prefix}expression_mm"].append(_rms_mm((rec - neutral)[region], (truth[b] - truth_neutral[b])[region]))
+
     out: dict[str, dict[str, float]] = {}
     for kind, inp in inputs.items():
-        rows: dict[str, list[float]] = {"mage_mm": [], "refined_mm": [], "expression_mm": [], "seconds": []}
+        rows: dict[str, list[float]] = {"mage_mm": [], "expression_mm": [], "seconds": [], "refined_mm": [],
+                                        "refined_expression_mm": [], "refine_seconds": []}
         region = face if kind == "crop" else slice(None)
         for b in range(len(shape)):
             pts = inp.verts_on(tf, truth[b].double().cpu().numpy(), rng)
             t0 = time.perf_counter()
             z = mage.encode(pts, inp.faces, cache=False)
             rows["seconds"].append(time.perf_counter() - t0)
-            rec = ds.deform_template(model, z)[0]
-            rows["mage_mm"].append(_rms_mm(rec[region], truth[b][region]))
-            neutral = ds.deform_template(model, torch.cat([z[:, :mage.z_shape], z_e0], -1))[0]
-            rows["expression_mm"].append(_rms_mm((rec - neutral)[region], (truth[b] - truth_neutral[b])[region]))
+            score(rows, "", z, b, region)
             if refine_steps:
+                t0 = time.perf_counter()
                 with torch.enable_grad():
-                    zr = refine_latent(ds, model, z, pts, steps=refine_steps, z_std=mage.z_std)
-                rows["refined_mm"].append(_rms_mm(ds.deform_template(model, zr)[0][region], truth[b][region]))
+                    zr = refine_latent(ds, model, z, pts, inp.faces, steps=refine_steps)
+                rows["refine_seconds"].append(time.perf_counter() - t0)
+                score(rows, "refined_", zr, b, region)
         out[kind] = {k: float(np.mean(v)) for k, v in rows.items() if v}
         out[kind]["vertices"] = len(inp.face_id)
     return out
