@@ -1,6 +1,6 @@
 """MAGE's reconstruction quality per input kind, against the true faces; writes data/synthetic/mage_quality.json.
 
-    python benchmarks/mage_quality.py [--faces 10] [--refine-steps 200] [--mage FILE] [--no-write] [--l-enc]
+    python benchmarks/mage_quality.py [--faces 10] [--refine-steps 100] [--mage FILE] [--no-write] [--l-enc]
 
 Held-out identities (``lego.metrics.held_out_coefficients``: coefficients no
 training drew), neutral and with expressions, each given to the shipped MAGE

@@ -13,8 +13,10 @@ Rows, each a stylizing method measured on the 10 held-out identities of
   the shipped recipe without its extra (``init="ds"``);
 - ``Deformation Transfer`` (Sumner & Popovic 2004) and the ``copy M_T - M_S`` baselines
   of ``lego.baselines``, and ``D_S (no style)``;
-- ``LeGO via MAGE (KIND)``: the shipped D_T on the latent MAGE reads from the face given
-  as a simplified mesh or a 3k noisy point cloud (no 3DMM coefficients, foreign topology).
+- ``LeGO via MAGE (KIND)``: the shipped D_T on the latent that ``lego stylize`` reads from
+  the face given as a simplified mesh or a 3k noisy point cloud (no 3DMM coefficients,
+  foreign topology): MAGE, then ``lego.mage.refine_latent``; ``LeGO via MAGE alone
+  (KIND)``: MAGE's latent unrefined, the paper's feed-forward path.
 
 Columns: ``clip_sp``, ``clip_ip`` and their mean (``lego.metrics.stylization_scores``,
 the tiny encoder, neutral faces; higher is better), and the ground truth
@@ -24,6 +26,7 @@ style(D_S(z)) (``neutral_vs_ds_frac``: the transfer alone), and the expression
 displacement's error as a fraction of its size (``expression_frac``; lower is better).
 
     python benchmarks/table1.py [--styles goblin,elf] [--paper] [--no-ablations] [--out FILE | --no-write] [--resume]
+    python benchmarks/table1.py --only 'LeGO via MAGE*'   # re-measure some rows of OUT, keep the rest
 
 Writes ``data/synthetic/table1.json`` by default. About 2 minutes per fine-tuning run
 on 2 CPU cores, so about 35 minutes for all five styles with the ablations.
@@ -33,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fnmatch
 import json
 import platform
 import time
@@ -51,7 +55,7 @@ from lego.finetune import (
     finetuned_path,
     load_finetuned,
 )
-from lego.mage import load_mage
+from lego.mage import DEFAULT_REFINE_STEPS, load_mage, refine_latent
 from lego.mage.quality import evaluation_inputs
 from lego.metrics import stylization_errors, stylization_scores
 from lego.render import HierarchicalRig
@@ -65,22 +69,35 @@ MAGE_KINDS = ("simplified", "cloud")
 class ThroughMAGE(torch.nn.Module):
     """A stylizing network fed by MAGE: ``encode(beta, psi)`` builds each true face, gives it to
     MAGE as one input kind of ``lego.mage.quality`` (foreign topology or a cloud) and returns
-    MAGE's latent; ``deform_template`` is the network's. The coefficients never reach D_T."""
+    MAGE's latent, refined on the input with ``refine_steps`` (0: MAGE alone);
+    ``deform_template`` is the network's. The coefficients never reach D_T.
 
-    def __init__(self, net: torch.nn.Module, mage, model, kind: str, seed: int = 0) -> None:
+    ``latents`` is a cache shared between instances: the latent of a face does not
+    depend on the style, so every style after the first reuses it."""
+
+    def __init__(self, net: torch.nn.Module, mage, model, ds, kind: str, refine_steps: int,
+                 latents: dict, seed: int = 0) -> None:
         super().__init__()
-        self.net, self.mage, self.model = net, mage, model
+        self.net, self.mage, self.model, self.ds = net, mage, model, ds
+        self.kind, self.refine_steps, self.latents, self.seed = kind, refine_steps, latents, seed
         self.input = evaluation_inputs(model, (kind,), seed=seed)[kind]
-        self.seed = seed
 
-    @torch.no_grad()
     def encode(self, shape: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
         import numpy as np
 
-        rng = np.random.default_rng(self.seed)
-        faces = self.model.faces.cpu().numpy()
-        truth = self.model(shape, expression).double().cpu().numpy()
-        return torch.cat([self.mage.encode(self.input.verts_on(faces, v, rng), self.input.faces) for v in truth])
+        key = (self.kind, self.refine_steps, shape.cpu().numpy().tobytes(), expression.cpu().numpy().tobytes())
+        if key not in self.latents:
+            rng = np.random.default_rng(self.seed)
+            faces = self.model.faces.cpu().numpy()
+            truth = self.model(shape, expression).detach().double().cpu().numpy()
+            zs = []
+            for v in truth:
+                verts = self.input.verts_on(faces, v, rng)
+                with torch.no_grad():
+                    z = self.mage.encode(verts, self.input.faces)
+                zs.append(refine_latent(self.ds, self.model, z, verts, self.input.faces, steps=self.refine_steps))
+            self.latents[key] = torch.cat(zs)
+        return self.latents[key]
 
     def deform_template(self, model, z: torch.Tensor) -> torch.Tensor:
         return self.net.deform_template(model, z)
@@ -110,7 +127,11 @@ def main() -> None:
     parser.add_argument("--no-write", action="store_true", help="print only")
     parser.add_argument("--resume", action="store_true",
                         help="keep the styles already measured in OUT.partial.json (written after each style)")
+    parser.add_argument("--only", default=None, metavar="PATTERN",
+                        help="measure only the rows whose name matches this shell pattern, keep OUT's other rows")
     args = parser.parse_args()
+    if args.only is not None and not args.out.is_file():
+        parser.error(f"--only updates rows of an existing table, and {args.out} does not exist")
     partial = args.out.with_suffix(".partial.json")
     seed_everything(0)
     model = load_tiny_head()
@@ -119,6 +140,11 @@ def main() -> None:
     mage = None if args.no_mage else load_mage(ds=ds)
     table: dict[str, dict[str, dict[str, float]]] = {}
     recipes: dict[str, dict] = {}
+    kept: dict[str, dict[str, dict[str, float]]] = {}
+    if args.only is not None:
+        previous = json.loads(args.out.read_text())
+        kept, recipes = previous["styles"], previous.get("recipes", {})
+    latents: dict = {}
     if args.resume and partial.exists():
         done = json.loads(partial.read_text())
         table, recipes = done["styles"], done["recipes"]
@@ -134,13 +160,15 @@ def main() -> None:
         recipes[style] = shipped.to_dict()
         methods: dict[str, torch.nn.Module] = {"LeGO (shipped D_T)": dt}
         runs: dict[str, FinetuneConfig] = {}
-        if not args.no_ablations:
+        if not args.no_ablations:  # (the names are filtered by --only below)
             runs.update({name: dataclasses.replace(shipped, **change) for name, change in ABLATIONS.items()})
             if shipped.init != "ds":
                 runs["LeGO, paper start (D_T = D_S)"] = dataclasses.replace(shipped, init="ds")
         if args.paper:
             runs[f"paper recipe ({args.paper_steps} steps)"] = FinetuneConfig.preset("paper", steps=args.paper_steps,
                                                                                      seed=shipped.seed)
+        if args.only is not None:
+            runs = {name: config for name, config in runs.items() if fnmatch.fnmatchcase(name, args.only)}
         fit_seconds = {}
         for name, config in runs.items():
             start = time.perf_counter()
@@ -151,9 +179,13 @@ def main() -> None:
         methods["D_S (no style)"] = ds
         if mage is not None:
             for kind in MAGE_KINDS:
-                methods[f"LeGO via MAGE ({kind})"] = ThroughMAGE(dt, mage, model, kind)
-        rows = {}
+                for name, steps in ((f"LeGO via MAGE ({kind})", DEFAULT_REFINE_STEPS),
+                                    (f"LeGO via MAGE alone ({kind})", 0)):
+                    methods[name] = ThroughMAGE(dt, mage, model, ds, kind, steps, latents)
+        rows = dict(kept.get(style, {}))
         for name, net in methods.items():
+            if args.only is not None and not fnmatch.fnmatchcase(name, args.only):
+                continue
             rows[name] = measure(net, model, style, exemplar, encoder, eval_rig, ds)
             if name in fit_seconds:
                 rows[name]["fit_seconds"] = fit_seconds[name]
@@ -162,6 +194,8 @@ def main() -> None:
             partial.write_text(json.dumps({"styles": table, "recipes": recipes}, indent=1))
         print(f"\n{style}: style displacement {rows['D_S (no style)']['style_rms_mm']:.2f} mm RMS", flush=True)
         print_rows(rows)
+    for style, rows in kept.items():  # --only: the styles not measured now stay as they were
+        table.setdefault(style, rows)
     mean = {name: {k: round(sum(table[s][name][k] for s in table) / len(table), 4)
                    for k in next(iter(table.values()))[name] if k not in ("eval_seconds", "fit_seconds")}
             for name in next(iter(table.values()))}

@@ -364,6 +364,31 @@ def test_closest_point(sphere):
     assert d_on.max() < 1e-12 and np.array_equal(fid_on, np.arange(50))
 
 
+def test_one_ring_closest_point_agrees_with_the_exact_one(surface):
+    from lego.remesh import ClosestPointIndex, OneRingClosestPoint
+
+    v, f = surface
+    rng = np.random.default_rng(0)
+    normals = _tm(v, f).vertex_normals
+    # Queries 0-2 mm off the template, along and across the surface: what a fit sees.
+    pts = v + normals * rng.uniform(-2e-3, 2e-3, (len(v), 1)) + 5e-4 * rng.standard_normal(v.shape)
+    moved = v + 1e-3 * np.sin(v * 40.0)  # the matcher is built once, the vertices may move
+    ring = OneRingClosestPoint(f, len(v))
+    for surface_verts in (v, moved):
+        closest, fid, bary, dist = ring.query(surface_verts, pts)
+        _, _, _, exact = ClosestPointIndex(surface_verts, f).query(pts)
+        # Measured: 89 % of queries agree to 1e-9 m; the rest differ by at most 22 um, the ring's
+        # point being the closer one as often as not (trimesh's candidate search is not exact either).
+        gap = np.abs(dist - exact)
+        assert gap.mean() < 1e-5 and gap.max() < 2e-4 and np.mean(gap < 1e-9) > 0.8
+        np.testing.assert_allclose(closest, np.einsum("pk,pkd->pd", bary, surface_verts[f[fid]]), atol=1e-12)
+        np.testing.assert_allclose(dist, np.linalg.norm(pts - closest, axis=1), atol=1e-12)
+    with pytest.raises(ValueError, match="verts must be"):
+        ring.query(v[:-1], pts)
+    with pytest.raises(ValueError, match="faces must be"):
+        OneRingClosestPoint(f, len(v) - 5)
+
+
 def test_project_to_surface_round_trip(surface):
     v, f = surface
     p, _, _ = M.sample_point_cloud(v, f, 300, seed=0)

@@ -19,15 +19,15 @@ Two distances, in two directions:
 
 The closest *point* matters: the distance to the nearest reconstruction
 *vertex* is biased by the template's vertex spacing, and with it a Loop-2 mesh
-stopped at 0.84 mm where the closest point reaches 0.43 mm (4 held-out faces).
+stopped at 0.84 mm where the closest point reaches 0.41 mm; so does re-matching
+often: a face-mask crop reached 0.69 mm re-matched every 5 steps, 0.46 mm every
+2 (4 held-out faces each).
 
 The fit starts at MAGE's prediction. An optional prior on ``(z - z0) / z_std``
 holds ``z`` near it; it is off by default: measured on 4 held-out template
 meshes, a prior of 1e-2 with 60 steps at lr 0.02 (the first version) left
-1.58 mm where 200 free steps at lr 0.05 reached 0.33 mm; 300 steps, a cosine
-schedule or lr 0.03 changed nothing (within 0.02 mm), 100 steps at lr 0.1 lost
-0.2-0.4 mm. ``benchmarks/mage_quality.py`` gives the figures of the shipped
-default for every input kind.
+1.58 mm where free steps at lr 0.05 reach 0.33 mm. ``benchmarks/mage_quality.py``
+gives the figures of the default for every input kind.
 """
 
 from __future__ import annotations
@@ -40,19 +40,19 @@ from scipy.spatial import cKDTree
 from torch import Tensor, nn
 
 from lego.mesh import vertex_normals
-from lego.remesh import ClosestPointIndex
+from lego.remesh import OneRingClosestPoint
 from lego.utils import frozen
 
 __all__ = ["refine_latent", "MAX_FIT_POINTS", "DEFAULT_REFINE_STEPS"]
 
 #: At most this many input points take part (a random, seeded subset of larger inputs).
 MAX_FIT_POINTS = 6000
-#: Adam steps of a refinement (100 at twice the rate measured 0.2-0.4 mm worse).
-DEFAULT_REFINE_STEPS = 200
+#: Adam steps of a refinement: 200 steps gain under 0.05 mm (crop: none) for twice the time.
+DEFAULT_REFINE_STEPS = 100
 
 
 def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, faces: Any = None, *,
-                  steps: int = DEFAULT_REFINE_STEPS, lr: float = 0.05, match_every: int = 5,
+                  steps: int = DEFAULT_REFINE_STEPS, lr: float = 0.05, match_every: int = 2,
                   coverage: float = 0.004, prior: float = 0.0, z_std: Tensor | None = None,
                   seed: int = 0) -> Tensor:
     """Polish a latent so that ``D_S(template; z)`` passes through ``points``.
@@ -67,7 +67,7 @@ def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, faces: Any
             misleads: measured, 0.54 mm became 1.30 mm on the 25 % simplification).
         steps, lr: Adam steps and learning rate on ``z`` (latent units).
         match_every: steps between recomputing each point's closest point on
-            the reconstruction (exact, :class:`~lego.remesh.ClosestPointIndex`).
+            the reconstruction (:class:`~lego.remesh.OneRingClosestPoint`).
         coverage: meters; reconstruction vertices farther than this from every
             input point are not pulled (parts the input does not show).
         prior: weight of ``mean(((z - z0) / z_std)^2)`` (``z_std`` default: ones).
@@ -101,16 +101,17 @@ def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, faces: Any
     input_tree = cKDTree(p)
     template_faces_np = model.faces.cpu().numpy().astype(np.int64)
     template_faces = torch.as_tensor(template_faces_np, device=device)
+    matcher = OneRingClosestPoint(template_faces_np, len(model.v_template))
     scale = float(ds.scale)
     z = z0.clone().requires_grad_(True)
     optimizer = torch.optim.Adam([z], lr=lr)
     std = (torch.ones_like(z) if z_std is None else z_std.to(z)) if prior else None
-    with frozen(ds):
+    with frozen(ds), torch.enable_grad():  # callers may be inside no_grad (evaluation)
         for step in range(steps):
             recon = ds.deform_template(model, z)[0]
             r_np = recon.detach().cpu().double().numpy()
             if step % match_every == 0:  # which triangle, where on it: held fixed between matches
-                _, face_id, bary, _ = ClosestPointIndex(r_np, template_faces_np).query(p)
+                _, face_id, bary, _ = matcher.query(r_np, p)
                 corners = template_faces[torch.as_tensor(face_id, device=device)]
                 weights = torch.as_tensor(bary, dtype=dtype, device=device)[..., None]
             on_surface = (recon[corners] * weights).sum(1)
