@@ -2,7 +2,8 @@
 
 Three faces that no training step has seen, each given in another topology
 (the template's mesh, a 25 % simplification, a 3k-point cloud), go through
-MAGE and each of the five shipped D_T. The folder gets:
+MAGE (refined on the face, :func:`lego.mage.refine_latent`) and each of the five
+shipped D_T. The folder gets:
 
 * ``styles.png``: the grid (rows: faces, columns: the input, then each style),
   and every stylized mesh as OBJ (``FACE_STYLE.obj``, template topology);
@@ -89,7 +90,7 @@ def _stylize_faces(stylizer, out: _Writer, styles: list[str], seed: int, size: i
         with torch.no_grad():
             recon = stylizer.ds.deform_template(model, z)[0].numpy()
         record = {"input": kind, "input_vertices": int(len(face.verts)),
-                  "mage_seconds": round(time.perf_counter() - t_enc, 3),
+                  "mage_seconds": round(time.perf_counter() - t_enc, 3),  # MAGE and its refinement
                   "reconstruction_mm": _rms_mm(recon, truth[i].numpy()), "styles": {}}
         tiles.append(render_points(face.verts, size=size, azimuth=25, point_size=2) if face.faces is None
                      else render_mesh(face.verts, face.faces, size=size, azimuth=25))
@@ -107,7 +108,7 @@ def _stylize_faces(stylizer, out: _Writer, styles: list[str], seed: int, size: i
         out.summary["faces"].append(record)
     out.png("styles.png", image_grid(tiles, ncols=len(styles) + 1, labels=labels),
             "Three unseen faces, given as the template mesh, a 25 % simplification and a 3k-point cloud (left), "
-            "each encoded by MAGE and stylized by the five shipped D_T. Labels: RMS error against the procedural "
+            "each encoded by MAGE, refined on the face (lego.mage.refine_latent) and stylized by the five shipped D_T. Labels: RMS error against the procedural "
             "ground truth, of the style's own displacement.")
     return latents
 
