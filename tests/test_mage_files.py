@@ -145,6 +145,22 @@ def test_refine_latent_lowers_surface_error(setup, face):
     assert torch.equal(refine_latent(ds, model, z0, face, steps=0), z0)
 
 
+def test_refine_latents_adam_is_torchs():
+    from lego.mage.fit import _Adam
+
+    g = torch.Generator().manual_seed(0)
+    ours = torch.randn(1, 8, generator=g)
+    theirs = ours.clone().requires_grad_(True)
+    reference = torch.optim.Adam([theirs], lr=0.05)
+    adam = _Adam(ours, 0.05)
+    for _ in range(20):
+        grad = torch.randn(1, 8, generator=g)
+        theirs.grad = grad.clone()
+        reference.step()
+        adam.step(grad)
+    torch.testing.assert_close(ours, theirs.detach(), rtol=1e-5, atol=1e-7)
+
+
 def test_refine_latent_rejects_bad_input(setup, face):
     model, ds = setup
     z0 = torch.zeros(1, ds.cfg.z_dim)

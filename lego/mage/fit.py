@@ -104,7 +104,7 @@ def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, faces: Any
     matcher = OneRingClosestPoint(template_faces_np, len(model.v_template))
     scale = float(ds.scale)
     z = z0.clone().requires_grad_(True)
-    optimizer = torch.optim.Adam([z], lr=lr)
+    adam = _Adam(z, lr)
     std = (torch.ones_like(z) if z_std is None else z_std.to(z)) if prior else None
     with frozen(ds), torch.enable_grad():  # callers may be inside no_grad (evaluation)
         for step in range(steps):
@@ -124,7 +124,29 @@ def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, faces: Any
             loss = (forward + back) / scale ** 2
             if prior:
                 loss = loss + prior * ((z - z0) / std).square().mean()
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
+            (grad,) = torch.autograd.grad(loss, z)
+            adam.step(grad)
     return z.detach()
+
+
+class _Adam:
+    """Adam (Kingma & Ba 2015, torch's defaults) on the one latent tensor.
+
+    Written out because constructing the first ``torch.optim`` optimizer of a
+    process imports ``torch._dynamo``: measured 1.5-3.5 s, as long as the whole
+    fit, and ``lego stylize`` runs one fit per process. Equal to ``torch.optim.Adam``
+    to float rounding (``tests/test_mage_files.py``).
+    """
+
+    def __init__(self, x: Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
+        self.x, self.lr, self.betas, self.eps, self.t = x, lr, betas, eps, 0
+        self.m, self.v = torch.zeros_like(x), torch.zeros_like(x)
+
+    @torch.no_grad()
+    def step(self, grad: Tensor) -> None:
+        b1, b2 = self.betas
+        self.t += 1
+        self.m.mul_(b1).add_(grad, alpha=1 - b1)
+        self.v.mul_(b2).addcmul_(grad, grad, value=1 - b2)
+        v_hat = (self.v / (1 - b2 ** self.t)).sqrt_().add_(self.eps)
+        self.x.addcdiv_(self.m, v_hat, value=-self.lr / (1 - b1 ** self.t))
