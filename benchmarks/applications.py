@@ -1,11 +1,13 @@
 """The applications' figures: lego stylize end to end, ground truth in foreign topologies, studio latency, bad input.
 
-    python benchmarks/applications.py [--faces 5]
+    python benchmarks/applications.py [--faces 5] [--sections 1,2,3,4]
 
 1. ``lego stylize`` (the library call behind the command, in a fresh process
    state: operator cache cleared) of a 5k- and a 20k-vertex foreign mesh of an
-   unseen face, split into load (files and networks), MAGE, D_T and write.
-   Goal: at most 2 s for 5k vertices, first call, on 2 cores.
+   unseen face, split into load (files and networks), MAGE (with its
+   refinement, ``lego.mage.refine_latent``), D_T and write, with the default
+   refinement and with ``--refine-steps 0``. Goal: at most 2 s for 5k
+   vertices, first call, on 2 cores (set before the refinement existed).
 2. Ground-truth error of ``Stylizer.stylize`` on held-out neutral faces given
    in foreign topologies, for the ``template`` output (against the procedural
    style of the true face at the template's vertices) and the ``input`` output
@@ -20,6 +22,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import tempfile
 import time
 from pathlib import Path
@@ -28,7 +31,7 @@ import numpy as np
 import torch
 
 from lego.cli import main as lego_main
-from lego.mage import clear_operator_cache
+from lego.mage import DEFAULT_REFINE_STEPS, clear_operator_cache
 from lego.mage.quality import evaluation_inputs
 from lego.mesh import Mesh, save_mesh
 from lego.metrics import held_out_coefficients
@@ -44,10 +47,11 @@ def _rms_mm(a, b) -> float:
 
 def end_to_end(tmp: Path, face: np.ndarray, faces: np.ndarray) -> None:
     print("1. lego stylize end to end, first call (seconds)")
-    print(f"{'verts':>7} {'load':>6} {'MAGE':>6} {'D_T':>6} {'write':>6} {'total':>6}")
+    print(f"{'verts':>7} {'refine':>7} {'load':>6} {'MAGE':>6} {'D_T':>6} {'write':>6} {'total':>6}")
     v1, f1 = loop_subdivide(face, faces, 1)
     v2, f2 = loop_subdivide(face, faces, 2)
-    for v, f in (decimate(v1, f1, vertex_count=5000), decimate(v2, f2, vertex_count=20000)):
+    for (v, f), steps in itertools.product((decimate(v1, f1, vertex_count=5000), decimate(v2, f2, vertex_count=20000)),
+                                           (DEFAULT_REFINE_STEPS, 0)):
         src = save_mesh(tmp / f"face_{len(v)}.obj", v, f)
         clear_operator_cache()
         with tempfile.TemporaryDirectory() as cache:
@@ -55,10 +59,10 @@ def end_to_end(tmp: Path, face: np.ndarray, faces: np.ndarray) -> None:
 
             os.environ["LEGO_CACHE"] = cache  # nothing from an earlier run on disk either
             t0 = time.perf_counter()
-            report = run_stylize(src, tmp / f"out_{len(v)}.obj", styles=["goblin"], force=True)
+            report = run_stylize(src, tmp / f"out_{len(v)}.obj", styles=["goblin"], force=True, refine_steps=steps)
             total = time.perf_counter() - t0
         s = report["seconds"]
-        print(f"{len(v):7d} {s['load']:6.2f} {s['mage']:6.2f} {s['dt']:6.2f} {s['write']:6.2f} {total:6.2f}")
+        print(f"{len(v):7d} {steps:7d} {s['load']:6.2f} {s['mage']:6.2f} {s['dt']:6.2f} {s['write']:6.2f} {total:6.2f}")
 
 
 def ground_truth(stylizer: Stylizer, n: int) -> None:
@@ -135,7 +139,9 @@ def bad_inputs(tmp: Path, face: np.ndarray, faces: np.ndarray) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--faces", type=int, default=5)
+    parser.add_argument("--sections", default="1,2,3,4", help="which of the four parts to run, e.g. 1,3")
     args = parser.parse_args()
+    sections = {int(x) for x in args.sections.split(",") if x}
     stylizer = Stylizer.default()
     model = stylizer.model
     shape, _ = held_out_coefficients(model, 1, seed=777, expression_std=0.0)
@@ -143,10 +149,14 @@ def main() -> None:
     faces = model.faces.numpy()
     print(f"torch threads: {torch.get_num_threads()}")
     with tempfile.TemporaryDirectory() as tmp:
-        end_to_end(Path(tmp), face, faces)
-        ground_truth(stylizer, args.faces)
-        studio_latency(stylizer)
-        bad_inputs(Path(tmp), face, faces)
+        if 1 in sections:
+            end_to_end(Path(tmp), face, faces)
+        if 2 in sections:
+            ground_truth(stylizer, args.faces)
+        if 3 in sections:
+            studio_latency(stylizer)
+        if 4 in sections:
+            bad_inputs(Path(tmp), face, faces)
 
 
 if __name__ == "__main__":
