@@ -9,9 +9,10 @@ simplified, the face-mask crop scored on the face region, a noisy 3k-point
 cloud, and the ``midpoint`` remesh that training never saw). Printed per kind:
 the RMS error (mm, template vertices) of ``D_S(MAGE(input))`` and of MAGE plus
 the :func:`lego.mage.refine_latent` polish (what ``lego stylize`` does), the
-expression-displacement error of each, the encode and refine times; beside them ``fit_latent`` on the template mesh, which
-knows the correspondence (D_S's floor), and the issue's goals (1.5x that
-anchor for meshes, 2x for masks and clouds).
+expression-displacement error of each, the encode and refine times; beside them
+``fit_latent`` on the template mesh, which knows the correspondence (D_S's
+floor), and the issue's goals (1.5x that anchor for meshes, 2x for masks and
+clouds).
 
 The table is what notebook 05 shows; ``--no-write`` only prints.
 """

@@ -108,8 +108,8 @@ def _stylize_faces(stylizer, out: _Writer, styles: list[str], seed: int, size: i
         out.summary["faces"].append(record)
     out.png("styles.png", image_grid(tiles, ncols=len(styles) + 1, labels=labels),
             "Three unseen faces, given as the template mesh, a 25 % simplification and a 3k-point cloud (left), "
-            "each encoded by MAGE, refined on the face (lego.mage.refine_latent) and stylized by the five shipped D_T. Labels: RMS error against the procedural "
-            "ground truth, of the style's own displacement.")
+            "each encoded by MAGE, refined on the face (lego.mage.refine_latent) and stylized by the five "
+            "shipped D_T. Labels: RMS error against the procedural ground truth, of the style's own displacement.")
     return latents
 
 

@@ -18,9 +18,9 @@ from scipy.spatial import cKDTree
 
 from lego.mesh import ArrayLike, _to_numpy, validate_mesh
 
-__all__ = ["loop_subdivide", "decimate", "crop", "crop_sphere", "closest_point", "ClosestPointIndex", "OneRingClosestPoint", "project_to_surface",
-           "vertex_face_barycentrics", "remesh_template", "REMESH_KINDS", "MAX_SUBDIVIDED_VERTS",
-           "MAX_CLOSEST_POINT_PAIRS"]
+__all__ = ["loop_subdivide", "decimate", "crop", "crop_sphere", "closest_point", "ClosestPointIndex",
+           "OneRingClosestPoint", "project_to_surface", "vertex_face_barycentrics", "remesh_template", "REMESH_KINDS",
+           "MAX_SUBDIVIDED_VERTS", "MAX_CLOSEST_POINT_PAIRS"]
 
 #: Valid ``kind`` values of :func:`remesh_template`.
 REMESH_KINDS = ("original", "loop1", "loop2", "simplified")
@@ -256,9 +256,11 @@ class OneRingClosestPoint:
     vectorized pass. That is exact whenever the true closest point lies in that
     one-ring, which is the usual case for a query near a well-shaped mesh; a query
     far off, or near a thin fold, may get a slightly farther point. Measured on
-    the template with 2 mm noisy queries: mean distance difference 2e-6 m against
-    :class:`ClosestPointIndex`, at about a fourteenth of its time. Meant for fits
-    that re-match every few steps (``lego.mage.refine_latent``).
+    the template with queries up to 2 mm off: 89 % of them agree with
+    :class:`ClosestPointIndex` to 1e-9 m, the rest differ by 2e-6 m on average
+    (at most 22 um, and the one-ring's point is as often the closer one), at
+    about a fourteenth of its time (8.5 ms against 120 ms for 2,289 queries).
+    Meant for fits that re-match every few steps (``lego.mage.refine_latent``).
 
     Args:
         faces: ``(F, 3)`` the fixed faces; n_verts: the vertex count.
@@ -279,6 +281,11 @@ class OneRingClosestPoint:
         p = np.asarray(_to_numpy(points), dtype=np.float64).reshape(-1, 3)
         if v.shape != (self.n_verts, 3):
             raise ValueError(f"OneRingClosestPoint: verts must be ({self.n_verts}, 3), got {v.shape}")
+        if len(p) == 0:
+            return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
+        if not np.isfinite(p).all():
+            bad = int((~np.isfinite(p)).any(axis=1).sum())
+            raise ValueError(f"OneRingClosestPoint: {bad} query points are NaN/inf")
         _, nearest = cKDTree(v).query(p)
         count = self._valence[nearest]
         if (count == 0).any():

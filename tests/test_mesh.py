@@ -385,6 +385,9 @@ def test_one_ring_closest_point_agrees_with_the_exact_one(surface):
         np.testing.assert_allclose(dist, np.linalg.norm(pts - closest, axis=1), atol=1e-12)
     with pytest.raises(ValueError, match="verts must be"):
         ring.query(v[:-1], pts)
+    with pytest.raises(ValueError, match="NaN"):
+        ring.query(v, np.full((2, 3), np.nan))
+    assert ring.query(v, np.zeros((0, 3)))[1].shape == (0,)
     with pytest.raises(ValueError, match="faces must be"):
         OneRingClosestPoint(f, len(v) - 5)
 

@@ -139,8 +139,10 @@ def test_stylize_and_blend_commands(stylizer, faces, tmp_path, capsys):
     assert main(["blend", str(src), "--styles", "goblin", "--out", str(tmp_path / "b.obj")]) == 2
     assert main(["stylize", str(src), "--style", "goblin", "--dt", "x.pt", "--out", str(tmp_path / "c.obj")]) == 2
     capsys.readouterr()
-    assert main(["stylize", str(src), "--style", "goblin", "--refine-steps", "-1", "--out", str(tmp_path / "r.obj")]) == 2
+    refused = tmp_path / "r.obj"
+    assert main(["stylize", str(src), "--style", "goblin", "--refine-steps", "-1", "--out", str(refused)]) == 2
     assert "refine_steps" in capsys.readouterr().err
     assert not any((tmp_path / n).exists() for n in ("g.obj", "b.obj", "c.obj", "r.obj"))
-    assert main(["stylize", str(src), "--style", "goblin", "--refine-steps", "0", "--out", str(tmp_path / "m.obj")]) == 0
-    assert load_mesh(tmp_path / "m.obj").verts.shape == truth[0].shape
+    unrefined = tmp_path / "m.obj"
+    assert main(["stylize", str(src), "--style", "goblin", "--refine-steps", "0", "--out", str(unrefined)]) == 0
+    assert load_mesh(unrefined).verts.shape == truth[0].shape
