@@ -120,7 +120,7 @@ class Stylizer:
         preset: the D_T files' preset (``dt_NAME_PRESET.pt``).
         refine_steps: steps of :func:`lego.mage.refine_latent` after MAGE (0: MAGE
             alone). Measured in ``benchmarks/mage_quality.py``: the refinement takes
-            a 2,289-vertex face from about 1.7 mm to 0.3 mm in about 2 s.
+            a 2,289-vertex face from about 1.7 mm to 0.35 mm in about 2 s.
     """
 
     def __init__(self, model: Any, ds: SurfaceDeformationNetwork, mage: Any, preset: str = "tiny",
