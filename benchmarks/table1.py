@@ -55,11 +55,12 @@ from lego.finetune import (
     finetuned_path,
     load_finetuned,
 )
-from lego.mage import DEFAULT_REFINE_STEPS, load_mage, refine_latent
+from lego.mage import DEFAULT_REFINE_STEPS, load_mage
 from lego.mage.quality import evaluation_inputs
 from lego.metrics import stylization_errors, stylization_scores
 from lego.render import HierarchicalRig
 from lego.styles import STYLES
+from lego.stylize import Stylizer
 from lego.synthetic import load_tiny_head
 from lego.utils import data_dir, seed_everything
 
@@ -67,36 +68,29 @@ MAGE_KINDS = ("simplified", "cloud")
 
 
 class ThroughMAGE(torch.nn.Module):
-    """A stylizing network fed by MAGE: ``encode(beta, psi)`` builds each true face, gives it to
-    MAGE as one input kind of ``lego.mage.quality`` (foreign topology or a cloud) and returns
-    MAGE's latent, refined on the input with ``refine_steps`` (0: MAGE alone);
+    """A stylizing network fed by MAGE: ``encode(beta, psi)`` builds each true face, gives it as one
+    input kind of ``lego.mage.quality`` (foreign topology or a cloud) to ``stylizer.encode`` (MAGE,
+    then ``refine_steps`` of refinement: what ``lego stylize`` does) and returns that latent;
     ``deform_template`` is the network's. The coefficients never reach D_T.
 
     ``latents`` is a cache shared between instances: the latent of a face does not
     depend on the style, so every style after the first reuses it."""
 
-    def __init__(self, net: torch.nn.Module, mage, model, ds, kind: str, refine_steps: int,
-                 latents: dict, seed: int = 0) -> None:
+    def __init__(self, net: torch.nn.Module, stylizer: Stylizer, kind: str, latents: dict, seed: int = 0) -> None:
         super().__init__()
-        self.net, self.mage, self.model, self.ds = net, mage, model, ds
-        self.kind, self.refine_steps, self.latents, self.seed = kind, refine_steps, latents, seed
-        self.input = evaluation_inputs(model, (kind,), seed=seed)[kind]
+        self.net, self.stylizer, self.kind, self.latents, self.seed = net, stylizer, kind, latents, seed
+        self.input = evaluation_inputs(stylizer.model, (kind,), seed=seed)[kind]
 
     def encode(self, shape: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
         import numpy as np
 
-        key = (self.kind, self.refine_steps, shape.cpu().numpy().tobytes(), expression.cpu().numpy().tobytes())
+        key = (self.kind, self.stylizer.refine_steps, shape.cpu().numpy().tobytes(), expression.cpu().numpy().tobytes())
         if key not in self.latents:
             rng = np.random.default_rng(self.seed)
-            faces = self.model.faces.cpu().numpy()
-            truth = self.model(shape, expression).detach().double().cpu().numpy()
-            zs = []
-            for v in truth:
-                verts = self.input.verts_on(faces, v, rng)
-                with torch.no_grad():
-                    z = self.mage.encode(verts, self.input.faces)
-                zs.append(refine_latent(self.ds, self.model, z, verts, self.input.faces, steps=self.refine_steps))
-            self.latents[key] = torch.cat(zs)
+            model = self.stylizer.model
+            truth = model(shape, expression).detach().double().cpu().numpy()
+            self.latents[key] = torch.cat([self.stylizer.encode(self.input.verts_on(model.faces.cpu().numpy(), v, rng),
+                                                                self.input.faces) for v in truth])
         return self.latents[key]
 
     def deform_template(self, model, z: torch.Tensor) -> torch.Tensor:
@@ -181,7 +175,7 @@ def main() -> None:
             for kind in MAGE_KINDS:
                 for name, steps in ((f"LeGO via MAGE ({kind})", DEFAULT_REFINE_STEPS),
                                     (f"LeGO via MAGE alone ({kind})", 0)):
-                    methods[name] = ThroughMAGE(dt, mage, model, ds, kind, steps, latents)
+                    methods[name] = ThroughMAGE(dt, Stylizer(model, ds, mage, refine_steps=steps), kind, latents)
         rows = dict(kept.get(style, {}))
         for name, net in methods.items():
             if args.only is not None and not fnmatch.fnmatchcase(name, args.only):

@@ -206,6 +206,19 @@ def _barycentric(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
     return bary
 
 
+def _query_points(points: ArrayLike, who: str) -> np.ndarray:
+    """``(P, 3)`` float64 query points, refused with ``who`` in the message if any is NaN/inf."""
+    p = np.asarray(_to_numpy(points), dtype=np.float64).reshape(-1, 3)
+    if not np.isfinite(p).all():
+        raise ValueError(f"{who}: {int((~np.isfinite(p)).any(axis=1).sum())} query points are NaN/inf")
+    return p
+
+
+def _no_closest_points() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The answer to no queries: ``(closest, face_id, bary, distance)`` with P = 0."""
+    return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
+
+
 class ClosestPointIndex:
     """A surface prepared for many closest-point queries (its k-d tree and triangle tree built once).
 
@@ -230,11 +243,9 @@ class ClosestPointIndex:
     def query(self, points: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(closest (P, 3), face_id (P,), bary (P, 3), distance (P,))``, as :func:`closest_point`."""
         v, f = self.verts, self.faces
-        p = np.asarray(_to_numpy(points), dtype=np.float64).reshape(-1, 3)
-        if not np.isfinite(p).all():
-            raise ValueError(f"closest_point: {int((~np.isfinite(p)).any(axis=1).sum())} query points are NaN/inf")
+        p = _query_points(points, "closest_point")
         if len(p) == 0:
-            return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
+            return _no_closest_points()
         dist, nearest = self._tree.query(p)
         is_near = dist <= self._reach[nearest]
         on, face_id = np.empty_like(p), np.empty(len(p), dtype=np.int64)
@@ -278,14 +289,11 @@ class OneRingClosestPoint:
     def query(self, verts: ArrayLike, points: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(closest (P, 3), face_id (P,), bary (P, 3), distance (P,))`` on the surface ``verts (N, 3)``."""
         v = np.asarray(_to_numpy(verts), dtype=np.float64)
-        p = np.asarray(_to_numpy(points), dtype=np.float64).reshape(-1, 3)
+        p = _query_points(points, "OneRingClosestPoint")
         if v.shape != (self.n_verts, 3):
             raise ValueError(f"OneRingClosestPoint: verts must be ({self.n_verts}, 3), got {v.shape}")
         if len(p) == 0:
-            return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
-        if not np.isfinite(p).all():
-            bad = int((~np.isfinite(p)).any(axis=1).sum())
-            raise ValueError(f"OneRingClosestPoint: {bad} query points are NaN/inf")
+            return _no_closest_points()
         _, nearest = cKDTree(v).query(p)
         count = self._valence[nearest]
         if (count == 0).any():

@@ -188,7 +188,7 @@ class Stylizer:
         with torch.no_grad():
             z = self.mage.encode(verts, faces)
         if self.refine_steps:
-            z = refine_latent(self.ds, self.model, z, verts, faces, steps=self.refine_steps)
+            z = refine_latent(self.ds, self.model, z, verts, steps=self.refine_steps)
         return z if expression is None else self.with_expression(z, expression)
 
     def stylize(self, face: Mesh | str | PathLike, style: Any, *, topology: str | Mesh = "template",

@@ -51,7 +51,7 @@ MAX_FIT_POINTS = 6000
 DEFAULT_REFINE_STEPS = 100
 
 
-def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, faces: Any = None, *,
+def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, *,
                   steps: int = DEFAULT_REFINE_STEPS, lr: float = 0.05, match_every: int = 2,
                   coverage: float = 0.004, prior: float = 0.0, z_std: Tensor | None = None,
                   seed: int = 0) -> Tensor:
@@ -61,8 +61,7 @@ def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, faces: Any
         ds: the frozen D_S; model: its morphable model (template and faces).
         z0: ``(1, Z)`` the starting latent (MAGE's prediction).
         points: ``(P, 3)`` meters in the head's frame: a mesh's vertices or a cloud.
-        faces: the input mesh's ``(F, 3)`` faces, or None for a cloud. Accepted so
-            a mesh can be passed as it is; only its vertices are fitted (a coarse
+            A mesh's faces are not needed: only its vertices are fitted (a coarse
             mesh's triangles cut chords inside the surface, so sampling them
             misleads: measured, 0.54 mm became 1.30 mm on the 25 % simplification).
         steps, lr: Adam steps and learning rate on ``z`` (latent units).

@@ -144,7 +144,7 @@ def mage_errors(mage: MAGE, ds: nn.Module, model: Any, shape: Tensor, expression
             score(rows, "", z, b, region)
             if refine_steps:
                 t0 = time.perf_counter()
-                zr = refine_latent(ds, model, z, pts, inp.faces, steps=refine_steps)
+                zr = refine_latent(ds, model, z, pts, steps=refine_steps)
                 rows["refine_seconds"].append(time.perf_counter() - t0)
                 score(rows, "refined_", zr, b, region)
         out[kind] = {k: float(np.mean(v)) for k, v in rows.items() if v}
