@@ -1,4 +1,4 @@
-"""The baselines against the procedural ground truth: D_S, the copy, Deformation Transfer, the shipped D_T.
+"""The baselines against the procedural ground truth: D_S, the copy, Deformation Transfer, the shipped D_Ts.
 
 For each style, on the 10 held-out identities of ``lego.metrics.stylization_errors``
 (neutral, and with random expressions), the vertex RMSE against
@@ -10,7 +10,9 @@ style(FLAME(beta, psi)) as a fraction of the style's own displacement RMS
 - Deformation Transfer: ``lego.baselines.DeformationTransferNetwork``, the
   exemplar's per-triangle deformation gradients transferred onto D_S(z)
   (Sumner & Popovic 2004; ``--area`` adds the area-weighted variant);
-- shipped D_T: ``data/synthetic/styles/dt_STYLE_tiny.pt`` (LeGO, fine-tuned).
+- D_T tiny preset: ``data/synthetic/styles/dt_STYLE_tiny.pt`` (LeGO's losses at CPU size);
+- D_T copy preset: ``data/synthetic/styles/dt_STYLE_copy.pt`` (the copy as a network, what
+  ``lego stylize`` loads).
 
     python benchmarks/baselines.py [--styles goblin,elf] [--area] [--out FILE]
 
@@ -55,7 +57,8 @@ def main() -> None:
         }
         if args.area:
             methods["DT area-weighted"] = DeformationTransferNetwork(ds, exemplar, model.faces, weighting="area")
-        methods["shipped D_T"] = load_finetuned(finetuned_path(style), ds)[0]
+        methods["D_T tiny preset"] = load_finetuned(finetuned_path(style, "tiny"), ds)[0]
+        methods["D_T copy preset"] = load_finetuned(finetuned_path(style, "copy"), ds)[0]
         rows = {}
         for name, net in methods.items():
             start = time.perf_counter()

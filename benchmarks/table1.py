@@ -3,20 +3,22 @@
 Rows, each a stylizing method measured on the 10 held-out identities of
 ``lego.metrics.stylization_errors`` (the same faces for every row):
 
-- ``LeGO (shipped D_T)``: ``data/synthetic/styles/dt_STYLE_tiny.pt``;
-- the paper's three ablations, fine-tuned here with the shipped file's own recipe
+- ``LeGO (tiny preset)``: ``data/synthetic/styles/dt_STYLE_tiny.pt``, the paper's losses at CPU size;
+- ``copy preset D_T``: ``data/synthetic/styles/dt_STYLE_copy.pt``, the D_T ``lego stylize`` loads
+  (beyond the paper: fitted to carry the exemplar's offset to every face, no image losses);
+- the paper's three ablations, fine-tuned here with the tiny file's own recipe
   (its stored ``finetune_config``) and one switch changed: ``w/o L_style``,
   ``direct L_style``, ``w/o hierarchical``;
 - with ``--paper``, the paper's recipe (``FinetuneConfig.preset("paper")``: the whole
   hypernetwork, the official weights), cut to ``--paper-steps`` steps on a CPU;
-- when the shipped recipe goes beyond the paper, ``LeGO, paper start (D_T = D_S)``:
-  the shipped recipe without its extra (``init="ds"``);
+- when the tiny file's recipe goes beyond the paper, ``LeGO, paper start (D_T = D_S)``:
+  that recipe without its extra (``init="ds"``);
 - ``Deformation Transfer`` (Sumner & Popovic 2004) and the ``copy M_T - M_S`` baselines
   of ``lego.baselines``, and ``D_S (no style)``;
-- ``LeGO via MAGE (KIND)``: the shipped D_T on the latent that ``lego stylize`` reads from
-  the face given as a simplified mesh or a 3k noisy point cloud (no 3DMM coefficients,
-  foreign topology): MAGE, then ``lego.mage.refine_latent``; ``LeGO via MAGE alone
-  (KIND)``: MAGE's latent unrefined, the paper's feed-forward path.
+- ``copy preset D_T via MAGE (KIND)``: what ``lego stylize`` does, the copy preset's D_T on the
+  latent read from the face given as a simplified mesh or a 3k noisy point cloud (no 3DMM
+  coefficients, foreign topology): MAGE, then ``lego.mage.refine_latent``; ``copy preset D_T
+  via MAGE alone (KIND)``: MAGE's latent unrefined, the paper's feed-forward path.
 
 Columns: ``clip_sp``, ``clip_ip`` and their mean (``lego.metrics.stylization_scores``,
 the tiny encoder, neutral faces; higher is better), and the ground truth
@@ -26,7 +28,7 @@ style(D_S(z)) (``neutral_vs_ds_frac``: the transfer alone), and the expression
 displacement's error as a fraction of its size (``expression_frac``; lower is better).
 
     python benchmarks/table1.py [--styles goblin,elf] [--paper] [--no-ablations] [--out FILE | --no-write] [--resume]
-    python benchmarks/table1.py --only 'LeGO via MAGE*'   # re-measure some rows of OUT, keep the rest
+    python benchmarks/table1.py --only 'copy preset*'   # re-measure some rows of OUT, keep the rest
 
 Writes ``data/synthetic/table1.json`` by default. About 2 minutes per fine-tuning run
 on 2 CPU cores, so about 35 minutes for all five styles with the ablations.
@@ -60,7 +62,7 @@ from lego.mage.quality import evaluation_inputs
 from lego.metrics import stylization_errors, stylization_scores
 from lego.render import HierarchicalRig
 from lego.styles import STYLES
-from lego.stylize import Stylizer
+from lego.stylize import DEFAULT_STYLE_PRESET, Stylizer
 from lego.synthetic import load_tiny_head
 from lego.utils import data_dir, seed_everything
 
@@ -147,12 +149,13 @@ def main() -> None:
         if style in table:
             continue
         exemplar = load_exemplar(style)
-        dt, payload = load_finetuned(finetuned_path(style), ds)
+        dt, payload = load_finetuned(finetuned_path(style, "tiny"), ds)
         shipped = FinetuneConfig.from_dict(payload["extra"]["finetune_config"])
+        dt_copy, payload_copy = load_finetuned(finetuned_path(style, DEFAULT_STYLE_PRESET), ds)
         rig = HierarchicalRig.default(model, image_size=64)
         eval_rig = HierarchicalRig.default(model, image_size=64, jitter=None)
-        recipes[style] = shipped.to_dict()
-        methods: dict[str, torch.nn.Module] = {"LeGO (shipped D_T)": dt}
+        recipes[style] = {"tiny": shipped.to_dict(), DEFAULT_STYLE_PRESET: payload_copy["extra"]["finetune_config"]}
+        methods: dict[str, torch.nn.Module] = {"LeGO (tiny preset)": dt, "copy preset D_T": dt_copy}
         runs: dict[str, FinetuneConfig] = {}
         if not args.no_ablations:  # (the names are filtered by --only below)
             runs.update({name: dataclasses.replace(shipped, **change) for name, change in ABLATIONS.items()})
@@ -173,9 +176,9 @@ def main() -> None:
         methods["D_S (no style)"] = ds
         if mage is not None:
             for kind in MAGE_KINDS:
-                for name, steps in ((f"LeGO via MAGE ({kind})", DEFAULT_REFINE_STEPS),
-                                    (f"LeGO via MAGE alone ({kind})", 0)):
-                    methods[name] = ThroughMAGE(dt, Stylizer(model, ds, mage, refine_steps=steps), kind, latents)
+                for name, steps in ((f"copy preset D_T via MAGE ({kind})", DEFAULT_REFINE_STEPS),
+                                    (f"copy preset D_T via MAGE alone ({kind})", 0)):
+                    methods[name] = ThroughMAGE(dt_copy, Stylizer(model, ds, mage, refine_steps=steps), kind, latents)
         rows = dict(kept.get(style, {}))
         for name, net in methods.items():
             if args.only is not None and not fnmatch.fnmatchcase(name, args.only):
@@ -210,10 +213,10 @@ def main() -> None:
 
 
 def print_rows(rows: dict[str, dict[str, float]]) -> None:
-    print(f"  {'':32s} {'SP':>6s} {'IP':>6s} {'mean':>6s} | {'neutral':>7s} {'expr':>6s} | "
+    print(f"  {'':44s} {'SP':>6s} {'IP':>6s} {'mean':>6s} | {'neutral':>7s} {'expr':>6s} | "
           f"{'vs D_S n':>8s} {'e':>6s} | {'expr.':>6s}")
     for name, r in rows.items():
-        print(f"  {name:32s} {r['clip_sp']:6.3f} {r['clip_ip']:6.3f} {r['clip_mean']:6.3f} | "
+        print(f"  {name:44s} {r['clip_sp']:6.3f} {r['clip_ip']:6.3f} {r['clip_mean']:6.3f} | "
               f"{r['neutral_frac']:7.3f} {r['expressive_frac']:6.3f} | {r['neutral_vs_ds_frac']:8.3f} "
               f"{r['expressive_vs_ds_frac']:6.3f} | {r['expression_frac']:6.3f}")
 

@@ -169,7 +169,7 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``lego`` argument parser; each command's ``func`` is one library call."""
-    from lego.finetune import TRAINABLE
+    from lego.finetune import PRESETS, TRAINABLE
 
     parser = argparse.ArgumentParser(prog="lego", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -223,8 +223,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--style", default=None, help="a procedural style: cartoon, goblin, ogre, alien, elf")
     p.add_argument("--exemplar", nargs=2, type=Path, default=None, metavar=("IDENTITY.obj", "STYLE.obj"),
                    help="your own pair, both in template topology")
-    p.add_argument("--preset", choices=["tiny", "paper"], default="tiny")
-    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--preset", choices=PRESETS, default="tiny",
+                   help="tiny: the paper's losses at CPU size; paper: the official recipe (CLIP, GPU); "
+                        "copy: the exemplar's offset carried to every face, no image losses (what lego stylize "
+                        "loads by default)")
+    p.add_argument("--steps", type=int, default=None, help="override the preset's steps (copy: its warm start's)")
     p.add_argument("--fit-steps", type=int, default=None, metavar="N",
                    help="steps fitting z_ref to your --exemplar identity through D_S (default 300)")
     p.add_argument("--train", choices=TRAINABLE, default=None, help="which part of D_T trains (default: the preset's)")

@@ -45,6 +45,7 @@ from lego.utils import (
 )
 
 TRAINABLE = ("hyper", "hyper_bias", "hyper_last", "deform")
+PRESETS = ("tiny", "paper", "copy")
 INITS = ("ds", "copy")
 
 #: The paper's Table 1 ablations as ``FinetuneConfig`` overrides.
@@ -57,7 +58,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 
 @dataclass(frozen=True)
 class FinetuneConfig:
-    """Fine-tuning schedule, loss weights and ablation switches. ``preset("tiny" | "paper")``.
+    """Fine-tuning schedule, loss weights and ablation switches. ``preset("tiny" | "paper" | "copy")``.
 
     The defaults are the ``tiny`` preset (CPU, tiny encoder, about two minutes):
     only the hypernetworks' output biases train (``train="hyper_bias"``), the part of
@@ -65,6 +66,15 @@ class FinetuneConfig:
     losses weigh a tenth of the official values, L_style far less (``LossWeights.tiny``). The
     ``paper`` preset is the official recipe for CLIP on FLAME: the whole hypernetwork,
     the official weights.
+
+    The ``copy`` preset (beyond the paper; the D_T ``lego stylize`` uses by default) has no
+    image losses: the whole hypernetwork is fitted so that D_T(z_ref) is M_T and every
+    sampled face carries the exemplar's displacement, D_T(z) = D_S(z) + (M_T - M_S)
+    (``warm_start_from_offset``, 1,500 steps of 4 faces, about 2 minutes on one core). That is
+    where the paper's L_in and L_across reach zero when the embedding is the vertices
+    themselves. Over the shipped styles it leaves 0.24 of the style's displacement, within
+    0.005 of the copy baseline, where the ``tiny`` preset, whose tiny-encoder losses pull the
+    other faces off, leaves 0.38 (``benchmarks/table1.py``). It does not beat the copy.
     """
 
     steps: int = 300
@@ -107,6 +117,8 @@ class FinetuneConfig:
             # The official recipe for real CLIP on FLAME: the whole hypernetwork, the official weights.
             "paper": dict(steps=2000, samples_per_step=4, lr=5e-5, log_every=20, train="hyper",
                           weights=LossWeights.official()),
+            # Beyond the paper: the copied offset as a network, no image losses (measured in the docstring).
+            "copy": dict(init="copy", init_steps=1500, init_lr=1e-4, samples_per_step=4, train="hyper", steps=0),
         }
         if name not in presets:
             raise ValueError(f"unknown preset {name!r}; choose from {sorted(presets)}")
@@ -384,7 +396,10 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
         raise ValueError("--model needs --ds: the D_S pretrained on that model (lego pretrain --model ...)")
     seed_everything(seed)
     model = load_model(model_spec)
-    overrides = {"seed": seed, **({} if steps is None else {"steps": steps}), **({} if train is None else {"train": train}),
+    # The copy preset has no loss steps: its --steps is the length of its warm start.
+    steps_field = "init_steps" if FinetuneConfig.preset(preset).steps == 0 else "steps"
+    overrides = {"seed": seed, **({} if steps is None else {steps_field: steps}),
+                 **({} if train is None else {"train": train}),
                  **({} if fit_steps is None else {"fit_steps": fit_steps})}
     config = FinetuneConfig.preset(preset, **overrides)
     ds_path = ds_path or data_dir() / "ds_tiny.pt"
@@ -408,7 +423,7 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
     dt, history = finetune(ds, pair, HierarchicalRig.default(model, image_size=image_size), encoder,
                            config, model=model, out=out)
     report = {"checkpoint": str(out), "seconds": round(time.perf_counter() - start, 1),
-              "final_losses": {k: history[k][-1] for k in history if k.startswith("raw_")}}
+              "final_losses": {k: history[k][-1] for k in history if k.startswith("raw_") or k == "warm_start"}}
     report["model"] = model.name
     if style is not None and pair.style in STYLES:  # a user's "elf.obj" is not the procedural elf
         dt, ds, model = dt.cpu(), ds.cpu(), model.cpu()

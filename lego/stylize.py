@@ -43,6 +43,9 @@ from lego.mesh import Mesh, load_mesh
 from lego.nets import SurfaceDeformationNetwork
 from lego.remesh import closest_point
 
+#: The preset of the shipped D_T files a style name loads (``lego.finetune.FinetuneConfig.preset``).
+DEFAULT_STYLE_PRESET = "copy"
+
 __all__ = ["Stylized", "Stylizer", "blend", "TOPOLOGIES", "locate_points", "displace_points"]
 
 #: The named output topologies of :meth:`Stylizer.stylize` (a :class:`Mesh` is the third way).
@@ -117,13 +120,15 @@ class Stylizer:
         model: the morphable model (its template defines the head's frame).
         ds: the D_S the styles and MAGE belong to.
         mage: the encoder (bound to ``ds``).
-        preset: the D_T files' preset (``dt_NAME_PRESET.pt``).
+        preset: the D_T files' preset (``dt_NAME_PRESET.pt``): ``copy`` by default
+            (``DEFAULT_STYLE_PRESET``, the most accurate on the shipped styles),
+            ``tiny`` for the paper's losses at CPU size.
         refine_steps: steps of :func:`lego.mage.refine_latent` after MAGE (0: MAGE
             alone). Measured in ``benchmarks/mage_quality.py``: the refinement takes
             a 2,289-vertex face from about 1.7 mm to 0.35 mm in about 2 s.
     """
 
-    def __init__(self, model: Any, ds: SurfaceDeformationNetwork, mage: Any, preset: str = "tiny",
+    def __init__(self, model: Any, ds: SurfaceDeformationNetwork, mage: Any, preset: str = DEFAULT_STYLE_PRESET,
                  refine_steps: int = DEFAULT_REFINE_STEPS) -> None:
         if refine_steps < 0:
             raise ValueError(f"refine_steps must be >= 0, got {refine_steps}")

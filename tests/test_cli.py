@@ -82,6 +82,17 @@ def test_pretrain_command_writes_a_loadable_checkpoint(tmp_path, capsys):
     assert "steps" in capsys.readouterr().err and not (tmp_path / "bad.pt").exists()
 
 
+def test_finetune_command_copy_preset_takes_steps_as_its_warm_start(tmp_path, capsys):
+    from lego.checkpoints import read_checkpoint
+
+    out = tmp_path / "dt_copy.pt"
+    assert main(["finetune", "--style", "goblin", "--preset", "copy", "--steps", "5", "--out", str(out)]) == 0
+    assert "ground truth" in capsys.readouterr().out
+    extra = read_checkpoint(out)["extra"]
+    assert extra["finetune_config"]["init_steps"] == 5 and extra["finetune_config"]["steps"] == 0
+    assert len(extra["history"]["warm_start"]) == 5
+
+
 def test_finetune_command(tmp_path, capsys):
     from lego.exemplar import make_exemplar
     from lego.mesh import save_mesh

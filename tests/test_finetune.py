@@ -143,3 +143,28 @@ def test_finetune_and_fit_latent_leave_the_callers_networks_as_they_were(head, m
     assert (_state(ds), _state(encoder)) == before
     fit_latent(ds, head, load_exemplar("elf").source, steps=2)
     assert _state(ds) == before[0]
+
+
+@pytest.mark.parametrize("style", sorted(STYLES))
+def test_shipped_copy_preset_d_t_is_as_accurate_as_the_copy(head, style):
+    """The D_T ``lego stylize`` loads: the copy preset, within 0.02 of the copy's error and far below the tiny preset's."""
+    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    dt, payload = load_finetuned(finetuned_path(style, "copy"), ds)
+    assert payload["extra"]["style"] == style
+    assert FinetuneConfig.from_dict(payload["extra"]["finetune_config"]) == FinetuneConfig.preset("copy")
+    ours = stylization_errors(dt, head, style, n=4)
+    copy = stylization_errors(ExemplarOffset(ds, load_exemplar(style)), head, style, n=4)
+    tiny = stylization_errors(load_finetuned(finetuned_path(style, "tiny"), ds)[0], head, style, n=4)
+    for key in ("neutral_frac", "expressive_frac"):
+        assert ours[key] < copy[key] + 0.02 and ours[key] < tiny[key] - 0.05, (key, ours[key], copy[key], tiny[key])
+    # z_e still animates: the expression displacement's error stays near the copy's, which is the
+    # untouched D_S's own (13-26 % of its size on these faces; a D_T that ignored z_e would score 100 %).
+    assert ours["expression_mm"] < 1.2 * copy["expression_mm"]
+
+
+def test_copy_preset_has_no_loss_steps_and_its_steps_option_sets_the_warm_start():
+    config = FinetuneConfig.preset("copy")
+    assert config.init == "copy" and config.steps == 0 and config.train == "hyper"
+    assert FinetuneConfig.preset("copy", init_steps=10).init_steps == 10
+    with pytest.raises(ValueError, match="unknown preset"):
+        FinetuneConfig.preset("huge")
