@@ -14,7 +14,12 @@ style(FLAME(beta, psi)) as a fraction of the style's own displacement RMS
 - D_T copy preset: ``data/synthetic/styles/dt_STYLE_copy.pt`` (the copy as a network, what
   ``lego stylize`` loads).
 
-    python benchmarks/baselines.py [--styles goblin,elf] [--area] [--out FILE]
+With ``--inside``, also the neutral error at 5,000 random points *inside* the template's
+triangles (what a desired topology asks for), against the true face's surface there
+stylized: the two D_Ts deform the points themselves; the copy and Deformation
+Transfer, defined at vertices only, interpolate their vertices' result barycentrically.
+
+    python benchmarks/baselines.py [--styles goblin,elf] [--area] [--inside] [--out FILE]
 
 About 40 seconds in all on 2 shared CPU cores (no training; Deformation Transfer
 factorizes one sparse 2289 x 2289 system per face, about 40 ms).
@@ -32,8 +37,8 @@ from lego.baselines import DeformationTransferNetwork, ExemplarOffset
 from lego.checkpoints import load_network
 from lego.exemplar import load_exemplar
 from lego.finetune import finetuned_path, load_finetuned
-from lego.metrics import stylization_errors
-from lego.styles import STYLES
+from lego.metrics import HELD_OUT_SEED, held_out_coefficients, stylization_errors
+from lego.styles import STYLES, Anchors, apply_style
 from lego.synthetic import load_tiny_head
 from lego.utils import data_dir
 from style_tables import print_mean_over_styles  # benchmarks/style_tables.py, beside this script
@@ -43,6 +48,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--styles", default=",".join(STYLES), help="comma-separated style names")
     parser.add_argument("--area", action="store_true", help="also the area-weighted Deformation Transfer")
+    parser.add_argument("--inside", action="store_true", help="also the error at points inside the triangles")
     parser.add_argument("--out", default=None, help="also write the table as JSON here")
     args = parser.parse_args()
     model = load_tiny_head()
@@ -65,16 +71,44 @@ def main() -> None:
             errors = stylization_errors(net, model, style)
             rows[name] = {**{k: round(v, 4) for k, v in errors.items()},
                           "eval_seconds": round(time.perf_counter() - start, 2)}
+            if args.inside:
+                rows[name]["inside_frac"] = round(inside_error(net, model, style, by_points=name.startswith("D_T")), 4)
         table[style] = rows
         print(f"\n{style}: style displacement {rows['D_S (no style)']['style_rms_mm']:.2f} mm RMS")
         print(f"  {'':22s} {'neutral mm (frac)':>18s} {'expressive mm (frac)':>21s} {'eval s':>7s}")
         for name, r in rows.items():
+            inside = f"   inside the triangles {r['inside_frac']:5.3f}" if args.inside else ""
             print(f"  {name:22s} {r['neutral_mm']:8.2f} ({r['neutral_frac']:5.2f})   "
-                  f"{r['expressive_mm']:8.2f} ({r['expressive_frac']:5.2f})   {r['eval_seconds']:7.2f}")
+                  f"{r['expressive_mm']:8.2f} ({r['expressive_frac']:5.2f})   {r['eval_seconds']:7.2f}{inside}")
     print_mean_over_styles(table, width=22)
     if args.out:
         with open(args.out, "w") as fh:
             json.dump(table, fh, indent=2)
+
+
+@torch.no_grad()
+def inside_error(net, model, style: str, *, by_points: bool, n_points: int = 5000, seed: int = 0) -> float:
+    """Neutral RMS error at random points inside the template's triangles, as a fraction of the
+    style's displacement at the vertices: the true face there (its mesh is exact between
+    vertices) stylized with its own landmarks, against ``net.deform_mesh(points)`` when
+    ``by_points`` (a D_T), else the barycentric interpolation of ``net``'s vertices."""
+    beta, psi = held_out_coefficients(model, 10, seed=HELD_OUT_SEED + 1)  # the faces of stylization_errors
+    psi = torch.zeros_like(psi)
+    g = torch.Generator().manual_seed(seed)
+    tri = model.faces[torch.randint(len(model.faces), (n_points,), generator=g)]  # (P, 3)
+    w = -torch.log(torch.rand(n_points, 3, generator=g))  # uniform barycentric weights (Dirichlet(1, 1, 1))
+    w = (w / w.sum(1, keepdim=True))[None, :, :, None]
+
+    def inside(verts: torch.Tensor) -> torch.Tensor:  # (B, N, 3) -> (B, P, 3)
+        return (verts[:, tri] * w).sum(2)
+
+    true = model(beta, psi)
+    at = inside(true)
+    truth = at + STYLES[style].displacement(at, Anchors.of(model, true))
+    z = net.encode(beta, psi)
+    pred = net.deform_mesh(inside(model.v_template[None])[0], z) if by_points else inside(net.deform_template(model, z))
+    style_rms = (apply_style(style, model, true) - true).square().sum(-1).mean().sqrt()
+    return float((pred - truth).square().sum(-1).mean().sqrt() / style_rms)
 
 
 if __name__ == "__main__":
