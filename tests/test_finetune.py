@@ -8,7 +8,7 @@ import torch
 from lego.checkpoints import load_network, weights_id
 from lego.encoders import load_tiny_encoder
 from lego.exemplar import load_exemplar
-from lego.finetune import FinetuneConfig, finetune, finetuned_path, load_finetuned
+from lego.finetune import PRESETS, FinetuneConfig, finetune, finetuned_path, load_finetuned
 from lego.losses import LossWeights
 from lego.metrics import ExemplarOffset, stylization_errors
 from lego.nets import SurfaceDeformationNetwork
@@ -166,5 +166,6 @@ def test_copy_preset_has_no_loss_steps_and_its_steps_option_sets_the_warm_start(
     config = FinetuneConfig.preset("copy")
     assert config.init == "copy" and config.steps == 0 and config.train == "hyper"
     assert FinetuneConfig.preset("copy", init_steps=10).init_steps == 10
+    assert {name: FinetuneConfig.preset(name).init for name in PRESETS} == {"tiny": "ds", "paper": "ds", "copy": "copy"}
     with pytest.raises(ValueError, match="unknown preset"):
         FinetuneConfig.preset("huge")
