@@ -72,8 +72,8 @@ class FinetuneConfig:
     sampled face carries the exemplar's displacement, D_T(z) = D_S(z) + (M_T - M_S)
     (``warm_start_from_offset``, 1,500 steps of 4 faces, about 2 minutes on one core). That is
     where the paper's L_in and L_across reach zero when the embedding is the vertices
-    themselves. Over the shipped styles it leaves 0.24 of the style's displacement, within
-    0.005 of the copy baseline, where the ``tiny`` preset, whose tiny-encoder losses pull the
+    themselves. Over the shipped styles it leaves 0.24 of the style's displacement, at most
+    0.006 behind the copy baseline on any style, where the ``tiny`` preset, whose tiny-encoder losses pull the
     other faces off, leaves 0.38 (``benchmarks/table1.py``). It does not beat the copy.
     """
 
