@@ -4,7 +4,7 @@ Each sampler trains the same network (tiny preset, same seed, same steps, same
 number of points per step); the reconstruction error on held-out (beta, psi)
 is measured at the vertices of four meshes lying on the template surface.
 
-    python benchmarks/table2_sampling.py [--steps 2000] [--out table2.json]
+    python benchmarks/table2_sampling.py [--steps 4000] [--out table2.json]
 
 The paper's figures (x1e-5, FLAME): SIMS 1.790 / 1.635 / 1.612 / 1.591,
 hybrid 2.300 / 2.019 / 2.138 / 2.118, vertex 1.955 / 5.866 / 3.258 / 2.959
@@ -32,7 +32,8 @@ PAPER = {"sims": (1.790, 1.635, 1.612, 1.591), "hybrid": (2.300, 2.019, 2.138, 2
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--steps", type=int, default=None, help="default: the tiny preset's steps")
+    parser.add_argument("--steps", type=int, default=4000,
+                        help="steps per sampler (table2.json: 4000; the shipped D_S trained 12000)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="also write the table as JSON here")
     args = parser.parse_args()

@@ -46,7 +46,7 @@ from lego.utils import (
 class PretrainConfig:
     """Pretraining schedule. ``preset("tiny" | "paper")``."""
 
-    steps: int = 4000
+    steps: int = 12000
     batch_size: int = 16
     points_per_face: int = 1024
     sampler: str = "sims"
