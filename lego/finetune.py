@@ -70,7 +70,7 @@ class FinetuneConfig:
     The ``copy`` preset (beyond the paper; the D_T ``lego stylize`` uses by default) has no
     image losses: the whole hypernetwork is fitted so that D_T(z_ref) is M_T and every
     sampled face carries the exemplar's displacement, D_T(z) = D_S(z) + (M_T - M_S)
-    (``warm_start_from_offset``, 1,500 steps of 4 faces, about 2 minutes on one core). That is
+    (``warm_start_from_offset``, 1,500 steps of 4 faces, about 100 s on one core). That is
     where the paper's L_in and L_across reach zero when the embedding is the vertices
     themselves. Over the shipped styles it leaves 0.24 of the style's displacement, at most
     0.006 behind the copy baseline on any style, where the ``tiny`` preset, whose tiny-encoder losses pull the
