@@ -45,8 +45,18 @@ from lego.utils import (
 )
 
 TRAINABLE = ("hyper", "hyper_bias", "hyper_last", "deform")
-PRESETS = ("tiny", "paper", "copy")
 INITS = ("ds", "copy")
+
+#: ``FinetuneConfig.preset`` names and their overrides of the defaults (the ``tiny`` preset).
+_PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
+    "tiny": dict(),
+    # The official recipe for real CLIP on FLAME: the whole hypernetwork, the official weights.
+    "paper": dict(steps=2000, samples_per_step=4, lr=5e-5, log_every=20, train="hyper",
+                  weights=LossWeights.official()),
+    # Beyond the paper: the copied offset as a network, no image losses (measured in FinetuneConfig).
+    "copy": dict(init="copy", init_steps=1500, init_lr=1e-4, samples_per_step=4, train="hyper", steps=0),
+}
+PRESETS = tuple(_PRESET_OVERRIDES)
 
 #: The paper's Table 1 ablations as ``FinetuneConfig`` overrides.
 ABLATIONS: dict[str, dict[str, Any]] = {
@@ -73,8 +83,9 @@ class FinetuneConfig:
     (``warm_start_from_offset``, 1,500 steps of 4 faces, about 100 s on one core). That is
     where the paper's L_in and L_across reach zero when the embedding is the vertices
     themselves. Over the shipped styles it leaves 0.24 of the style's displacement, at most
-    0.006 behind the copy baseline on any style, where the ``tiny`` preset, whose tiny-encoder losses pull the
-    other faces off, leaves 0.38 (``benchmarks/table1.py``). It does not beat the copy.
+    0.006 behind the copy baseline on any style, where the ``tiny`` preset, whose tiny-encoder
+    losses pull the other faces off, leaves 0.38 (``benchmarks/table1.py``). It does not beat
+    the copy.
     """
 
     steps: int = 300
@@ -112,17 +123,9 @@ class FinetuneConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> "FinetuneConfig":
-        presets = {
-            "tiny": dict(),
-            # The official recipe for real CLIP on FLAME: the whole hypernetwork, the official weights.
-            "paper": dict(steps=2000, samples_per_step=4, lr=5e-5, log_every=20, train="hyper",
-                          weights=LossWeights.official()),
-            # Beyond the paper: the copied offset as a network, no image losses (measured in the docstring).
-            "copy": dict(init="copy", init_steps=1500, init_lr=1e-4, samples_per_step=4, train="hyper", steps=0),
-        }
-        if name not in presets:
-            raise ValueError(f"unknown preset {name!r}; choose from {sorted(presets)}")
-        return cls(**{**presets[name], **overrides})
+        if name not in _PRESET_OVERRIDES:
+            raise ValueError(f"unknown preset {name!r}; choose from {sorted(_PRESET_OVERRIDES)}")
+        return cls(**{**_PRESET_OVERRIDES[name], **overrides})
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
