@@ -23,6 +23,11 @@ stopped at 0.84 mm where the closest point reaches 0.41 mm; so does re-matching
 often: a face-mask crop reached 0.69 mm re-matched every 5 steps, 0.46 mm every
 2 (4 held-out faces each).
 
+The learning rate decays to 0 on a half cosine. At a constant rate Adam
+overshoots once the fit is close: on the 12,000-step D_S, 250 constant steps at
+lr 0.05 ended at 0.34 mm on template meshes after passing 0.19 mm at step 150,
+and the loss rose with the error; decayed, the same steps end at 0.19 mm.
+
 The fit starts at MAGE's prediction. An optional prior on ``(z - z0) / z_std``
 holds ``z`` near it; it is off by default: measured on 4 held-out template
 meshes, a prior of 1e-2 with 60 steps at lr 0.02 (the first version) left
@@ -32,6 +37,7 @@ gives the figures of the default for every input kind.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -47,12 +53,14 @@ __all__ = ["refine_latent", "MAX_FIT_POINTS", "DEFAULT_REFINE_STEPS"]
 
 #: At most this many input points take part (a random, seeded subset of larger inputs).
 MAX_FIT_POINTS = 6000
-#: Adam steps of a refinement: 200 steps gain under 0.05 mm (crop: none) for twice the time.
-DEFAULT_REFINE_STEPS = 100
+#: Adam steps of a refinement (the learning rate decays to 0 over them). Measured on 4 held-out
+#: neutral faces: 100 steps left 0.22 / 0.33 / 0.56 mm (template / simplified / crop), 150 steps
+#: 0.20 / 0.31 / 0.37 mm, 250 steps 0.19 / 0.31 / 0.31 mm for two thirds more time.
+DEFAULT_REFINE_STEPS = 150
 
 
 def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, *,
-                  steps: int = DEFAULT_REFINE_STEPS, lr: float = 0.05, match_every: int = 2,
+                  steps: int = DEFAULT_REFINE_STEPS, lr: float = 0.02, match_every: int = 2,
                   coverage: float = 0.004, prior: float = 0.0, z_std: Tensor | None = None,
                   seed: int = 0) -> Tensor:
     """Polish a latent so that ``D_S(template; z)`` passes through ``points``.
@@ -64,7 +72,8 @@ def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, *,
             A mesh's faces are not needed: only its vertices are fitted (a coarse
             mesh's triangles cut chords inside the surface, so sampling them
             misleads: measured, 0.54 mm became 1.30 mm on the 25 % simplification).
-        steps, lr: Adam steps and learning rate on ``z`` (latent units).
+        steps, lr: Adam steps, and the learning rate on ``z`` (latent units) at
+            the first; it decays to 0 over the steps on a half cosine.
         match_every: steps between recomputing each point's closest point on
             the reconstruction (:class:`~lego.remesh.OneRingClosestPoint`).
         coverage: meters; reconstruction vertices farther than this from every
@@ -124,6 +133,7 @@ def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, *,
             if prior:
                 loss = loss + prior * ((z - z0) / std).square().mean()
             (grad,) = torch.autograd.grad(loss, z)
+            adam.lr = 0.5 * lr * (1.0 + math.cos(math.pi * step / steps))
             adam.step(grad)
     return z.detach()
 
