@@ -40,7 +40,7 @@ def test_demo_runs_the_main_job(tmp_path):
     # Every stylized face is scored against the ground truth, and is closer to it than the unstyled input.
     fractions = [s["fraction"] for f in summary["faces"] for s in f["styles"].values()]
     assert len(fractions) == 15 and max(fractions) < 1.0
-    # Measured 0.37 on average with the refined latent (0.67 with MAGE alone).
+    # Measured 0.21 on average with the refined latent and the copy preset D_Ts.
     assert sum(fractions) / len(fractions) < 0.5
     page = (out / "index.html").read_text()
     assert all(f'src="{name}"' in page for name in ("styles.png", "blend.png", "talk.gif", "topologies.png"))
