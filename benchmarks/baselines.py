@@ -10,6 +10,8 @@ style(FLAME(beta, psi)) as a fraction of the style's own displacement RMS
 - Deformation Transfer: ``lego.baselines.DeformationTransferNetwork``, the
   exemplar's per-triangle deformation gradients transferred onto D_S(z)
   (Sumner & Popovic 2004; ``--area`` adds the area-weighted variant);
+- landmark field: ``lego.baselines.LandmarkFieldNetwork`` (beyond the paper), the
+  exemplar's displacement refitted as a field anchored to the face's landmarks;
 - D_T tiny preset: ``data/synthetic/styles/dt_STYLE_tiny.pt`` (LeGO's losses at CPU size);
 - D_T copy preset: ``data/synthetic/styles/dt_STYLE_copy.pt`` (the copy as a network, what
   ``lego stylize`` loads).
@@ -19,7 +21,14 @@ triangles (what a desired topology asks for), against the true face's surface th
 stylized: the two D_Ts deform the points themselves; the copy and Deformation
 Transfer, defined at vertices only, interpolate their vertices' result barycentrically.
 
-    python benchmarks/baselines.py [--styles goblin,elf] [--area] [--inside] [--out FILE]
+With ``--random-warps N``, also the same comparison on N warps of
+``lego.styles.random_style_warp`` instead of the named styles (``lego.metrics.random_warp_errors``): each warp of the
+exemplar identity is the pair, and the same warp of 10 held-out faces is the
+truth. This is on the true faces, so it measures the transfer alone. The named
+styles are built from Gaussians around landmarks, which is the landmark field's
+prior; the random warps are mostly bumps that ride on a vertex, which is the copy's.
+
+    python benchmarks/baselines.py [--styles goblin,elf] [--area] [--inside] [--random-warps 20] [--out FILE]
 
 About 40 seconds in all on 2 shared CPU cores (no training; Deformation Transfer
 factorizes one sparse 2289 x 2289 system per face, about 40 ms).
@@ -33,11 +42,11 @@ import time
 
 import torch
 
-from lego.baselines import DeformationTransferNetwork, ExemplarOffset
+from lego.baselines import DeformationTransferNetwork, ExemplarOffset, LandmarkFieldNetwork
 from lego.checkpoints import load_network
 from lego.exemplar import load_exemplar
 from lego.finetune import finetuned_path, load_finetuned
-from lego.metrics import HELD_OUT_SEED, held_out_coefficients, stylization_errors
+from lego.metrics import HELD_OUT_SEED, held_out_coefficients, random_warp_errors, stylization_errors
 from lego.styles import STYLES, Anchors, apply_style
 from lego.synthetic import load_tiny_head
 from lego.utils import data_dir
@@ -49,6 +58,8 @@ def main() -> None:
     parser.add_argument("--styles", default=",".join(STYLES), help="comma-separated style names")
     parser.add_argument("--area", action="store_true", help="also the area-weighted Deformation Transfer")
     parser.add_argument("--inside", action="store_true", help="also the error at points inside the triangles")
+    parser.add_argument("--random-warps", type=int, default=0, metavar="N",
+                        help="also compare the transfers on N random warps (true faces, about 1 s a warp)")
     parser.add_argument("--out", default=None, help="also write the table as JSON here")
     args = parser.parse_args()
     model = load_tiny_head()
@@ -60,6 +71,7 @@ def main() -> None:
             "D_S (no style)": ds,
             "copy M_T - M_S": ExemplarOffset(ds, exemplar),
             "Deformation Transfer": DeformationTransferNetwork(ds, exemplar, model.faces),
+            "landmark field": LandmarkFieldNetwork(ds, model, exemplar),
         }
         if args.area:
             methods["DT area-weighted"] = DeformationTransferNetwork(ds, exemplar, model.faces, weighting="area")
@@ -81,6 +93,15 @@ def main() -> None:
             print(f"  {name:22s} {r['neutral_mm']:8.2f} ({r['neutral_frac']:5.2f})   "
                   f"{r['expressive_mm']:8.2f} ({r['expressive_frac']:5.2f})   {r['eval_seconds']:7.2f}{inside}")
     print_mean_over_styles(table, width=22)
+    if args.random_warps:
+        warps = random_warp_errors(model, args.random_warps)
+        print(f"\n{args.random_warps} random warps, 10 held-out true faces, neutral (fraction of each warp's displacement):")
+        for name, fracs in warps.items():
+            wins = sum(f < c for f, c in zip(fracs, warps["copy M_T - M_S"]))
+            versus = "" if name.startswith("copy") else f"   better than the copy on {wins} of {len(fracs)}"
+            print(f"  {name:22s} {sum(fracs) / len(fracs):5.3f}{versus}")
+        table["random warps"] = {name: {"neutral_frac_per_warp": [round(f, 4) for f in fracs]}
+                                 for name, fracs in warps.items()}
     if args.out:
         with open(args.out, "w") as fh:
             json.dump(table, fh, indent=2)

@@ -6,6 +6,8 @@ Rows, each a stylizing method measured on the 10 held-out identities of
 - ``LeGO (tiny preset)``: ``data/synthetic/styles/dt_STYLE_tiny.pt``, the paper's losses at CPU size;
 - ``copy preset D_T``: ``data/synthetic/styles/dt_STYLE_copy.pt``, the D_T ``lego stylize`` loads
   (beyond the paper: fitted to carry the exemplar's offset to every face, no image losses);
+- ``field preset D_T``: ``data/synthetic/styles/dt_STYLE_field.pt`` (beyond the paper: the same
+  fit to the landmark field's transfer, ``lego.baselines.LandmarkField``);
 - the paper's three ablations, fine-tuned here with the tiny file's own recipe
   (its stored ``finetune_config``) and one switch changed: ``w/o L_style``,
   ``direct L_style``, ``w/o hierarchical``;
@@ -15,6 +17,8 @@ Rows, each a stylizing method measured on the 10 held-out identities of
   that recipe without its extra (``init="ds"``);
 - ``Deformation Transfer`` (Sumner & Popovic 2004) and the ``copy M_T - M_S`` baselines
   of ``lego.baselines``, and ``D_S (no style)``;
+- ``landmark field``: ``lego.baselines.LandmarkFieldNetwork`` (beyond the paper), the
+  exemplar's displacement refitted as a field anchored to the face's landmarks;
 - ``copy preset D_T via MAGE (KIND)``: what ``lego stylize`` does, the copy preset's D_T on the
   latent read from the face given as a simplified mesh or a 3k noisy point cloud (no 3DMM
   coefficients, foreign topology): MAGE, then ``lego.mage.refine_latent``; ``copy preset D_T
@@ -46,7 +50,7 @@ from pathlib import Path
 
 import torch
 
-from lego.baselines import DeformationTransferNetwork, ExemplarOffset
+from lego.baselines import DeformationTransferNetwork, ExemplarOffset, LandmarkFieldNetwork
 from lego.checkpoints import load_network
 from lego.encoders import load_tiny_encoder
 from lego.exemplar import load_exemplar
@@ -154,8 +158,11 @@ def main() -> None:
         dt_copy, payload_copy = load_finetuned(finetuned_path(style, DEFAULT_STYLE_PRESET), ds)
         rig = HierarchicalRig.default(model, image_size=64)
         eval_rig = HierarchicalRig.default(model, image_size=64, jitter=None)
-        recipes[style] = {"tiny": shipped.to_dict(), DEFAULT_STYLE_PRESET: payload_copy["extra"]["finetune_config"]}
-        methods: dict[str, torch.nn.Module] = {"LeGO (tiny preset)": dt, "copy preset D_T": dt_copy}
+        dt_field, payload_field = load_finetuned(finetuned_path(style, "field"), ds)
+        recipes[style] = {"tiny": shipped.to_dict(), DEFAULT_STYLE_PRESET: payload_copy["extra"]["finetune_config"],
+                          "field": payload_field["extra"]["finetune_config"]}
+        methods: dict[str, torch.nn.Module] = {"LeGO (tiny preset)": dt, "copy preset D_T": dt_copy,
+                                               "field preset D_T": dt_field}
         runs: dict[str, FinetuneConfig] = {}
         if not args.no_ablations:  # (the names are filtered by --only below)
             runs.update({name: dataclasses.replace(shipped, **change) for name, change in ABLATIONS.items()})
@@ -173,6 +180,7 @@ def main() -> None:
             fit_seconds[name] = round(time.perf_counter() - start, 1)
         methods["Deformation Transfer"] = DeformationTransferNetwork(ds, exemplar, model.faces)
         methods["copy M_T - M_S"] = ExemplarOffset(ds, exemplar)
+        methods["landmark field"] = LandmarkFieldNetwork(ds, model, exemplar)
         methods["D_S (no style)"] = ds
         if mage is not None:
             for kind in MAGE_KINDS:

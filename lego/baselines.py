@@ -1,10 +1,15 @@
-"""The baselines LeGO is compared with: the copied offset and Deformation Transfer.
+"""The baselines LeGO is compared with: the copied offset, Deformation Transfer and a landmark field.
 
-Both take the one exemplar pair (M_S, M_T) in template topology and stylize
+Each takes the one exemplar pair (M_S, M_T) in template topology and stylizes
 another face of the same topology without any learning:
 
 * ``ExemplarOffset``: ``D_S(z) + (M_T - M_S)``, the exemplar's displacement
   added vertex by vertex (the naive reference of ``lego.metrics``).
+* ``LandmarkField`` (beyond the paper): the exemplar's displacement refitted
+  as a smooth field of where a point sits among the face's landmarks, in units
+  of the face's eye distance, plus the part the field cannot explain, copied.
+  It assumes the other prior: the copy ties the style to the surface point,
+  this ties it to the landmarks. One exemplar fits both equally well.
 * ``DeformationTransfer``: Sumner & Popovic 2004, "Deformation Transfer for
   Triangle Meshes". The per-triangle deformation gradients ``T_f`` of
   M_S -> M_T are applied to the new face's own triangles, and the vertices
@@ -46,7 +51,8 @@ from scipy.sparse.linalg import splu
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 
-__all__ = ["DeformationTransfer", "DeformationTransferNetwork", "ExemplarOffset"]
+__all__ = ["DeformationTransfer", "DeformationTransferNetwork", "ExemplarOffset", "LandmarkField",
+           "LandmarkFieldNetwork"]
 
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
@@ -283,3 +289,116 @@ class DeformationTransferNetwork(torch.nn.Module):
     def deform_template(self, model: MorphableModel, z: torch.Tensor) -> torch.Tensor:
         """``(B, Z) -> (B, N, 3)`` meters."""
         return self.deformation_transfer(self.ds.deform_template(model, z))
+
+
+# -- the landmark field ----------------------------------------------------------------------------
+
+
+def _landmarks(model: MorphableModel, verts: torch.Tensor) -> tuple[np.ndarray, float]:
+    """The 9 landmarks of ``lego.styles.Anchors`` on ``(N, 3)`` verts, ``(9, 3)`` meters, and the eye distance."""
+    from lego.styles import Anchors
+
+    a = Anchors.of(model, verts)
+    names = ("left_eye", "right_eye", "nose", "nose_tip", "mouth", "chin", "forehead", "left_ear", "right_ear")
+    points = torch.stack([getattr(a, n).reshape(3) for n in names]).detach().double().cpu().numpy()
+    return points, float(a.unit.reshape(-1)[0])
+
+
+class LandmarkField:
+    """The exemplar's displacement as a field anchored to the face's landmarks (beyond the paper).
+
+    The displacement of M_S -> M_T is fitted, by ridge regression, as a sum of
+    Gaussians with affine terms, ``sum_k g_k(p) (b_k + A_k (p - c_k) / u)``, times
+    ``u``. The centres ``c_k`` are the 9 landmarks of ``lego.styles.Anchors`` and a
+    3x3x3 grid around each, ``grid`` eye distances apart. The width is ``width``
+    eye distances, and ``u`` is the eye distance. On a new face the field is
+    evaluated at *its* landmarks and size. What the field could not explain on the
+    exemplar (the residual) is added vertex by vertex, as the copy would. So the
+    transfer onto M_S gives M_T exactly, and ``ridge -> inf`` gives the copy.
+
+    Measured on the true faces against style(X), 10 held-out faces, neutral: the
+    five named styles leave 0.143 on average (the copy 0.179), and no style is
+    worse than the copy. On 20 random warps of ``lego.styles.random_style_warp``
+    (mostly bumps that ride on a vertex) it leaves 0.236 against the copy's 0.154,
+    and it loses on every warp. Which prior is right depends on how the style was
+    made, and one exemplar cannot tell (``benchmarks/baselines.py --random-warps``).
+
+    Args:
+        model: the morphable model (regions and landmarks).
+        source, target: ``(N, 3)`` M_S and M_T in the model's template topology, meters.
+        width: Gaussian width in eye distances (> 0).
+        grid: spacing of the centres around each landmark, eye distances (>= 0).
+        ridge: weight of the ridge, relative to the number of vertices (> 0).
+    """
+
+    def __init__(self, model: MorphableModel, source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor,
+                 *, width: float = 0.3, grid: float = 0.5, ridge: float = 1e-2) -> None:
+        src, tgt = _as_f64(source, "source"), _as_f64(target, "target")
+        n = model.v_template.shape[0]
+        if src.shape != (n, 3) or tgt.shape != (n, 3):
+            raise ValueError(f"the exemplar pair must be two ({n}, 3) meshes in the model's template topology, "
+                             f"got {src.shape} and {tgt.shape}")
+        if not width > 0 or not ridge > 0 or not grid >= 0:
+            raise ValueError(f"width and ridge must be > 0 and grid >= 0, got {width}, {ridge}, {grid}")
+        self.model, self.width, self.grid, self.ridge = model, float(width), float(grid), float(ridge)
+        axis = (-self.grid, 0.0, self.grid)
+        self._offsets = np.array([(x, y, z) for x in axis for y in axis for z in axis])  # (27, 3)
+        landmarks, unit = _landmarks(model, torch.as_tensor(src))
+        design = self._design(src, landmarks, unit)
+        d = (tgt - src) / unit
+        normal = design.T @ design + self.ridge * len(src) * np.eye(design.shape[1])
+        self.weights = np.linalg.solve(normal, design.T @ d)  # (K * 4, 3), eye-distance units
+        self.residual = (tgt - src) - design @ self.weights * unit  # (N, 3) meters
+        self.explained = 1.0 - float(np.sqrt(np.square(self.residual).sum(1).mean() / np.square(tgt - src).sum(1).mean())) \
+            if np.any(tgt != src) else 1.0
+
+    def _design(self, p: np.ndarray, landmarks: np.ndarray, unit: float) -> np.ndarray:
+        """``(N, K * 4)``: each centre's Gaussian and its three affine terms at the points ``p``."""
+        centres = (landmarks[:, None] + self._offsets[None] * unit).reshape(-1, 3)
+        rel = (p[:, None] - centres[None]) / unit  # (N, K, 3)
+        g = np.exp(-0.5 * np.square(rel).sum(-1) / self.width ** 2)
+        return np.concatenate([g, g * rel[..., 0], g * rel[..., 1], g * rel[..., 2]], 1)
+
+    def _field(self, p: np.ndarray, landmarks: np.ndarray, unit: float) -> np.ndarray:
+        """``_design(p) @ weights * unit`` without forming the ``(N, K * 4)`` design: the affine terms
+        ``g_k (p - c_k) / u`` factor into ``p / u`` times ``g_k`` less ``g_k c_k / u``, so one
+        ``(N, K) @ (K, 12)`` product does (about 10x faster, which the ``field`` preset's warm start needs)."""
+        centres = (landmarks[:, None] + self._offsets[None] * unit).reshape(-1, 3) / unit  # (K, 3)
+        q = p / unit
+        sq = np.square(q).sum(1)[:, None] + np.square(centres).sum(1)[None] - 2.0 * q @ centres.T
+        g = np.exp(-0.5 * np.maximum(sq, 0.0) / self.width ** 2)  # (N, K)
+        k = len(centres)
+        w0, wa = self.weights[:k], self.weights[k:].reshape(3, k, 3)  # wa[i]: the weights of coordinate i
+        constant = w0 - np.einsum("ki,ikd->kd", centres, wa)
+        gw = g @ np.concatenate([constant, *wa], 1)  # (N, 12)
+        return (gw[:, :3] + q[:, 0:1] * gw[:, 3:6] + q[:, 1:2] * gw[:, 6:9] + q[:, 2:3] * gw[:, 9:12]) * unit
+
+    def displacement(self, verts: ArrayT) -> ArrayT:
+        """The style's displacement on ``(N, 3)`` or ``(B, N, 3)`` faces in template topology, meters, same type."""
+        as_tensor = isinstance(verts, torch.Tensor)
+        v = _as_f64(verts, "face")
+        if v.shape[-2:] != self.residual.shape:
+            raise ValueError(f"the face must be in the exemplar's topology {self.residual.shape}, got {v.shape}")
+        out = np.empty_like(v)
+        for i, face in enumerate(v.reshape(-1, *self.residual.shape)):
+            landmarks, unit = _landmarks(self.model, torch.as_tensor(face))
+            out.reshape(-1, *self.residual.shape)[i] = self._field(face, landmarks, unit) + self.residual
+        if as_tensor:
+            return torch.as_tensor(out, dtype=verts.dtype, device=verts.device)
+        return out
+
+
+class LandmarkFieldNetwork(torch.nn.Module):
+    """``LandmarkField`` on ``D_S(z)``, with the network interface of ``lego.metrics.stylization_errors``."""
+
+    def __init__(self, ds: SurfaceDeformationNetwork, model: MorphableModel, exemplar, **kwargs) -> None:
+        super().__init__()
+        self.ds, self.field = ds, LandmarkField(model, exemplar.source, exemplar.target, **kwargs)
+
+    def encode(self, shape: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
+        return self.ds.encode(shape, expression)
+
+    def deform_template(self, model: MorphableModel, z: torch.Tensor) -> torch.Tensor:
+        """``(B, Z) -> (B, N, 3)`` meters (no gradient through the field)."""
+        faces = self.ds.deform_template(model, z)
+        return faces + self.field.displacement(faces.detach())

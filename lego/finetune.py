@@ -15,7 +15,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from os import PathLike
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from tqdm.auto import tqdm
@@ -45,7 +45,7 @@ from lego.utils import (
 )
 
 TRAINABLE = ("hyper", "hyper_bias", "hyper_last", "deform")
-INITS = ("ds", "copy")
+INITS = ("ds", "copy", "field")
 
 #: ``FinetuneConfig.preset`` names and their overrides of the defaults (the ``tiny`` preset).
 _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
@@ -55,6 +55,8 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
                   weights=LossWeights.official()),
     # Beyond the paper: the copied offset as a network, no image losses (measured in FinetuneConfig).
     "copy": dict(init="copy", init_steps=1500, init_lr=1e-4, samples_per_step=4, train="hyper", steps=0),
+    # Beyond the paper: the same fit to the landmark field's transfer (lego.baselines.LandmarkField).
+    "field": dict(init="field", init_steps=1500, init_lr=1e-4, samples_per_step=4, train="hyper", steps=0),
 }
 PRESETS = tuple(_PRESET_OVERRIDES)
 
@@ -68,7 +70,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 
 @dataclass(frozen=True)
 class FinetuneConfig:
-    """Fine-tuning schedule, loss weights and ablation switches. ``preset("tiny" | "paper" | "copy")``.
+    """Fine-tuning schedule, loss weights and ablation switches. ``preset("tiny" | "paper" | "copy" | "field")``.
 
     The defaults are the ``tiny`` preset (CPU, tiny encoder, about two minutes):
     only the hypernetworks' output biases train (``train="hyper_bias"``), the part of
@@ -82,10 +84,15 @@ class FinetuneConfig:
     sampled face carries the exemplar's displacement, D_T(z) = D_S(z) + (M_T - M_S)
     (``warm_start_from_offset``, 1,500 steps of 4 faces, about 100 s on one core). That is
     where the paper's L_in and L_across reach zero when the embedding is the vertices
-    themselves. Over the shipped styles it leaves 0.24 of the style's displacement, at most
-    0.006 behind the copy baseline on any style, where the ``tiny`` preset, whose tiny-encoder
-    losses pull the other faces off, leaves 0.38 (``benchmarks/table1.py``). It does not beat
+    themselves. Over the shipped styles it leaves 0.20 of the style's displacement, at most
+    0.007 behind the copy baseline on any style, where the ``tiny`` preset, whose tiny-encoder
+    losses pull the other faces off, leaves 0.30 (``benchmarks/table1.py``). It does not beat
     the copy.
+
+    The ``field`` preset (beyond the paper) is the same fit to another transfer: the
+    exemplar's displacement as a field anchored to each face's landmarks
+    (``lego.baselines.LandmarkField``), a prior that beats the copy on the shipped styles
+    and loses to it on random surface-riding warps (``benchmarks/baselines.py --random-warps``).
     """
 
     steps: int = 300
@@ -102,7 +109,8 @@ class FinetuneConfig:
     weights: LossWeights = field(default_factory=LossWeights.tiny)
     # Beyond the paper: "copy" first fits D_T(z) to D_S(z) + (M_T - M_S) on sampled faces
     # (warm_start_from_offset), so the losses start from the exemplar's displacement on every
-    # face instead of from no style at all. "ds" is the paper's start, D_T = D_S.
+    # face instead of from no style at all; "field" fits it to the landmark field's transfer
+    # (lego.baselines.LandmarkField). "ds" is the paper's start, D_T = D_S.
     init: str = "ds"
     init_steps: int = 400
     init_lr: float = 1e-4
@@ -116,10 +124,10 @@ class FinetuneConfig:
             raise ValueError("steps must be >= 0, samples_per_step and fit_steps >= 1 and lr > 0")
         if self.init not in INITS:
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
-        if self.init == "copy" and (self.init_steps < 1 or not self.init_lr > 0):
-            raise ValueError("init='copy' needs init_steps >= 1 and init_lr > 0")
+        if self.init != "ds" and (self.init_steps < 1 or not self.init_lr > 0):
+            raise ValueError(f"init={self.init!r} needs init_steps >= 1 and init_lr > 0")
         if self.init == "ds" and self.steps < 1:
-            raise ValueError("steps must be >= 1 (only init='copy' may skip the losses' steps)")
+            raise ValueError("steps must be >= 1 (only a warm start, init='copy' or 'field', may skip the losses' steps)")
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> "FinetuneConfig":
@@ -234,14 +242,28 @@ def warm_start_from_offset(dt: SurfaceDeformationNetwork, ds: SurfaceDeformation
     The exemplar's displacement copied onto every face is the best guess before any
     loss has looked at another face (``lego.baselines.ExemplarOffset``); starting the
     fine-tuning there, the losses only have to correct how the style changes with the
-    face. ``config.init_steps`` Adam steps at ``config.init_lr`` (cosine to zero),
-    ``config.samples_per_step`` faces per step drawn with seeds apart from the main loop's.
-    Returns the loss (normalized frame, mean squared distance) of every step.
+    face. Returns the loss of every step (``warm_start_from_transfer``).
     """
     offset = (target - source)[None]
+    return warm_start_from_transfer(dt, ds, model, target, z_ref, params, config, lambda faces: offset,
+                                    progress=progress, label="copy")
+
+
+def warm_start_from_transfer(dt: SurfaceDeformationNetwork, ds: SurfaceDeformationNetwork, model: MorphableModel,
+                             target: torch.Tensor, z_ref: torch.Tensor, params: list[torch.nn.Parameter],
+                             config: FinetuneConfig, displacement: Callable[[torch.Tensor], torch.Tensor],
+                             progress: bool = False, label: str = "transfer") -> list[float]:
+    """Fit ``D_T(z)`` to ``D_S(z) + displacement(D_S(z))`` on sampled faces and ``D_T(z_ref)`` to M_T.
+
+    ``displacement`` maps ``(B, N, 3)`` faces to the style's ``(B, N, 3)`` displacement, meters
+    (the copy's offset, or ``lego.baselines.LandmarkField.displacement``). ``config.init_steps``
+    Adam steps at ``config.init_lr`` (cosine to zero), ``config.samples_per_step`` faces per
+    step drawn with seeds apart from the main loop's. Returns the loss (normalized frame, mean
+    squared distance) of every step.
+    """
     optimizer = torch.optim.Adam(params, lr=config.init_lr)
     history = []
-    for step in tqdm(range(config.init_steps), desc="warm start D_T (copy)", disable=not progress, leave=False):
+    for step in tqdm(range(config.init_steps), desc=f"warm start D_T ({label})", disable=not progress, leave=False):
         for group in optimizer.param_groups:
             group["lr"] = warmup_cosine_lr(step, config.init_steps, 0, config.init_lr, 0.0)
         g = step_generator(config.seed + 7919, step + 1)  # a stream apart from the main loop's draws
@@ -249,7 +271,8 @@ def warm_start_from_offset(dt: SurfaceDeformationNetwork, ds: SurfaceDeformation
                                               expression_std=config.expression_std, generator=g)
         with torch.no_grad():
             z = ds.encode(beta, psi)
-            want = ds.deform_template(model, z) + offset
+            faces = ds.deform_template(model, z)
+            want = faces + displacement(faces)
         scale = float(ds.scale)
         loss = vert_loss(target, dt.deform_template(model, z_ref), scale) + \
             vert_loss(want, dt.deform_template(model, z), scale)
@@ -313,6 +336,13 @@ def finetune(
         if config.init == "copy":
             history["warm_start"] = warm_start_from_offset(dt, ds, model, source, target, z_ref, params, config,
                                                            progress=progress)
+        elif config.init == "field":
+            from lego.baselines import LandmarkField
+
+            landmark_field = LandmarkField(model, source, target)
+            history["warm_start"] = warm_start_from_transfer(dt, ds, model, target, z_ref, params, config,
+                                                             landmark_field.displacement, progress=progress,
+                                                             label="landmark field")
         # A fresh optimizer: never a pretraining optimizer's state or learning rate.
         optimizer = torch.optim.Adam(params, lr=config.lr)
         for step in tqdm(range(config.steps), desc=f"fine-tune D_T ({exemplar.style})", disable=not progress,

@@ -150,6 +150,47 @@ def stylization_error_maps(net: SurfaceDeformationNetwork, model: MorphableModel
     return out
 
 
+@torch.no_grad()
+def random_warp_errors(model: MorphableModel, n_warps: int = 20, n_faces: int = 10,
+                       seed: int = 1000) -> dict[str, list[float]]:
+    """The transfers on random warps instead of the named styles: which prior a style follows.
+
+    Warp k of ``lego.styles.random_style_warp`` (generator seed ``seed + k``, the same draws for
+    every face, so one warp) turns the exemplar identity into the pair, and held-out neutral faces
+    (a seed apart from ``stylization_errors``') into the truth. The true faces are transferred
+    directly, with no D_S, so this is the transfer alone.
+
+    Returns:
+        ``{"copy M_T - M_S" | "Deformation Transfer" | "landmark field": [n_warps floats]}``: per warp,
+        the mean over faces of the RMS error as a fraction of that warp's own displacement.
+    """
+    from lego.baselines import DeformationTransfer, LandmarkField
+    from lego.exemplar import exemplar_coefficients
+    from lego.styles import random_style_warp
+
+    if n_warps < 1 or n_faces < 1:
+        raise ValueError(f"n_warps and n_faces must be >= 1, got {n_warps} and {n_faces}")
+    source = model(*exemplar_coefficients(model))[0]
+    beta, psi = held_out_coefficients(model, n_faces, seed=HELD_OUT_SEED + 2, expression_std=0.0)
+    faces = model(beta, psi)
+    out: dict[str, list[float]] = {"copy M_T - M_S": [], "Deformation Transfer": [], "landmark field": []}
+    for k in range(n_warps):
+        def warp(v: torch.Tensor) -> torch.Tensor:
+            return random_style_warp(model, v[None], torch.Generator().manual_seed(seed + k))[0]
+
+        target = warp(source)
+        field = LandmarkField(model, source, target)
+        transfers = {"copy M_T - M_S": lambda x: x + (target - source),
+                     "Deformation Transfer": DeformationTransfer(source, target, model.faces).transfer,
+                     "landmark field": lambda x: x + field.displacement(x)}
+        truths = [warp(x) for x in faces]
+        for name, transfer in transfers.items():
+            out[name].append(sum(float((transfer(x) - t).square().sum(-1).mean().sqrt()
+                                       / (t - x).square().sum(-1).mean().sqrt()) for x, t in zip(faces, truths))
+                             / n_faces)
+    return out
+
+
 def __getattr__(name: str):
     # PEP 562: ExemplarOffset moved to lego.baselines (with Deformation Transfer); resolved on
     # first use so importing lego.metrics does not pull in scipy.sparse.

@@ -121,11 +121,13 @@ class Stylizer:
         ds: the D_S the styles and MAGE belong to.
         mage: the encoder (bound to ``ds``).
         preset: the D_T files' preset (``dt_NAME_PRESET.pt``): ``copy`` by default
-            (``DEFAULT_STYLE_PRESET``, the most accurate on the shipped styles),
-            ``tiny`` for the paper's losses at CPU size.
+            (``DEFAULT_STYLE_PRESET``: as accurate as copying the exemplar's displacement),
+            ``field`` (more accurate on the shipped styles, for styles anchored to the
+            face's landmarks; ``lego.baselines.LandmarkField``), ``tiny`` for the paper's
+            losses at CPU size.
         refine_steps: steps of :func:`lego.mage.refine_latent` after MAGE (0: MAGE
             alone). Measured in ``benchmarks/mage_quality.py``: the refinement takes
-            a 2,289-vertex face from about 1.7 mm to 0.35 mm in about 2 s.
+            a 2,289-vertex face from about 1.7 mm to 0.21 mm in about 2.8 s.
     """
 
     def __init__(self, model: Any, ds: SurfaceDeformationNetwork, mage: Any, preset: str = DEFAULT_STYLE_PRESET,

@@ -8,10 +8,16 @@ import torch
 
 import lego.baselines
 import lego.metrics
-from lego.baselines import DeformationTransfer, DeformationTransferNetwork, ExemplarOffset
+from lego.baselines import (
+    DeformationTransfer,
+    DeformationTransferNetwork,
+    ExemplarOffset,
+    LandmarkField,
+    LandmarkFieldNetwork,
+)
 from lego.checkpoints import load_network
 from lego.exemplar import load_exemplar
-from lego.styles import STYLES, apply_style
+from lego.styles import STYLES, Anchors, apply_style, gaussian_bumps, radial_scaling
 from lego.utils import data_dir
 
 
@@ -169,3 +175,84 @@ def test_copy_refuses_a_pair_of_two_topologies(shipped_ds):
     bad[3, 0] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
         ExemplarOffset(shipped_ds, SimpleNamespace(source=ex.source, target=bad))
+
+
+# -- the landmark field ----------------------------------------------------------------------------
+
+
+def test_landmark_field_onto_the_source_gives_the_target(head, pair):
+    source, target = pair
+    field = LandmarkField(head, source, target)
+    np.testing.assert_allclose(source + field.displacement(source), target, rtol=0, atol=1e-9)
+    assert 0.0 < field.explained < 1.0  # part refitted as the field, the rest copied
+
+
+def test_landmark_field_of_a_neutral_pair_moves_nothing(head, pair, faces_unseen):
+    source, _ = pair
+    field = LandmarkField(head, source, source)
+    assert np.array_equal(field.displacement(faces_unseen), np.zeros_like(faces_unseen))
+
+
+def test_landmark_field_with_an_infinite_ridge_is_the_copy(head, pair, faces_unseen):
+    source, target = pair
+    field = LandmarkField(head, source, target, ridge=1e6)
+    np.testing.assert_allclose(field.displacement(faces_unseen[0]), target - source, rtol=0, atol=1e-8)
+
+
+def test_each_prior_wins_on_the_warps_built_its_way(head, pair, faces_unseen):
+    """A scaling around the nose, its radius in eye distances, follows the landmarks: the field
+    transfers it better than the copy. A bump centred on one vertex rides on the surface: the copy
+    transfers it better. Measured: copy 0.35 / 0.86 / 0.38 against the field's 0.17 / 0.27 / 0.12 for
+    the scaling; 0.25 / 0.11 / 0.11 against 0.38 / 0.38 / 0.23 for the bump."""
+    source = torch.as_tensor(pair[0])
+    faces = torch.as_tensor(faces_unseen)
+    up = torch.tensor([[[0.0, 0.0, 1.0]]], dtype=torch.float64)
+
+    def scaling(v):
+        a = Anchors.of(head, v.float())
+        return v + radial_scaling(v, a.nose.double(), 0.4 * a.unit.double(), 0.6)
+
+    def bump(v):
+        width, height = torch.tensor([[0.02]], dtype=v.dtype), torch.tensor([[0.01]], dtype=v.dtype)
+        return v + gaussian_bumps(v[None], v[None, [1000]], width, height, up)[0]
+
+    def fraction(out, truth, x):
+        return float((out - truth).square().sum(-1).mean().sqrt() / (truth - x).square().sum(-1).mean().sqrt())
+
+    for warp, field_wins in ((scaling, True), (bump, False)):
+        target = warp(source)
+        field = LandmarkField(head, source, target)
+        for x in faces:
+            copy_error = fraction(x + (target - source), warp(x), x)
+            field_error = fraction(x + field.displacement(x), warp(x), x)
+            assert (field_error < copy_error) == field_wins, (warp.__name__, copy_error, field_error)
+
+
+def test_landmark_field_network_and_bad_input(head, pair, shipped_ds):
+    source, target = pair
+    ex = load_exemplar("goblin")
+    beta, psi = head.sample_coefficients(2, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        z = shipped_ds.encode(beta, psi)
+        base = shipped_ds.deform_template(head, z)
+        out = LandmarkFieldNetwork(shipped_ds, head, ex).deform_template(head, z)
+    expected = base + LandmarkField(head, ex.source, ex.target).displacement(base)
+    assert out.dtype == base.dtype and torch.allclose(out, expected)
+    with pytest.raises(ValueError, match="template topology"):
+        LandmarkField(head, source[:-1], target[:-1])
+    with pytest.raises(ValueError, match="NaN"):
+        LandmarkField(head, source, np.where(np.arange(len(target))[:, None] == 3, np.nan, target))
+    with pytest.raises(ValueError, match="width and ridge"):
+        LandmarkField(head, source, target, width=0.0)
+    with pytest.raises(ValueError, match="topology"):
+        LandmarkField(head, source, target).displacement(source[:-1])
+
+
+def test_random_warp_errors_report_every_transfer_per_warp(head):
+    from lego.metrics import random_warp_errors
+
+    errors = random_warp_errors(head, n_warps=2, n_faces=2)
+    assert set(errors) == {"copy M_T - M_S", "Deformation Transfer", "landmark field"}
+    assert all(len(v) == 2 and all(0.0 < f < 1.0 for f in v) for v in errors.values()), errors
+    with pytest.raises(ValueError, match="n_warps"):
+        random_warp_errors(head, n_warps=0)

@@ -97,10 +97,27 @@ def test_warm_start_from_offset_approaches_the_copy(head, shipped_ds):
     assert gap_after < gap_before / 2
 
 
+def test_warm_start_from_the_landmark_field_approaches_it(head, shipped_ds):
+    from lego.baselines import LandmarkFieldNetwork
+
+    ex = load_exemplar("goblin")
+    config = FinetuneConfig(init="field", init_steps=40, init_lr=1e-4, steps=0, train="hyper", samples_per_step=2)
+    dt, history = finetune(shipped_ds, ex, None, None, config, model=head, progress=False)
+    assert len(history["warm_start"]) == 40 and history["warm_start"][-1] < history["warm_start"][0] / 3
+    field = LandmarkFieldNetwork(shipped_ds, head, ex)
+    z = shipped_ds.encode(*head.sample_coefficients(3, generator=torch.Generator().manual_seed(5)))
+    with torch.no_grad():
+        gap_before = (shipped_ds.deform_template(head, z) - field.deform_template(head, z)).square().mean().sqrt()
+        gap_after = (dt.deform_template(head, z) - field.deform_template(head, z)).square().mean().sqrt()
+    assert gap_after < gap_before / 2
+
+
 def test_bad_init_options_are_refused():
     with pytest.raises(ValueError, match="init must be one of"):
         FinetuneConfig(init="offset")
     with pytest.raises(ValueError, match="init_steps"):
         FinetuneConfig(init="copy", init_steps=0)
+    with pytest.raises(ValueError, match="init_steps"):
+        FinetuneConfig(init="field", init_lr=0.0)
     with pytest.raises(ValueError, match="steps must be >= 1"):
         FinetuneConfig(steps=0)

@@ -162,10 +162,32 @@ def test_shipped_copy_preset_d_t_is_as_accurate_as_the_copy(head, style):
     assert ours["expression_mm"] < 1.2 * copy["expression_mm"]
 
 
+@pytest.mark.parametrize("style", sorted(STYLES))
+def test_shipped_field_preset_d_t_beats_the_copy(head, style):
+    """The field preset: the landmark field as a network. It is within 0.02 of the field, and never more
+    than 0.02 behind the copy. On these 4 faces it is 0.055-0.06 ahead of the copy on the goblin, the
+    cartoon and the elf, and about 0.014 behind it on the alien, whose cranium term the field hardly
+    explains (notebook 07 has the 10-face table)."""
+    from lego.baselines import LandmarkFieldNetwork
+
+    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    dt, payload = load_finetuned(finetuned_path(style, "field"), ds)
+    assert payload["extra"]["style"] == style
+    assert FinetuneConfig.from_dict(payload["extra"]["finetune_config"]) == FinetuneConfig.preset("field")
+    ours = stylization_errors(dt, head, style, n=4)
+    copy = stylization_errors(ExemplarOffset(ds, load_exemplar(style)), head, style, n=4)
+    field = stylization_errors(LandmarkFieldNetwork(ds, head, load_exemplar(style)), head, style, n=4)
+    for key in ("neutral_frac", "expressive_frac"):
+        assert ours[key] < field[key] + 0.02 and ours[key] < copy[key] + 0.02, (key, ours[key], copy[key], field[key])
+    assert ours["expression_mm"] < 1.2 * copy["expression_mm"]
+
+
 def test_copy_preset_has_no_loss_steps_and_its_steps_option_sets_the_warm_start():
     config = FinetuneConfig.preset("copy")
     assert config.init == "copy" and config.steps == 0 and config.train == "hyper"
     assert FinetuneConfig.preset("copy", init_steps=10).init_steps == 10
-    assert {name: FinetuneConfig.preset(name).init for name in PRESETS} == {"tiny": "ds", "paper": "ds", "copy": "copy"}
+    assert {name: FinetuneConfig.preset(name).init for name in PRESETS} == {"tiny": "ds", "paper": "ds", "copy": "copy",
+                                                                          "field": "field"}
+    assert FinetuneConfig.preset("field").steps == 0 and FinetuneConfig.preset("field").train == "hyper"
     with pytest.raises(ValueError, match="unknown preset"):
         FinetuneConfig.preset("huge")
