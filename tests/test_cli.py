@@ -93,6 +93,16 @@ def test_finetune_command_copy_preset_takes_steps_as_its_warm_start(tmp_path, ca
     assert len(extra["history"]["warm_start"]) == 5
 
 
+def test_finetune_command_field_preset(tmp_path, capsys):
+    from lego.checkpoints import read_checkpoint
+
+    out = tmp_path / "dt_field.pt"
+    assert main(["finetune", "--style", "elf", "--preset", "field", "--steps", "3", "--out", str(out)]) == 0
+    assert "ground truth" in capsys.readouterr().out
+    extra = read_checkpoint(out)["extra"]
+    assert extra["finetune_config"]["init"] == "field" and len(extra["history"]["warm_start"]) == 3
+
+
 def test_finetune_command(tmp_path, capsys):
     from lego.exemplar import make_exemplar
     from lego.mesh import save_mesh
