@@ -329,6 +329,10 @@ class LandmarkField:
         width: Gaussian width in eye distances (> 0).
         grid: spacing of the centres around each landmark, eye distances (>= 0).
         ridge: weight of the ridge, relative to the number of vertices (> 0).
+
+    Attributes:
+        explained: how much of the exemplar's displacement the field carries, ``1 - RMS(residual) /
+            RMS(M_T - M_S)`` (the rest is copied): 0.19 for the alien, 0.35-0.64 for the other styles.
     """
 
     def __init__(self, model: MorphableModel, source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor,
@@ -349,8 +353,8 @@ class LandmarkField:
         normal = design.T @ design + self.ridge * len(src) * np.eye(design.shape[1])
         self.weights = np.linalg.solve(normal, design.T @ d)  # (K * 4, 3), eye-distance units
         self.residual = (tgt - src) - design @ self.weights * unit  # (N, 3) meters
-        self.explained = 1.0 - float(np.sqrt(np.square(self.residual).sum(1).mean() / np.square(tgt - src).sum(1).mean())) \
-            if np.any(tgt != src) else 1.0
+        total = float(np.square(tgt - src).sum(1).mean())
+        self.explained = 1.0 - float(np.sqrt(np.square(self.residual).sum(1).mean() / total)) if total > 0 else 1.0
 
     def _design(self, p: np.ndarray, landmarks: np.ndarray, unit: float) -> np.ndarray:
         """``(N, K * 4)``: each centre's Gaussian and its three affine terms at the points ``p``."""
