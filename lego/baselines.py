@@ -296,10 +296,12 @@ class DeformationTransferNetwork(torch.nn.Module):
 
 def _landmarks(model: MorphableModel, verts: torch.Tensor) -> tuple[np.ndarray, float]:
     """The 9 landmarks of ``lego.styles.Anchors`` on ``(N, 3)`` verts, ``(9, 3)`` meters, and the eye distance."""
+    from dataclasses import fields
+
     from lego.styles import Anchors
 
     a = Anchors.of(model, verts)
-    names = ("left_eye", "right_eye", "nose", "nose_tip", "mouth", "chin", "forehead", "left_ear", "right_ear")
+    names = [f.name for f in fields(Anchors) if f.name != "unit"]
     points = torch.stack([getattr(a, n).reshape(3) for n in names]).detach().double().cpu().numpy()
     return points, float(a.unit.reshape(-1)[0])
 

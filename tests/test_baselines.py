@@ -190,6 +190,7 @@ def test_landmark_field_onto_the_source_gives_the_target(head, pair):
 def test_landmark_field_of_a_neutral_pair_moves_nothing(head, pair, faces_unseen):
     source, _ = pair
     field = LandmarkField(head, source, source)
+    # Exact by construction: zero displacement gives zero weights and a zero residual.
     assert np.array_equal(field.displacement(faces_unseen), np.zeros_like(faces_unseen))
 
 

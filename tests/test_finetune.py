@@ -145,15 +145,21 @@ def test_finetune_and_fit_latent_leave_the_callers_networks_as_they_were(head, m
     assert _state(ds) == before[0]
 
 
+def _shipped_preset_against_the_copy(head, style: str, preset: str):
+    """The shipped D_T of ``preset`` for ``style``, checked to carry its recipe; with its and the copy's
+    ``stylization_errors`` on 4 unseen faces. Returns ``(ds, ours, copy)``."""
+    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    dt, payload = load_finetuned(finetuned_path(style, preset), ds)
+    assert payload["extra"]["style"] == style
+    assert FinetuneConfig.from_dict(payload["extra"]["finetune_config"]) == FinetuneConfig.preset(preset)
+    ours = stylization_errors(dt, head, style, n=4)
+    return ds, ours, stylization_errors(ExemplarOffset(ds, load_exemplar(style)), head, style, n=4)
+
+
 @pytest.mark.parametrize("style", sorted(STYLES))
 def test_shipped_copy_preset_d_t_is_as_accurate_as_the_copy(head, style):
     """The D_T ``lego stylize`` loads: the copy preset, within 0.02 of the copy's error and far below the tiny preset's."""
-    ds, _ = load_network(data_dir() / "ds_tiny.pt")
-    dt, payload = load_finetuned(finetuned_path(style, "copy"), ds)
-    assert payload["extra"]["style"] == style
-    assert FinetuneConfig.from_dict(payload["extra"]["finetune_config"]) == FinetuneConfig.preset("copy")
-    ours = stylization_errors(dt, head, style, n=4)
-    copy = stylization_errors(ExemplarOffset(ds, load_exemplar(style)), head, style, n=4)
+    ds, ours, copy = _shipped_preset_against_the_copy(head, style, "copy")
     tiny = stylization_errors(load_finetuned(finetuned_path(style, "tiny"), ds)[0], head, style, n=4)
     for key in ("neutral_frac", "expressive_frac"):
         assert ours[key] < copy[key] + 0.02 and ours[key] < tiny[key] - 0.05, (key, ours[key], copy[key], tiny[key])
@@ -170,12 +176,7 @@ def test_shipped_field_preset_d_t_beats_the_copy(head, style):
     explains (notebook 07 has the 10-face table)."""
     from lego.baselines import LandmarkFieldNetwork
 
-    ds, _ = load_network(data_dir() / "ds_tiny.pt")
-    dt, payload = load_finetuned(finetuned_path(style, "field"), ds)
-    assert payload["extra"]["style"] == style
-    assert FinetuneConfig.from_dict(payload["extra"]["finetune_config"]) == FinetuneConfig.preset("field")
-    ours = stylization_errors(dt, head, style, n=4)
-    copy = stylization_errors(ExemplarOffset(ds, load_exemplar(style)), head, style, n=4)
+    ds, ours, copy = _shipped_preset_against_the_copy(head, style, "field")
     field = stylization_errors(LandmarkFieldNetwork(ds, head, load_exemplar(style)), head, style, n=4)
     for key in ("neutral_frac", "expressive_frac"):
         assert ours[key] < field[key] + 0.02 and ours[key] < copy[key] + 0.02, (key, ours[key], copy[key], field[key])

@@ -66,16 +66,24 @@ def test_cloud_in_cloud_out_and_desired_topology(stylizer, faces):
     assert np.sqrt(np.mean(dist ** 2)) < 2e-4
 
 
-def test_refinement_brings_a_foreign_topology_to_the_face(stylizer, faces):
-    truth, _ = faces
+@pytest.fixture(scope="module")
+def simplified_face(stylizer, faces):
+    """The first unseen face as a 25 % simplification: its vertices, its faces, and the error (mm) of a latent."""
+    truth = faces[0][0]
     model, tf = stylizer.model, stylizer.model.faces.numpy()
     inp = evaluation_inputs(model, kinds=("simplified",))["simplified"]
-    verts = inp.verts_on(tf, truth[0].double().numpy())
-    z_mage = stylizer.mage.encode(verts, inp.faces)
-    z = stylizer.encode(verts, inp.faces)
 
-    def error_mm(zz):
-        return _rms_mm(stylizer.ds.deform_template(model, zz)[0].detach(), truth[0])
+    def error_mm(z):
+        return _rms_mm(stylizer.ds.deform_template(model, z)[0].detach(), truth)
+
+    return inp.verts_on(tf, truth.double().numpy()), inp.faces, error_mm
+
+
+def test_refinement_brings_a_foreign_topology_to_the_face(stylizer, simplified_face):
+    verts, faces, error_mm = simplified_face
+    model = stylizer.model
+    z_mage = stylizer.mage.encode(verts, faces)
+    z = stylizer.encode(verts, faces)
 
     # Measured on this face: MAGE alone 1.69 mm, refined 0.31 mm (D_S's own floor is about 0.17 mm).
     assert error_mm(z) < 0.5 * error_mm(z_mage) and error_mm(z) < 0.8
@@ -83,20 +91,15 @@ def test_refinement_brings_a_foreign_topology_to_the_face(stylizer, faces):
         type(stylizer)(model, stylizer.ds, stylizer.mage, refine_steps=-1)
 
 
-def test_more_refinement_steps_do_not_drift_away(stylizer, faces):
+def test_more_refinement_steps_do_not_drift_away(stylizer, simplified_face):
     # At a constant learning rate the refinement overshot once close: on the 12,000-step D_S,
     # 250 steps ended farther from the face than 150. The decayed rate settles instead. Measured on
     # this face: 0.31 mm after 150 steps and 0.32 after 300; at the old constant rate 0.57 and 0.94.
     from lego.mage import refine_latent
 
-    truth, _ = faces
-    model, tf = stylizer.model, stylizer.model.faces.numpy()
-    inp = evaluation_inputs(model, kinds=("simplified",))["simplified"]
-    verts = inp.verts_on(tf, truth[0].double().numpy())
-    z0 = stylizer.mage.encode(verts, inp.faces)
-    errors = {steps: _rms_mm(stylizer.ds.deform_template(model, refine_latent(stylizer.ds, model, z0, verts,
-                                                                              steps=steps))[0].detach(), truth[0])
-              for steps in (150, 300)}
+    verts, faces, error_mm = simplified_face
+    z0 = stylizer.mage.encode(verts, faces)
+    errors = {steps: error_mm(refine_latent(stylizer.ds, stylizer.model, z0, verts, steps=steps)) for steps in (150, 300)}
     assert errors[300] < errors[150] + 0.03, errors
 
 
