@@ -37,7 +37,8 @@ FLAME_JOINTS = ("global", "neck", "jaw", "left_eye", "right_eye")
 STAGE_REGIONS: dict[str, tuple[str, ...]] = {
     "the rig's medium views and close-ups (lego.render.HierarchicalRig)": ("face", "left_eye", "right_eye", "nose",
                                                                           "mouth"),
-    "landmarks for styles and random warps (lego.styles)": ("chin", "forehead"),
+    "the landmarks of the named styles, the random warps and the landmark field (lego.styles.Anchors)": (
+        "chin", "forehead", "left_ear", "right_ear"),
 }
 
 #: Every region some stage needs (the union of ``STAGE_REGIONS``).
@@ -81,7 +82,8 @@ class MorphableModel(nn.Module):
         kintree_table: ``(2, J)``; row 0 the parent of each joint (-1 for the root).
         regions: name -> vertex indices; must include ``REQUIRED_REGIONS``.
         landmarks: name -> a single vertex index (defaults to each region's
-            vertex closest to the region's centroid).
+            vertex closest to the region's centroid, and ``nose_tip`` to the
+            nose region's most forward, +z, vertex).
         name: a label stored with the model.
         component_names: optional ``{"identity": [...], "expression": [...]}``
             labels of the basis columns (the synthetic head names its own).
@@ -137,6 +139,9 @@ class MorphableModel(nn.Module):
             pts = v_template[idx]
             centre = pts.mean(0)
             self.landmarks[key] = int(idx[torch.argmin(((pts - centre) ** 2).sum(-1))])
+        # lego.styles.Anchors needs the tip too: by default the most forward (+z) vertex of the nose.
+        nose = self.regions["nose"]
+        self.landmarks["nose_tip"] = int(nose[torch.argmax(v_template[nose, 2])])
         for key, idx in (landmarks or {}).items():
             if not 0 <= int(idx) < n:
                 raise ValueError(f"landmark {key!r} = {idx} is outside [0, {n})")
@@ -397,8 +402,9 @@ def flame_regions(v_template: np.ndarray) -> dict[str, np.ndarray]:
 
     FLAME's pickle carries no landmarks, so the regions are balls around points
     placed relative to the nose tip (the most forward vertex near the midline)
-    with an adult's typical proportions, in meters. Pass ``regions=`` to
-    ``from_flame`` to use exact index lists instead.
+    with an adult's typical proportions, in meters. The ears are the points of the
+    head farthest out to each side, at about the nose's height and behind the face.
+    Pass ``regions=`` to ``from_flame`` to use exact index lists instead.
     """
     v = np.asarray(v_template, dtype=np.float64)
     width = v[:, 0].max() - v[:, 0].min()
@@ -416,4 +422,9 @@ def flame_regions(v_template: np.ndarray) -> dict[str, np.ndarray]:
         dist = np.linalg.norm(v - (tip + np.asarray(off)), axis=1)
         idx = np.flatnonzero(dist < radius)
         regions[key] = idx if idx.size else np.array([int(np.argmin(dist))])
+    band = (np.abs(v[:, 1] - tip[1] - 0.01) < 0.04) & (v[:, 2] < tip[2] - 0.06)
+    candidates = np.flatnonzero(band) if band.any() else np.arange(len(v))
+    for key, sign in (("left_ear", 1.0), ("right_ear", -1.0)):
+        ear = v[candidates[np.argmax(sign * v[candidates, 0])]]
+        regions[key] = np.flatnonzero(np.linalg.norm(v - ear, axis=1) < 0.02)
     return regions

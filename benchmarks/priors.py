@@ -1,0 +1,134 @@
+"""Which prior transfers one exemplar best: the copy, Deformation Transfer, the landmark field and its variants.
+
+Every transfer here fits the exemplar pair exactly, so one exemplar cannot tell
+them apart; what differs is how each carries the displacement to a face it has
+not seen. This compares them on the true faces (no D_S: the transfer alone),
+against the procedural truth, as a fraction of the style's displacement:
+
+- on the five named styles, 10 held-out faces (those of
+  ``lego.metrics.stylization_errors``), neutral and with expressions;
+- on ``--warps N`` random warps of ``lego.styles.random_style_warp`` (the pairs and
+  faces of ``lego.metrics.random_warp_errors``), neutral.
+
+The transfers:
+
+- ``copy``: M_T - M_S added vertex by vertex;
+- ``DT``: ``lego.baselines.DeformationTransfer``;
+- ``field``: ``lego.baselines.LandmarkField`` as shipped (width 0.3, grid 0.5, ridge 1e-2),
+  and with one of its settings changed (``field ridge=...`` and so on);
+- ``field, DT residual``: the field, with what it leaves on the exemplar carried by
+  Deformation Transfer instead of the copy;
+- ``mean of P + Q``: the average of the transfers named (an equal-weight average of
+  priors that all fit the exemplar exactly).
+
+The last columns: on how many of the five styles the transfer beats both the copy
+and Deformation Transfer, neutral and with expressions; and on how many warps it
+beats the copy.
+
+    python benchmarks/priors.py [--warps 20] [--out FILE]
+
+About 3 minutes on one core (Deformation Transfer factorizes a sparse system per face).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Callable
+
+import numpy as np
+import torch
+
+from lego.baselines import DeformationTransfer, LandmarkField
+from lego.exemplar import exemplar_coefficients, make_exemplar
+from lego.metrics import HELD_OUT_SEED, held_out_coefficients
+from lego.morphable import MorphableModel
+from lego.styles import STYLES, apply_style, random_style_warp
+from lego.synthetic import load_tiny_head
+
+Transfer = Callable[[np.ndarray], np.ndarray]  # (N, 3) face -> (N, 3) stylized face, meters
+
+FIELD_VARIANTS = {"field": {}, "field ridge=1e-3": {"ridge": 1e-3}, "field ridge=1e-1": {"ridge": 1e-1},
+                  "field width=0.25": {"width": 0.25}, "field width=0.4": {"width": 0.4}}
+MEANS = {"mean of DT + field": ("DT", "field"), "mean of copy + field": ("copy", "field"),
+         "mean of copy + DT + field": ("copy", "DT", "field")}
+
+
+def transfers(model: MorphableModel, source: np.ndarray, target: np.ndarray) -> dict[str, Transfer]:
+    """Every transfer of the pair M_S -> M_T compared here, by name."""
+    offset = target - source
+    dt = DeformationTransfer(source, target, model.faces)
+    out: dict[str, Transfer] = {"copy": lambda x: x + offset, "DT": dt.transfer}
+    for name, kwargs in FIELD_VARIANTS.items():
+        field = LandmarkField(model, source, target, **kwargs)
+        out[name] = (lambda f: lambda x: x + f.displacement(x))(field)
+    shipped = LandmarkField(model, source, target)
+    # The field's part alone moves M_S to M_T less the residual; DT carries the rest from there.
+    rest = DeformationTransfer(target - shipped.residual, target, model.faces)
+    out["field, DT residual"] = lambda x: rest.transfer(x + shipped.displacement(x) - shipped.residual)
+    for name, parts in MEANS.items():
+        out[name] = (lambda ps: lambda x: sum(out[p](x) for p in ps) / len(ps))(parts)
+    return out
+
+
+def errors(model: MorphableModel, source: np.ndarray, target: np.ndarray, faces: np.ndarray,
+           truths: np.ndarray) -> dict[str, list[float]]:
+    """Per face, each transfer's RMS error as a fraction of the truth's own displacement."""
+    rms = lambda d: float(np.sqrt(np.square(d).sum(-1).mean()))  # noqa: E731
+    out: dict[str, list[float]] = {}
+    for name, transfer in transfers(model, source, target).items():
+        out[name] = [rms(transfer(x) - t) / rms(t - x) for x, t in zip(faces, truths)]
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--warps", type=int, default=20, help="random warps (0: the named styles only)")
+    parser.add_argument("--out", default=None, help="also write the per-face fractions as JSON here")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    model = load_tiny_head()
+    f64 = lambda t: t.detach().double().numpy()  # noqa: E731
+    named: dict[str, dict[str, dict[str, list[float]]]] = {}
+    for column, std in (("neutral", 0.0), ("expressive", 1.0)):
+        beta, psi = held_out_coefficients(model, 10, seed=HELD_OUT_SEED + 1, expression_std=std)
+        faces = model(beta, psi).detach()
+        for style in STYLES:
+            pair = make_exemplar(model, style)
+            named.setdefault(style, {})[column] = errors(model, f64(pair.source), f64(pair.target), f64(faces),
+                                                         f64(apply_style(style, model, faces)))
+    warps: list[dict[str, list[float]]] = []
+    if args.warps:
+        source = model(*exemplar_coefficients(model))[0].detach()
+        beta, psi = held_out_coefficients(model, 10, seed=HELD_OUT_SEED + 2, expression_std=0.0)
+        faces = model(beta, psi).detach()
+        for k in range(args.warps):
+            def warp(v: torch.Tensor) -> torch.Tensor:
+                return random_style_warp(model, v[None], torch.Generator().manual_seed(1000 + k))[0]
+            warps.append(errors(model, f64(source), f64(warp(source)), f64(faces),
+                                np.stack([f64(warp(x)) for x in faces])))
+
+    mean = lambda v: float(np.mean(v))  # noqa: E731
+    names = list(next(iter(named.values()))["neutral"])
+    print("The transfer alone (true faces), fraction of the style's displacement; named styles neutral,")
+    print("their mean neutral / expressive, styles where it beats both copy and DT (both columns), random warps.")
+    print(f"{'':26s} " + " ".join(f"{s:>7s}" for s in STYLES) + "   mean n / e   beats both   warps  beats copy")
+    for name in names:
+        per_style = [mean(named[s]["neutral"][name]) for s in STYLES]
+        expr = mean([mean(named[s]["expressive"][name]) for s in STYLES])
+        both = sum(all(mean(named[s][c][name]) < min(mean(named[s][c]["copy"]), mean(named[s][c]["DT"]))
+                       for c in ("neutral", "expressive")) for s in STYLES)
+        line = f"{name:26s} " + " ".join(f"{v:7.3f}" for v in per_style) + f"   {mean(per_style):.3f} / {expr:.3f}"
+        line += f"   {both} of {len(STYLES)}"
+        if warps:
+            per_warp = [mean(w[name]) for w in warps]
+            wins = sum(mean(w[name]) < mean(w["copy"]) for w in warps)
+            line += f"    {mean(per_warp):.3f}  {wins:2d} of {len(warps)}"
+        print(line)
+    if args.out:
+        with open(args.out, "w") as fh:
+            json.dump({"named styles": named, "random warps": warps}, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
