@@ -173,18 +173,20 @@ def write_video(path: str | Any, frames: list[np.ndarray], fps: float = 12) -> A
 
 
 def run_animation(input_path: Any, out: Any, *, style: str, clip: str, frames: int = 24, size: int = 256,
-                  fps: float = 12, meshes_dir: Any = None, force: bool = False) -> dict[str, Any]:
+                  fps: float = 12, meshes_dir: Any = None, force: bool = False,
+                  preset: str | None = None) -> dict[str, Any]:
     """``lego animate``: a face file in any topology, stylized and driven by a clip, to a GIF or MP4.
 
     ``clip`` is a name of :data:`CLIPS` or a ``.npy`` file of a ``(T, E)`` or
     ``(T, E + 1)`` array (see :func:`make_clip`). ``meshes_dir`` also writes each
-    frame as an OBJ. Inputs and outputs are checked before any work.
+    frame as an OBJ. A style name loads ``preset``'s shipped D_T (default
+    ``lego.stylize.DEFAULT_STYLE_PRESET``). Inputs and outputs are checked before any work.
     """
     import time
     from pathlib import Path
 
     from lego.mesh import load_mesh, save_mesh
-    from lego.stylize import Stylizer
+    from lego.stylize import DEFAULT_STYLE_PRESET, Stylizer
     from lego.utils import atomic_dir, check_new_output, check_output_dir
     from lego.viz import render_mesh
 
@@ -197,7 +199,7 @@ def run_animation(input_path: Any, out: Any, *, style: str, clip: str, frames: i
     if meshes_dir is not None:
         check_output_dir(Path(meshes_dir), owner="lego animate")
     face = load_mesh(input_path)
-    stylizer = Stylizer.default()
+    stylizer = Stylizer.default(preset=preset or DEFAULT_STYLE_PRESET)
     if clip in CLIPS:
         the_clip = make_clip(clip, stylizer.model, frames=frames)
     elif Path(clip).suffix == ".npy" and Path(clip).is_file():

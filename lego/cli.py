@@ -87,7 +87,7 @@ def _run_stylize(args: argparse.Namespace) -> None:
         styles, weights = [args.style or str(args.dt)], None
     report = run_stylize(args.input, args.out, styles=styles, weights=weights, topology=args.topology,
                          expression=args.expression, align=args.align, force=args.force,
-                         refine_steps=args.refine_steps)
+                         refine_steps=args.refine_steps, preset=args.preset)
     secs = ", ".join(f"{k} {v:.2f} s" for k, v in report["seconds"].items())
     print(f"wrote {report['path']} ({report['vertices']} vertices, {report['topology']} topology; {secs})")
 
@@ -96,7 +96,8 @@ def _run_animate(args: argparse.Namespace) -> None:
     from lego.animate import run_animation
 
     report = run_animation(args.input, args.out, style=args.style, clip=args.clip, frames=args.frames,
-                           size=args.size, fps=args.fps, meshes_dir=args.meshes, force=args.force)
+                           size=args.size, fps=args.fps, meshes_dir=args.meshes, force=args.force,
+                           preset=args.preset)
     print(f"wrote {report['path']} ({report['frames']} frames) in {report['seconds']} s")
 
 
@@ -104,7 +105,7 @@ def _run_export_rig(args: argparse.Namespace) -> None:
     from lego.export import run_export_rig
 
     report = run_export_rig(args.input, args.out, style=args.style, amplitude=args.amplitude,
-                            jaw_angle=args.jaw)
+                            jaw_angle=args.jaw, preset=args.preset)
     print(f"wrote {len(report['files'])} files to {args.out}: neutral.obj, {len(report['targets'])} targets "
           "as OBJ, and rig.glb with them as morph targets")
 
@@ -127,6 +128,12 @@ def _run_finetune(args: argparse.Namespace) -> None:
 
 def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -> None:
     """The commands of the main job: stylize, blend, animate, export-rig."""
+    from lego.finetune import SHIPPED_PRESETS
+
+    preset_option = dict(choices=SHIPPED_PRESETS, default=None,
+                         help="which shipped D_T a style name loads: copy (the default), field (fitted to the "
+                              "landmark field: more accurate on the shipped styles, under its prior) or tiny "
+                              "(the paper's losses at CPU size)")
     for name in ("stylize", "blend"):
         p = sub.add_parser(name, help="stylize a face in any topology (OBJ/PLY/GLB, mesh or point cloud)"
                            if name == "stylize" else "stylize a face with a blend of styles")
@@ -145,6 +152,7 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
         p.add_argument("--refine-steps", type=int, default=None,
                        help="steps fitting MAGE's latent to the face itself (default: lego.mage.DEFAULT_REFINE_STEPS; "
                             "0: MAGE alone, faster and about 5x less accurate)")
+        p.add_argument("--preset", **preset_option)
         p.add_argument("--force", action="store_true", help=force_help)
         p.set_defaults(func=_run_stylize)
     p = sub.add_parser("animate", help="a stylized face driven by an expression clip, as a GIF or MP4")
@@ -156,6 +164,7 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
     p.add_argument("--size", type=int, default=256, help="picture size in pixels")
     p.add_argument("--fps", type=float, default=12)
     p.add_argument("--meshes", type=Path, default=None, help="also write every frame as OBJ into this folder")
+    p.add_argument("--preset", **preset_option)
     p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(func=_run_animate)
     p = sub.add_parser("export-rig", help="a stylized blend-shape rig: OBJ targets and a GLB with morph targets")
@@ -164,6 +173,7 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
     p.add_argument("--out", type=Path, required=True, help="output folder (new, empty, or an earlier rig's)")
     p.add_argument("--amplitude", type=float, default=2.0, help="each expression target's coefficient (std units)")
     p.add_argument("--jaw", type=float, default=0.3, help="the jaw target's opening, radians")
+    p.add_argument("--preset", **preset_option)
     p.set_defaults(func=_run_export_rig)
 
 

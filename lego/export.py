@@ -139,12 +139,13 @@ def export_blendshapes(stylizer: Any, face: Any, style: Any, out: str | Path, *,
 
 
 def run_export_rig(input_path: Any, out: Any, *, style: str, amplitude: float = 2.0,
-                   jaw_angle: float = 0.3) -> dict[str, Any]:
-    """``lego export-rig``: read a face in any topology and write its stylized rig folder."""
+                   jaw_angle: float = 0.3, preset: str | None = None) -> dict[str, Any]:
+    """``lego export-rig``: read a face in any topology and write its stylized rig folder
+    (a style name loads ``preset``'s shipped D_T)."""
     from lego.mesh import load_mesh
-    from lego.stylize import Stylizer
+    from lego.stylize import DEFAULT_STYLE_PRESET, Stylizer
 
     check_output_dir(Path(out), owner=RIG_OWNER)
     face = load_mesh(input_path)
-    stylizer = Stylizer.default()
+    stylizer = Stylizer.default(preset=preset or DEFAULT_STYLE_PRESET)
     return export_blendshapes(stylizer, face, style, out, amplitude=amplitude, jaw_angle=jaw_angle)

@@ -59,6 +59,8 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
     "field": dict(init="field", init_steps=1500, init_lr=1e-4, samples_per_step=4, train="hyper", steps=0),
 }
 PRESETS = tuple(_PRESET_OVERRIDES)
+#: The presets whose D_T ships for every named style (``data/synthetic/styles/dt_STYLE_PRESET.pt``).
+SHIPPED_PRESETS = ("copy", "field", "tiny")
 
 #: The paper's Table 1 ablations as ``FinetuneConfig`` overrides.
 ABLATIONS: dict[str, dict[str, Any]] = {

@@ -128,19 +128,26 @@ class Stylizer:
         refine_steps: steps of :func:`lego.mage.refine_latent` after MAGE (0: MAGE
             alone). Measured in ``benchmarks/mage_quality.py``: the refinement takes
             a 2,289-vertex face from about 1.7 mm to 0.21 mm in about 2.8 s.
+
+    Raises:
+        ValueError: a negative ``refine_steps`` or an unknown ``preset``.
     """
 
     def __init__(self, model: Any, ds: SurfaceDeformationNetwork, mage: Any, preset: str = DEFAULT_STYLE_PRESET,
                  refine_steps: int = DEFAULT_REFINE_STEPS) -> None:
+        from lego.finetune import PRESETS, SHIPPED_PRESETS
+
         if refine_steps < 0:
             raise ValueError(f"refine_steps must be >= 0, got {refine_steps}")
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}: the shipped styles come as {', '.join(SHIPPED_PRESETS)}")
         self.model, self.ds, self.mage, self.preset = model, ds, mage, preset
         self.refine_steps = refine_steps
         self._styles: dict[str, SurfaceDeformationNetwork] = {}
 
     @classmethod
-    def default(cls, refine_steps: int = DEFAULT_REFINE_STEPS) -> Stylizer:
-        """The shipped tiny head, ``ds_tiny.pt`` and ``mage_tiny.pt``."""
+    def default(cls, refine_steps: int = DEFAULT_REFINE_STEPS, preset: str = DEFAULT_STYLE_PRESET) -> Stylizer:
+        """The shipped tiny head, ``ds_tiny.pt`` and ``mage_tiny.pt``; style names load ``preset``'s D_T."""
         from lego.checkpoints import load_network
         from lego.mage import load_mage
         from lego.synthetic import load_tiny_head
@@ -152,7 +159,7 @@ class Stylizer:
             raise FileNotFoundError(f"the shipped D_S is missing ({path}); restore it from git or retrain it "
                                     "with `lego pretrain --preset tiny --force`")
         ds, _ = load_network(path)
-        return cls(model, ds.eval(), load_mage(ds=ds), refine_steps=refine_steps)
+        return cls(model, ds.eval(), load_mage(ds=ds), preset=preset, refine_steps=refine_steps)
 
     def style(self, name_or_path: str | PathLike | SurfaceDeformationNetwork) -> SurfaceDeformationNetwork:
         """A D_T: a shipped style's name, a D_T file (checked against this D_S), or a network as is."""
@@ -276,8 +283,11 @@ def _parse_floats(text: str | None, what: str) -> list[float] | None:
 def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequence[str],
                 weights: Sequence[float] | str | None = None, topology: str = "template",
                 expression: str | None = None, align: bool = False, force: bool = False,
-                refine_steps: int | None = None) -> dict[str, Any]:
+                refine_steps: int | None = None, preset: str | None = None) -> dict[str, Any]:
     """``lego stylize`` / ``lego blend``: read a face, stylize it, write the result (OBJ, PLY or GLB).
+
+    ``preset`` picks which shipped D_T a style name loads (``lego.finetune.SHIPPED_PRESETS``;
+    default ``DEFAULT_STYLE_PRESET``).
 
     Every input is read and checked, and the output checked writable and new
     (or ``force``), before any work; the output file appears only when complete.
@@ -304,7 +314,8 @@ def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequ
         if target.faces is None:
             raise ValueError(f"{topology}: a desired topology must be a mesh with faces, not a point cloud")
     psi = _parse_floats(expression, "--expression")
-    stylizer = Stylizer.default(DEFAULT_REFINE_STEPS if refine_steps is None else refine_steps)
+    stylizer = Stylizer.default(DEFAULT_REFINE_STEPS if refine_steps is None else refine_steps,
+                                preset=preset or DEFAULT_STYLE_PRESET)
     if len(styles) > 1:
         w = _parse_floats(weights, "--weights") if isinstance(weights, str) or weights is None else list(weights)
         if w is None:

@@ -166,3 +166,23 @@ def test_stylize_and_blend_commands(stylizer, faces, tmp_path, capsys):
     unrefined = tmp_path / "m.obj"
     assert main(["stylize", str(src), "--style", "goblin", "--refine-steps", "0", "--out", str(unrefined)]) == 0
     assert load_mesh(unrefined).verts.shape == truth[0].shape
+
+
+def test_the_preset_option_loads_that_presets_shipped_dt(stylizer, faces, tmp_path, capsys):
+    from lego.stylize import Stylizer
+
+    truth, _ = faces
+    src = save_mesh(tmp_path / "face.obj", truth[0], stylizer.model.faces)
+    args = ["stylize", str(src), "--style", "goblin", "--refine-steps", "0"]
+    assert main(args + ["--out", str(tmp_path / "copy.obj")]) == 0
+    assert main(args + ["--preset", "field", "--out", str(tmp_path / "field.obj")]) == 0
+    field = Stylizer(stylizer.model, stylizer.ds, stylizer.mage, preset="field", refine_steps=0)
+    expected = field.stylize(load_mesh(src), "goblin").verts
+    np.testing.assert_allclose(load_mesh(tmp_path / "field.obj").verts, expected, atol=1e-5)
+    assert _rms_mm(load_mesh(tmp_path / "copy.obj").verts, expected) > 0.05  # not the copy preset (0.19 mm)
+    capsys.readouterr()
+    with pytest.raises(SystemExit):  # argparse: paper D_Ts are not shipped
+        main(args + ["--preset", "paper", "--out", str(tmp_path / "paper.obj")])
+    assert "invalid choice" in capsys.readouterr().err and not (tmp_path / "paper.obj").exists()
+    with pytest.raises(ValueError, match="unknown preset 'fields'.*copy, field, tiny"):
+        Stylizer(stylizer.model, stylizer.ds, stylizer.mage, preset="fields")
