@@ -13,7 +13,10 @@
    style of the true face at the template's vertices) and the ``input`` output
    (against the style at each input vertex's own surface point), beside the
    same faces given in template topology. Mean over the five styles, mm and
-   as a fraction of the style's displacement.
+   as a fraction of the style's displacement. Beside them, what copying the
+   exemplar's displacement onto the true faces leaves: these faces are harder
+   than table1's (the copy leaves 0.28 on these 5 and 0.18 on table1's 10), so
+   compare each figure with the copy on the same faces, not with table1.
 3. The style studio's update latency (``lego.widgets.render_studio``), median
    and worst of 20 updates after one warm-up (the first builds the GL context).
 4. Bad input to ``lego stylize``: the message, and that no output file appeared.
@@ -31,6 +34,7 @@ import numpy as np
 import torch
 
 from lego.cli import main as lego_main
+from lego.exemplar import load_exemplar
 from lego.mage import DEFAULT_REFINE_STEPS, clear_operator_cache
 from lego.mage.quality import evaluation_inputs
 from lego.mesh import Mesh, save_mesh
@@ -74,6 +78,14 @@ def ground_truth(stylizer: Stylizer, n: int) -> None:
         targets = {s: apply_style(s, model, truth) for s in STYLES}
     inputs = evaluation_inputs(model, kinds=("template", "simplified", "cloud", "midpoint"))
     print(f"\n2. ground truth on {n} held-out neutral faces, mean over the five styles (mm, fraction of the style)")
+    copy_mm, copy_f = [], []
+    for name in STYLES:
+        pair = load_exemplar(name)
+        for b in range(n):
+            target = targets[name][b].numpy()
+            copy_mm.append(_rms_mm(truth[b].numpy() + (pair.target - pair.source).numpy(), target))
+            copy_f.append(copy_mm[-1] / _rms_mm(target, truth[b].numpy()))
+    print(f"{'(copy M_T - M_S on the true faces)':34s} {np.mean(copy_mm):7.2f} ({np.mean(copy_f):4.2f})")
     print(f"{'input':11s} {'template out':>16s} {'input out':>16s}")
     rng = np.random.default_rng(0)
     for kind, inp in inputs.items():

@@ -25,9 +25,14 @@ The last columns: on how many of the five styles the transfer beats both the cop
 and Deformation Transfer, neutral and with expressions; and on how many warps it
 beats the copy.
 
+Then what a second exemplar would decide: the same style (or warp) made on one more
+identity (``SECOND_SEED``, in no other face set) is a validation pair, and for each style
+and warp the transfer with the lowest error on it is chosen. Its error on the
+held-out faces is set beside the copy's and the best single transfer's.
+
     python benchmarks/priors.py [--warps 20] [--out FILE]
 
-About 3 minutes on one core (Deformation Transfer factorizes a sparse system per face).
+About 2 minutes on one core (Deformation Transfer factorizes a sparse system per face).
 """
 
 from __future__ import annotations
@@ -47,6 +52,7 @@ from lego.styles import STYLES, apply_style, random_style_warp
 from lego.synthetic import load_tiny_head
 
 Transfer = Callable[[np.ndarray], np.ndarray]  # (N, 3) face -> (N, 3) stylized face, meters
+SECOND_SEED = HELD_OUT_SEED + 3  # the second exemplar's identity: in none of the evaluation sets
 
 FIELD_VARIANTS = {"field": {}, "field ridge=1e-3": {"ridge": 1e-3}, "field ridge=1e-1": {"ridge": 1e-1},
                   "field width=0.25": {"width": 0.25}, "field width=0.4": {"width": 0.4}}
@@ -89,7 +95,13 @@ def main() -> None:
     torch.set_num_threads(1)
     model = load_tiny_head()
     f64 = lambda t: t.detach().double().numpy()  # noqa: E731
+    second = model(*held_out_coefficients(model, 1, seed=SECOND_SEED, expression_std=0.0)).detach()
     named: dict[str, dict[str, dict[str, list[float]]]] = {}
+    validation: dict[str, dict[str, list[float]]] = {}
+    for style in STYLES:
+        pair = make_exemplar(model, style)
+        validation[style] = errors(model, f64(pair.source), f64(pair.target), f64(second),
+                                   f64(apply_style(style, model, second)))
     for column, std in (("neutral", 0.0), ("expressive", 1.0)):
         beta, psi = held_out_coefficients(model, 10, seed=HELD_OUT_SEED + 1, expression_std=std)
         faces = model(beta, psi).detach()
@@ -98,6 +110,7 @@ def main() -> None:
             named.setdefault(style, {})[column] = errors(model, f64(pair.source), f64(pair.target), f64(faces),
                                                          f64(apply_style(style, model, faces)))
     warps: list[dict[str, list[float]]] = []
+    warp_validation: list[dict[str, list[float]]] = []
     if args.warps:
         source = model(*exemplar_coefficients(model))[0].detach()
         beta, psi = held_out_coefficients(model, 10, seed=HELD_OUT_SEED + 2, expression_std=0.0)
@@ -107,6 +120,8 @@ def main() -> None:
                 return random_style_warp(model, v[None], torch.Generator().manual_seed(1000 + k))[0]
             warps.append(errors(model, f64(source), f64(warp(source)), f64(faces),
                                 np.stack([f64(warp(x)) for x in faces])))
+            warp_validation.append(errors(model, f64(source), f64(warp(source)), f64(second),
+                                          np.stack([f64(warp(x)) for x in second])))
 
     mean = lambda v: float(np.mean(v))  # noqa: E731
     names = list(next(iter(named.values()))["neutral"])
@@ -125,9 +140,30 @@ def main() -> None:
             wins = sum(mean(w[name]) < mean(w["copy"]) for w in warps)
             line += f"    {mean(per_warp):.3f}  {wins:2d} of {len(warps)}"
         print(line)
+
+    def chosen(val: dict[str, list[float]]) -> str:
+        return min(val, key=lambda name: mean(val[name]))
+
+    print("\nChosen on a second exemplar (the lowest error on it), then on the held-out faces:")
+    picks = {s: chosen(validation[s]) for s in STYLES}
+    for style in STYLES:
+        n = {name: mean(v) for name, v in named[style]["neutral"].items()}
+        print(f"  {style:8s} chose {picks[style]:26s} {n[picks[style]]:.3f}   (copy {n['copy']:.3f}, DT {n['DT']:.3f}, "
+              f"best {min(n, key=n.get)} {min(n.values()):.3f})")
+    summary = {c: mean([mean(named[s][c][picks[s]]) for s in STYLES]) for c in ("neutral", "expressive")}
+    print(f"  named styles, mean neutral / expressive: chosen {summary['neutral']:.3f} / {summary['expressive']:.3f}")
+    if warps:
+        warp_picks = [chosen(v) for v in warp_validation]
+        per_warp = [mean(w[p]) for w, p in zip(warps, warp_picks)]
+        counts = {p: warp_picks.count(p) for p in dict.fromkeys(warp_picks)}
+        best_fixed = min(names, key=lambda name: mean([mean(w[name]) for w in warps]))
+        print(f"  random warps: chosen {mean(per_warp):.3f}, copy {mean([mean(w['copy']) for w in warps]):.3f}, "
+              f"best single transfer ({best_fixed}) {mean([mean(w[best_fixed]) for w in warps]):.3f}; "
+              f"choices: {', '.join(f'{p} {k}' for p, k in counts.items())}")
     if args.out:
         with open(args.out, "w") as fh:
-            json.dump({"named styles": named, "random warps": warps}, fh, indent=1)
+            json.dump({"named styles": named, "random warps": warps, "second exemplar": validation,
+                       "second exemplar, random warps": warp_validation}, fh, indent=1)
 
 
 if __name__ == "__main__":
