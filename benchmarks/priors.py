@@ -26,8 +26,8 @@ and Deformation Transfer, neutral and with expressions; and on how many warps it
 beats the copy.
 
 Then what a second exemplar would decide: the same style (or warp) made on one more
-identity (``SECOND_SEED``, in no other face set) is a validation pair, and for each style
-and warp the transfer with the lowest error on it is chosen. Its error on the
+identity (``lego.exemplar.second_exemplar``'s, in no other face set) is a validation
+pair, and for each style and warp the transfer with the lowest error on it is chosen. Its error on the
 held-out faces is set beside the copy's and the best single transfer's.
 
     python benchmarks/priors.py [--warps 20] [--out FILE]
@@ -45,14 +45,13 @@ import numpy as np
 import torch
 
 from lego.baselines import DeformationTransfer, LandmarkField
-from lego.exemplar import exemplar_coefficients, make_exemplar
+from lego.exemplar import exemplar_coefficients, make_exemplar, second_exemplar
 from lego.metrics import HELD_OUT_SEED, held_out_coefficients
 from lego.morphable import MorphableModel
 from lego.styles import STYLES, apply_style, random_style_warp
 from lego.synthetic import load_tiny_head
 
 Transfer = Callable[[np.ndarray], np.ndarray]  # (N, 3) face -> (N, 3) stylized face, meters
-SECOND_SEED = HELD_OUT_SEED + 3  # the second exemplar's identity: in none of the evaluation sets
 
 FIELD_VARIANTS = {"field": {}, "field ridge=1e-3": {"ridge": 1e-3}, "field ridge=1e-1": {"ridge": 1e-1},
                   "field width=0.25": {"width": 0.25}, "field width=0.4": {"width": 0.4}}
@@ -95,7 +94,7 @@ def main() -> None:
     torch.set_num_threads(1)
     model = load_tiny_head()
     f64 = lambda t: t.detach().double().numpy()  # noqa: E731
-    second = model(*held_out_coefficients(model, 1, seed=SECOND_SEED, expression_std=0.0)).detach()
+    second = second_exemplar(model, "goblin").source[None]  # the identity (the style is applied below)
     named: dict[str, dict[str, dict[str, list[float]]]] = {}
     validation: dict[str, dict[str, list[float]]] = {}
     for style in STYLES:
@@ -141,25 +140,28 @@ def main() -> None:
             line += f"    {mean(per_warp):.3f}  {wins:2d} of {len(warps)}"
         print(line)
 
-    def chosen(val: dict[str, list[float]]) -> str:
-        return min(val, key=lambda name: mean(val[name]))
+    def chosen(val: dict[str, list[float]], among: list[str]) -> str:
+        return min(among, key=lambda name: mean(val[name]))
 
-    print("\nChosen on a second exemplar (the lowest error on it), then on the held-out faces:")
-    picks = {s: chosen(validation[s]) for s in STYLES}
-    for style in STYLES:
-        n = {name: mean(v) for name, v in named[style]["neutral"].items()}
-        print(f"  {style:8s} chose {picks[style]:26s} {n[picks[style]]:.3f}   (copy {n['copy']:.3f}, DT {n['DT']:.3f}, "
-              f"best {min(n, key=n.get)} {min(n.values()):.3f})")
-    summary = {c: mean([mean(named[s][c][picks[s]]) for s in STYLES]) for c in ("neutral", "expressive")}
-    print(f"  named styles, mean neutral / expressive: chosen {summary['neutral']:.3f} / {summary['expressive']:.3f}")
-    if warps:
-        warp_picks = [chosen(v) for v in warp_validation]
-        per_warp = [mean(w[p]) for w, p in zip(warps, warp_picks)]
-        counts = {p: warp_picks.count(p) for p in dict.fromkeys(warp_picks)}
-        best_fixed = min(names, key=lambda name: mean([mean(w[name]) for w in warps]))
-        print(f"  random warps: chosen {mean(per_warp):.3f}, copy {mean([mean(w['copy']) for w in warps]):.3f}, "
-              f"best single transfer ({best_fixed}) {mean([mean(w[best_fixed]) for w in warps]):.3f}; "
-              f"choices: {', '.join(f'{p} {k}' for p, k in counts.items())}")
+    for label, among in (("the three priors (copy, DT, field)", ["copy", "DT", "field"]),
+                         ("every transfer above", names)):
+        print(f"\nChosen among {label} on a second exemplar (the lowest error on it), then on the held-out faces:")
+        picks = {s: chosen(validation[s], among) for s in STYLES}
+        for style in STYLES:
+            n = {name: mean(v) for name, v in named[style]["neutral"].items()}
+            print(f"  {style:8s} chose {picks[style]:26s} {n[picks[style]]:.3f}   (copy {n['copy']:.3f}, "
+                  f"DT {n['DT']:.3f}, best {min(n, key=n.get)} {min(n.values()):.3f})")
+        summary = {c: mean([mean(named[s][c][picks[s]]) for s in STYLES]) for c in ("neutral", "expressive")}
+        print(f"  named styles, mean neutral / expressive: chosen {summary['neutral']:.3f} / "
+              f"{summary['expressive']:.3f}")
+        if warps:
+            warp_picks = [chosen(v, among) for v in warp_validation]
+            per_warp = [mean(w[p]) for w, p in zip(warps, warp_picks)]
+            counts = {p: warp_picks.count(p) for p in dict.fromkeys(warp_picks)}
+            best_fixed = min(among, key=lambda name: mean([mean(w[name]) for w in warps]))
+            print(f"  random warps: chosen {mean(per_warp):.3f}, copy {mean([mean(w['copy']) for w in warps]):.3f}, "
+                  f"best single transfer ({best_fixed}) {mean([mean(w[best_fixed]) for w in warps]):.3f}; "
+                  f"choices: {', '.join(f'{p} {k}' for p, k in counts.items())}")
     if args.out:
         with open(args.out, "w") as fh:
             json.dump({"named styles": named, "random warps": warps, "second exemplar": validation,

@@ -30,6 +30,11 @@ matters, in ``T_f``: it makes a rotation + uniform scale of the pair give
 exactly ``T_f = s R``, so such a style transfers exactly (a unit normal would
 scale the normal direction by 1, not s).
 
+``choose_prior`` (beyond the paper) settles between the copy's prior and the
+field's with a *second* pair of the same style on another identity: each
+transfers the first pair onto the second identity, and the one closer to the
+second stylized face wins. ``lego finetune --preset auto`` fits D_T to it.
+
 Translation is not determined by gradients. Convention: in every connected
 component, the output's vertex centroid is the input's moved by the
 exemplar's own mean displacement there, ``mean(M_T - M_S)``. So transferring
@@ -40,6 +45,7 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
+from dataclasses import dataclass
 from typing import Literal, TypeVar
 
 import numpy as np
@@ -52,7 +58,7 @@ from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 
 __all__ = ["DeformationTransfer", "DeformationTransferNetwork", "ExemplarOffset", "LandmarkField",
-           "LandmarkFieldNetwork"]
+           "LandmarkFieldNetwork", "PriorChoice", "choose_prior"]
 
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
@@ -408,3 +414,58 @@ class LandmarkFieldNetwork(torch.nn.Module):
         """``(B, Z) -> (B, N, 3)`` meters (no gradient through the field)."""
         faces = self.ds.deform_template(model, z)
         return faces + self.field.displacement(faces.detach())
+
+
+@dataclass(frozen=True)
+class PriorChoice:
+    """What a second pair says: the D_T preset whose prior it supports, and the evidence.
+
+    Attributes:
+        preset: ``"copy"`` (the style rides on the surface points) or ``"field"`` (it
+            follows the face's landmarks and size).
+        errors: per preset, the RMS error of its transfer of the first pair onto the
+            second identity against the second stylized face, as a fraction of the
+            second pair's own displacement.
+    """
+
+    preset: str
+    errors: dict[str, float]
+
+
+def choose_prior(model: MorphableModel, source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor,
+                 second_source: np.ndarray | torch.Tensor, second_target: np.ndarray | torch.Tensor) -> PriorChoice:
+    """Choose between the copy's prior and the landmark field's with a second pair (beyond the paper).
+
+    One pair cannot tell them apart: both reproduce it exactly. The same style made on
+    another identity can, since each prior predicts it differently. Measured with
+    ``benchmarks/priors.py`` (``lego.exemplar.second_exemplar``'s identity, then 10 held-out
+    faces): it chose the field for all five named styles and the copy for all 20 random
+    warps. On the held-out faces the field leaves less than the copy on four of the styles
+    and ties it on the alien, and the copy leaves less than the field on every warp.
+
+    Args:
+        model: the morphable model (the field's landmarks).
+        source, target: ``(N, 3)`` the pair D_T is fitted to, meters, template topology.
+        second_source, second_target: ``(N, 3)`` the same style on another identity.
+
+    Raises:
+        ValueError: shapes or topology, a second identity equal to the first (every
+            transfer gives the first pair back there), or a second pair with no displacement.
+    """
+    first = [_as_f64(source, "source"), _as_f64(target, "target")]
+    second = [_as_f64(second_source, "second source"), _as_f64(second_target, "second target")]
+    n = model.v_template.shape[0]
+    if any(v.shape != (n, 3) for v in first + second):
+        raise ValueError(f"both pairs must be ({n}, 3) meshes in the model's template topology, got "
+                         f"{[v.shape for v in first + second]}")
+    rms = lambda d: float(np.sqrt(np.square(d).sum(-1).mean()))  # noqa: E731
+    shown = rms(second[1] - second[0])
+    if shown == 0.0:
+        raise ValueError("the second pair shows no style: its two meshes are identical")
+    if rms(second[0] - first[0]) < 1e-3 * shown:
+        raise ValueError("the second pair must be on another identity: on the first identity every prior gives "
+                         "the first pair's target back, so it cannot tell them apart")
+    field = LandmarkField(model, first[0], first[1])
+    predictions = {"copy": second[0] + (first[1] - first[0]), "field": second[0] + field.displacement(second[0])}
+    errors = {name: rms(p - second[1]) / shown for name, p in predictions.items()}
+    return PriorChoice(min(errors, key=errors.get), errors)

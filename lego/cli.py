@@ -116,7 +116,12 @@ def _run_finetune(args: argparse.Namespace) -> None:
     report = run_finetuning(args.style, args.exemplar, args.preset, args.steps, args.seed, args.out,
                             args.image_size, ds_path=args.ds, clip_model=args.clip_model,
                             clip_weights=args.clip_weights, clip_config=args.clip_config, device=args.device,
-                            force=args.force, train=args.train, model_spec=args.model, fit_steps=args.fit_steps)
+                            force=args.force, train=args.train, model_spec=args.model, fit_steps=args.fit_steps,
+                            second_exemplar=args.second_exemplar)
+    if "prior_choice" in report:
+        choice = report["prior_choice"]
+        print(f"--preset auto chose {choice['preset']}: carried onto the second identity, the copy leaves "
+              f"{choice['errors']['copy']:.0%} of its style and the landmark field {choice['errors']['field']:.0%}")
     print(f"wrote {report['checkpoint']} in {report['seconds']} s")
     if "ground_truth" in report:
         gt, floor = report["ground_truth"], report["ground_truth_ds"]
@@ -233,10 +238,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--style", default=None, help="a procedural style: cartoon, goblin, ogre, alien, elf")
     p.add_argument("--exemplar", nargs=2, type=Path, default=None, metavar=("IDENTITY.obj", "STYLE.obj"),
                    help="your own pair, both in template topology")
-    p.add_argument("--preset", choices=PRESETS, default="tiny",
+    p.add_argument("--preset", choices=PRESETS + ("auto",), default="tiny",
                    help="tiny: the paper's losses at CPU size; paper: the official recipe (CLIP, GPU); "
                         "copy: the exemplar's offset carried to every face, no image losses (what lego stylize "
-                        "loads by default)")
+                        "loads by default); field: fitted to the landmark field; auto: copy or field, whichever "
+                        "a second pair supports (--second-exemplar; for --style, the style on a second identity)")
+    p.add_argument("--second-exemplar", nargs=2, type=Path, default=None, metavar=("IDENTITY2.obj", "STYLE2.obj"),
+                   help="for --preset auto: the same style made on another identity, both in template topology")
     p.add_argument("--steps", type=int, default=None, help="override the preset's steps (copy: its warm start's)")
     p.add_argument("--fit-steps", type=int, default=None, metavar="N",
                    help="steps fitting z_ref to your --exemplar identity through D_S (default 300)")

@@ -25,6 +25,9 @@ from lego.utils import atomic_path, data_dir
 
 #: The exemplar identity: beta drawn with this seed, scaled toward the mean.
 EXEMPLAR_SEED, EXEMPLAR_SCALE = 7, 0.8
+#: The identity of ``second_exemplar``: a neutral face drawn with this seed, in no evaluation set
+#: (those of ``lego.metrics`` are drawn with ``HELD_OUT_SEED`` + 0, 1, 2).
+SECOND_EXEMPLAR_SEED = 20240620
 
 
 @dataclass(frozen=True)
@@ -55,6 +58,16 @@ def exemplar_coefficients(model: MorphableModel) -> tuple[Tensor, Tensor]:
 def make_exemplar(model: MorphableModel, style: str) -> Exemplar:
     """The procedural pair for a named style."""
     beta, psi = exemplar_coefficients(model)
+    with torch.no_grad():
+        source = model(beta, psi)[0]
+    return Exemplar(source, apply_style(style, model, source), beta, psi, style)
+
+
+def second_exemplar(model: MorphableModel, style: str) -> Exemplar:
+    """The same procedural style on another identity: the second pair ``lego.baselines.choose_prior``
+    (``lego finetune --style NAME --preset auto``) decides with."""
+    g = torch.Generator().manual_seed(SECOND_EXEMPLAR_SEED)
+    beta, psi = model.sample_coefficients(1, expression_std=0.0, generator=g)
     with torch.no_grad():
         source = model(beta, psi)[0]
     return Exemplar(source, apply_style(style, model, source), beta, psi, style)

@@ -400,16 +400,22 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
                    out: Path | None, image_size: int, *, ds_path: Path | None = None, clip_model: str | None = None,
                    clip_weights: Path | None = None, clip_config: Path | None = None, device: str = "cpu",
                    force: bool = False, train: str | None = None, model_spec: str = "tiny",
-                   fit_steps: int | None = None) -> dict:
+                   fit_steps: int | None = None, second_exemplar: list[Path] | None = None) -> dict:
     """Fine-tune a D_S (the shipped one by default) on a procedural style or a user's OBJ pair.
+
+    ``preset="auto"`` (beyond the paper) fits the ``copy`` or the ``field`` preset, whichever
+    prior a second pair of the same style supports (``lego.baselines.choose_prior``): the
+    user's ``second_exemplar`` OBJ pair, or for a procedural style that style on
+    ``lego.exemplar.second_exemplar``'s identity. The report then has ``prior_choice``.
 
     The image encoder is the shipped tiny one, or a CLIP from ``clip_model`` with local
     ``clip_weights`` (never downloaded). Reports the ground truth for the shipped styles
     only (a user's pair has none, whatever its file is called). An existing ``out`` is
     replaced only with ``force``; every check runs before the first step.
     """
+    from lego.baselines import choose_prior
     from lego.encoders import load_tiny_encoder
-    from lego.exemplar import load_exemplar, load_exemplar_pair
+    from lego.exemplar import load_exemplar, load_exemplar_pair, second_exemplar as procedural_second
     from lego.metrics import stylization_errors
     from lego.morphable import load_model
     from lego.render import HierarchicalRig
@@ -429,8 +435,20 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
                          "with --exemplar IDENTITY.obj STYLE.obj")
     if model_spec != "tiny" and ds_path is None:
         raise ValueError("--model needs --ds: the D_S pretrained on that model (lego pretrain --model ...)")
+    if second_exemplar is not None and preset != "auto":
+        raise ValueError("--second-exemplar is read only by --preset auto, which it decides")
+    if preset == "auto" and style is None and second_exemplar is None:
+        raise ValueError("--preset auto needs --second-exemplar IDENTITY2.obj STYLE2.obj, the same style on another "
+                         "identity: one pair cannot tell the copy's prior from the landmark field's")
     seed_everything(seed)
     model = load_model(model_spec)
+    pair = load_exemplar(style) if style is not None else load_exemplar_pair(model, exemplar[0], exemplar[1])
+    choice = None
+    if preset == "auto":
+        second = (procedural_second(model, style) if second_exemplar is None
+                  else load_exemplar_pair(model, second_exemplar[0], second_exemplar[1]))
+        choice = choose_prior(model, pair.source, pair.target, second.source, second.target)
+        preset = choice.preset
     # The copy preset has no loss steps: its --steps is the length of its warm start.
     steps_field = "init_steps" if FinetuneConfig.preset(preset).steps == 0 else "steps"
     overrides = {"seed": seed, **({} if steps is None else {steps_field: steps}),
@@ -442,7 +460,6 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
     if (ds.cfg.n_shape, ds.cfg.n_expr) != (model.n_shape, model.n_expr):
         raise ValueError(f"{ds_path}: D_S takes {ds.cfg.n_shape}/{ds.cfg.n_expr} coefficients, the model "
                          f"{model.name} has {model.n_shape}/{model.n_expr}")
-    pair = load_exemplar(style) if style is not None else load_exemplar_pair(model, exemplar[0], exemplar[1])
     # Shipped styles go next to the shipped D_S; a user's pair into the working folder.
     out = out or (finetuned_path(pair.style, preset) if style is not None else Path(f"dt_{pair.style}_{preset}.pt"))
     check_new_output(out, force=force, what="D_T")
@@ -460,6 +477,8 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
     report = {"checkpoint": str(out), "seconds": round(time.perf_counter() - start, 1),
               "final_losses": {k: history[k][-1] for k in history if k.startswith("raw_") or k == "warm_start"}}
     report["model"] = model.name
+    if choice is not None:
+        report["prior_choice"] = {"preset": choice.preset, "errors": choice.errors}
     if style is not None and pair.style in STYLES:  # a user's "elf.obj" is not the procedural elf
         dt, ds, model = dt.cpu(), ds.cpu(), model.cpu()
         report["ground_truth"] = stylization_errors(dt, model, pair.style)

@@ -14,10 +14,11 @@ from lego.baselines import (
     ExemplarOffset,
     LandmarkField,
     LandmarkFieldNetwork,
+    choose_prior,
 )
 from lego.checkpoints import load_network
-from lego.exemplar import load_exemplar
-from lego.styles import STYLES, Anchors, apply_style, gaussian_bumps, radial_scaling
+from lego.exemplar import load_exemplar, second_exemplar
+from lego.styles import STYLES, Anchors, apply_style, gaussian_bumps, radial_scaling, random_style_warp
 from lego.utils import data_dir
 
 
@@ -257,3 +258,31 @@ def test_random_warp_errors_report_every_transfer_per_warp(head):
     assert all(len(v) == 2 and all(0.0 < f < 1.0 for f in v) for v in errors.values()), errors
     with pytest.raises(ValueError, match="n_warps"):
         random_warp_errors(head, n_warps=0)
+
+
+def test_a_second_pair_tells_the_priors_apart(head):
+    """Both priors reproduce the first pair; carried onto a second identity they differ. The named
+    styles are made around landmarks (measured: the field leaves 0.12-0.18 of the second pair's
+    style, the copy 0.13-0.26); a random warp is mostly bumps riding on vertices (the copy wins)."""
+    for style in STYLES:
+        first, second = load_exemplar(style), second_exemplar(head, style)
+        choice = choose_prior(head, first.source, first.target, second.source, second.target)
+        assert choice.preset == "field" and choice.errors["field"] < choice.errors["copy"] < 0.3, (style, choice)
+    first, second = load_exemplar("goblin").source, second_exemplar(head, "goblin").source
+
+    def warp(v):
+        return random_style_warp(head, v[None], torch.Generator().manual_seed(1000))[0]
+
+    choice = choose_prior(head, first, warp(first), second, warp(second))
+    assert choice.preset == "copy" and choice.errors["copy"] < choice.errors["field"], choice
+
+
+def test_choose_prior_refuses_a_second_pair_that_cannot_decide(head, pair):
+    source, target = pair
+    other = second_exemplar(head, "goblin")
+    with pytest.raises(ValueError, match="another identity"):
+        choose_prior(head, source, target, source, target)
+    with pytest.raises(ValueError, match="no style"):
+        choose_prior(head, source, target, other.source, other.source)
+    with pytest.raises(ValueError, match="template topology"):
+        choose_prior(head, source, target, other.source[:-1], other.target[:-1])

@@ -103,6 +103,38 @@ def test_finetune_command_field_preset(tmp_path, capsys):
     assert extra["finetune_config"]["init"] == "field" and len(extra["history"]["warm_start"]) == 3
 
 
+def test_finetune_command_auto_preset_lets_a_second_pair_choose(tmp_path, capsys):
+    from lego.checkpoints import read_checkpoint
+    from lego.exemplar import make_exemplar, second_exemplar
+    from lego.mesh import save_mesh
+    from lego.synthetic import load_tiny_head
+
+    out = tmp_path / "dt_auto.pt"
+    assert main(["finetune", "--style", "ogre", "--preset", "auto", "--steps", "2", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "--preset auto chose field" in printed and "ground truth" in printed
+    assert read_checkpoint(out)["extra"]["finetune_config"]["init"] == "field"
+    head = load_tiny_head()
+    faces = head.faces.numpy()
+    for name, ex in (("me", make_exemplar(head, "ogre")), ("other", second_exemplar(head, "ogre"))):
+        save_mesh(tmp_path / f"{name}.obj", ex.source.numpy(), faces)
+        save_mesh(tmp_path / f"{name}_ogre.obj", ex.target.numpy(), faces)
+    pair = ["--exemplar", str(tmp_path / "me.obj"), str(tmp_path / "me_ogre.obj")]
+    second = ["--second-exemplar", str(tmp_path / "other.obj"), str(tmp_path / "other_ogre.obj")]
+    assert main(["finetune", *pair, "--preset", "auto", "--out", str(tmp_path / "x.pt")]) == 2
+    assert "--second-exemplar" in capsys.readouterr().err
+    assert main(["finetune", *pair, *second, "--preset", "copy", "--out", str(tmp_path / "y.pt")]) == 2
+    assert "only by --preset auto" in capsys.readouterr().err
+    same = ["--second-exemplar", str(tmp_path / "me.obj"), str(tmp_path / "me_ogre.obj")]
+    assert main(["finetune", *pair, *same, "--preset", "auto", "--out", str(tmp_path / "z.pt")]) == 2
+    assert "another identity" in capsys.readouterr().err
+    assert not any((tmp_path / n).exists() for n in ("x.pt", "y.pt", "z.pt"))
+    mine = tmp_path / "mine.pt"
+    assert main(["finetune", *pair, *second, "--preset", "auto", "--steps", "2", "--fit-steps", "2",
+                 "--out", str(mine)]) == 0
+    assert "--preset auto chose field" in capsys.readouterr().out and mine.is_file()
+
+
 def test_finetune_command(tmp_path, capsys):
     from lego.exemplar import make_exemplar
     from lego.mesh import save_mesh
