@@ -64,10 +64,10 @@ def transfers(model: MorphableModel, source: np.ndarray, target: np.ndarray) -> 
     offset = target - source
     dt = DeformationTransfer(source, target, model.faces)
     out: dict[str, Transfer] = {"copy": lambda x: x + offset, "DT": dt.transfer}
-    for name, kwargs in FIELD_VARIANTS.items():
-        field = LandmarkField(model, source, target, **kwargs)
+    fields = {name: LandmarkField(model, source, target, **kwargs) for name, kwargs in FIELD_VARIANTS.items()}
+    for name, field in fields.items():
         out[name] = (lambda f: lambda x: x + f.displacement(x))(field)
-    shipped = LandmarkField(model, source, target)
+    shipped = fields["field"]
     # The field's part alone moves M_S to M_T less the residual; DT carries the rest from there.
     rest = DeformationTransfer(target - shipped.residual, target, model.faces)
     out["field, DT residual"] = lambda x: rest.transfer(x + shipped.displacement(x) - shipped.residual)
