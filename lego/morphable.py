@@ -37,8 +37,7 @@ FLAME_JOINTS = ("global", "neck", "jaw", "left_eye", "right_eye")
 STAGE_REGIONS: dict[str, tuple[str, ...]] = {
     "the rig's medium views and close-ups (lego.render.HierarchicalRig)": ("face", "left_eye", "right_eye", "nose",
                                                                           "mouth"),
-    "the landmarks of the named styles, the random warps and the landmark field (lego.styles.Anchors)": (
-        "chin", "forehead", "left_ear", "right_ear"),
+    "landmarks for styles and random warps (lego.styles)": ("chin", "forehead"),
 }
 
 #: Every region some stage needs (the union of ``STAGE_REGIONS``).

@@ -73,6 +73,10 @@ def _vec(p: Tensor, x: float, y: float, z: float) -> Tensor:
     return torch.tensor([x, y, z], dtype=p.dtype, device=p.device)
 
 
+#: The regions whose centres ``Anchors`` measures (the nose tip is a landmark of its own).
+ANCHOR_REGIONS = ("left_eye", "right_eye", "nose", "mouth", "chin", "forehead", "left_ear", "right_ear")
+
+
 @dataclass(frozen=True)
 class Anchors:
     """Landmarks measured on the mesh being stylized, ``(..., 3)`` meters each."""
@@ -90,6 +94,11 @@ class Anchors:
 
     @classmethod
     def of(cls, model: MorphableModel, verts: Tensor) -> "Anchors":
+        """The landmarks on ``verts``; ``model`` must name the regions and a ``nose_tip`` landmark."""
+        missing = [n for n in ANCHOR_REGIONS if n not in model.regions]
+        if missing:
+            raise ValueError(f"the named styles and the landmark field measure the regions {list(ANCHOR_REGIONS)}; "
+                             f"model {model.name!r} lacks {missing} (pass regions= with vertex indices for them)")
         c = lambda name: model.region_centre(name, verts)[..., None, :]  # noqa: E731
         tip = verts[..., model.landmarks["nose_tip"], :][..., None, :]
         left, right = c("left_eye"), c("right_eye")
