@@ -7,7 +7,7 @@ against the procedural truth, as a fraction of the style's displacement:
 
 - on the five named styles, 10 held-out faces (those of
   ``lego.metrics.stylization_errors``), neutral and with expressions;
-- on ``--warps N`` random warps of ``lego.styles.random_style_warp`` (the pairs and
+- on ``--warps N`` random warps (``lego.metrics.random_warp``: the pairs and
   faces of ``lego.metrics.random_warp_errors``), neutral.
 
 The transfers:
@@ -45,10 +45,10 @@ import numpy as np
 import torch
 
 from lego.baselines import DeformationTransfer, LandmarkField
-from lego.exemplar import exemplar_coefficients, make_exemplar, second_exemplar
-from lego.metrics import HELD_OUT_SEED, held_out_coefficients
+from lego.exemplar import exemplar_coefficients, make_exemplar, second_exemplar_coefficients
+from lego.metrics import HELD_OUT_SEED, held_out_coefficients, random_warp
 from lego.morphable import MorphableModel
-from lego.styles import STYLES, apply_style, random_style_warp
+from lego.styles import STYLES, apply_style
 from lego.synthetic import load_tiny_head
 
 Transfer = Callable[[np.ndarray], np.ndarray]  # (N, 3) face -> (N, 3) stylized face, meters
@@ -76,14 +76,11 @@ def transfers(model: MorphableModel, source: np.ndarray, target: np.ndarray) -> 
     return out
 
 
-def errors(model: MorphableModel, source: np.ndarray, target: np.ndarray, faces: np.ndarray,
-           truths: np.ndarray) -> dict[str, list[float]]:
+def fractions(by_name: dict[str, Transfer], faces: np.ndarray, truths: np.ndarray) -> dict[str, list[float]]:
     """Per face, each transfer's RMS error as a fraction of the truth's own displacement."""
     rms = lambda d: float(np.sqrt(np.square(d).sum(-1).mean()))  # noqa: E731
-    out: dict[str, list[float]] = {}
-    for name, transfer in transfers(model, source, target).items():
-        out[name] = [rms(transfer(x) - t) / rms(t - x) for x, t in zip(faces, truths)]
-    return out
+    return {name: [rms(transfer(x) - t) / rms(t - x) for x, t in zip(faces, truths)]
+            for name, transfer in by_name.items()}
 
 
 def main() -> None:
@@ -94,33 +91,27 @@ def main() -> None:
     torch.set_num_threads(1)
     model = load_tiny_head()
     f64 = lambda t: t.detach().double().numpy()  # noqa: E731
-    second = second_exemplar(model, "goblin").source[None]  # the identity (the style is applied below)
+    second = model(*second_exemplar_coefficients(model)).detach()  # (1, N, 3): the validation identity
+    held_out = {column: model(*held_out_coefficients(model, 10, seed=HELD_OUT_SEED + 1, expression_std=std)).detach()
+                for column, std in (("neutral", 0.0), ("expressive", 1.0))}
     named: dict[str, dict[str, dict[str, list[float]]]] = {}
     validation: dict[str, dict[str, list[float]]] = {}
     for style in STYLES:
         pair = make_exemplar(model, style)
-        validation[style] = errors(model, f64(pair.source), f64(pair.target), f64(second),
-                                   f64(apply_style(style, model, second)))
-    for column, std in (("neutral", 0.0), ("expressive", 1.0)):
-        beta, psi = held_out_coefficients(model, 10, seed=HELD_OUT_SEED + 1, expression_std=std)
-        faces = model(beta, psi).detach()
-        for style in STYLES:
-            pair = make_exemplar(model, style)
-            named.setdefault(style, {})[column] = errors(model, f64(pair.source), f64(pair.target), f64(faces),
-                                                         f64(apply_style(style, model, faces)))
+        by_name = transfers(model, f64(pair.source), f64(pair.target))
+        validation[style] = fractions(by_name, f64(second), f64(apply_style(style, model, second)))
+        named[style] = {column: fractions(by_name, f64(faces), f64(apply_style(style, model, faces)))
+                        for column, faces in held_out.items()}
     warps: list[dict[str, list[float]]] = []
     warp_validation: list[dict[str, list[float]]] = []
     if args.warps:
         source = model(*exemplar_coefficients(model))[0].detach()
-        beta, psi = held_out_coefficients(model, 10, seed=HELD_OUT_SEED + 2, expression_std=0.0)
-        faces = model(beta, psi).detach()
+        faces = model(*held_out_coefficients(model, 10, seed=HELD_OUT_SEED + 2, expression_std=0.0)).detach()
         for k in range(args.warps):
-            def warp(v: torch.Tensor) -> torch.Tensor:
-                return random_style_warp(model, v[None], torch.Generator().manual_seed(1000 + k))[0]
-            warps.append(errors(model, f64(source), f64(warp(source)), f64(faces),
-                                np.stack([f64(warp(x)) for x in faces])))
-            warp_validation.append(errors(model, f64(source), f64(warp(source)), f64(second),
-                                          np.stack([f64(warp(x)) for x in second])))
+            warp = random_warp(model, k)
+            by_name = transfers(model, f64(source), f64(warp(source)))
+            warps.append(fractions(by_name, f64(faces), np.stack([f64(warp(x)) for x in faces])))
+            warp_validation.append(fractions(by_name, f64(second), np.stack([f64(warp(x)) for x in second])))
 
     mean = lambda v: float(np.mean(v))  # noqa: E731
     names = list(next(iter(named.values()))["neutral"])

@@ -186,7 +186,7 @@ def run_animation(input_path: Any, out: Any, *, style: str, clip: str, frames: i
     from pathlib import Path
 
     from lego.mesh import load_mesh, save_mesh
-    from lego.stylize import DEFAULT_STYLE_PRESET, Stylizer
+    from lego.stylize import Stylizer
     from lego.utils import atomic_dir, check_new_output, check_output_dir
     from lego.viz import render_mesh
 
@@ -199,7 +199,7 @@ def run_animation(input_path: Any, out: Any, *, style: str, clip: str, frames: i
     if meshes_dir is not None:
         check_output_dir(Path(meshes_dir), owner="lego animate")
     face = load_mesh(input_path)
-    stylizer = Stylizer.default(preset=preset or DEFAULT_STYLE_PRESET)
+    stylizer = Stylizer.default(preset=preset)
     if clip in CLIPS:
         the_clip = make_clip(clip, stylizer.model, frames=frames)
     elif Path(clip).suffix == ".npy" and Path(clip).is_file():

@@ -57,17 +57,22 @@ def exemplar_coefficients(model: MorphableModel) -> tuple[Tensor, Tensor]:
 
 def make_exemplar(model: MorphableModel, style: str) -> Exemplar:
     """The procedural pair for a named style."""
-    beta, psi = exemplar_coefficients(model)
-    with torch.no_grad():
-        source = model(beta, psi)[0]
-    return Exemplar(source, apply_style(style, model, source), beta, psi, style)
+    return _procedural_pair(model, style, *exemplar_coefficients(model))
 
 
 def second_exemplar(model: MorphableModel, style: str) -> Exemplar:
     """The same procedural style on another identity: the second pair ``lego.baselines.choose_prior``
     (``lego finetune --style NAME --preset auto``) decides with."""
+    return _procedural_pair(model, style, *second_exemplar_coefficients(model))
+
+
+def second_exemplar_coefficients(model: MorphableModel) -> tuple[Tensor, Tensor]:
+    """The identity of ``second_exemplar``: ``(beta (1, S), psi (1, E))``, neutral."""
     g = torch.Generator().manual_seed(SECOND_EXEMPLAR_SEED)
-    beta, psi = model.sample_coefficients(1, expression_std=0.0, generator=g)
+    return model.sample_coefficients(1, expression_std=0.0, generator=g)
+
+
+def _procedural_pair(model: MorphableModel, style: str, beta: Tensor, psi: Tensor) -> Exemplar:
     with torch.no_grad():
         source = model(beta, psi)[0]
     return Exemplar(source, apply_style(style, model, source), beta, psi, style)

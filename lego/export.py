@@ -143,9 +143,9 @@ def run_export_rig(input_path: Any, out: Any, *, style: str, amplitude: float = 
     """``lego export-rig``: read a face in any topology and write its stylized rig folder
     (a style name loads ``preset``'s shipped D_T)."""
     from lego.mesh import load_mesh
-    from lego.stylize import DEFAULT_STYLE_PRESET, Stylizer
+    from lego.stylize import Stylizer
 
     check_output_dir(Path(out), owner=RIG_OWNER)
     face = load_mesh(input_path)
-    stylizer = Stylizer.default(preset=preset or DEFAULT_STYLE_PRESET)
+    stylizer = Stylizer.default(preset=preset)
     return export_blendshapes(stylizer, face, style, out, amplitude=amplitude, jaw_angle=jaw_angle)

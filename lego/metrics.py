@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -150,6 +151,17 @@ def stylization_error_maps(net: SurfaceDeformationNetwork, model: MorphableModel
     return out
 
 
+def random_warp(model: MorphableModel, k: int, seed: int = 1000) -> Callable[[torch.Tensor], torch.Tensor]:
+    """Warp ``k`` of ``random_warp_errors``: ``lego.styles.random_style_warp`` with generator seed
+    ``seed + k``, the same draws for every face, as a function ``(N, 3) -> (N, 3)`` meters."""
+    from lego.styles import random_style_warp
+
+    def warp(v: torch.Tensor) -> torch.Tensor:
+        return random_style_warp(model, v[None], torch.Generator().manual_seed(seed + k))[0]
+
+    return warp
+
+
 @torch.no_grad()
 def random_warp_errors(model: MorphableModel, n_warps: int = 20, n_faces: int = 10,
                        seed: int = 1000) -> dict[str, list[float]]:
@@ -166,7 +178,6 @@ def random_warp_errors(model: MorphableModel, n_warps: int = 20, n_faces: int = 
     """
     from lego.baselines import DeformationTransfer, LandmarkField
     from lego.exemplar import exemplar_coefficients
-    from lego.styles import random_style_warp
 
     if n_warps < 1 or n_faces < 1:
         raise ValueError(f"n_warps and n_faces must be >= 1, got {n_warps} and {n_faces}")
@@ -175,9 +186,7 @@ def random_warp_errors(model: MorphableModel, n_warps: int = 20, n_faces: int = 
     faces = model(beta, psi)
     out: dict[str, list[float]] = {"copy M_T - M_S": [], "Deformation Transfer": [], "landmark field": []}
     for k in range(n_warps):
-        def warp(v: torch.Tensor) -> torch.Tensor:
-            return random_style_warp(model, v[None], torch.Generator().manual_seed(seed + k))[0]
-
+        warp = random_warp(model, k, seed)
         target = warp(source)
         field = LandmarkField(model, source, target)
         transfers = {"copy M_T - M_S": lambda x: x + (target - source),

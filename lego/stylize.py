@@ -146,8 +146,9 @@ class Stylizer:
         self._styles: dict[str, SurfaceDeformationNetwork] = {}
 
     @classmethod
-    def default(cls, refine_steps: int = DEFAULT_REFINE_STEPS, preset: str = DEFAULT_STYLE_PRESET) -> Stylizer:
-        """The shipped tiny head, ``ds_tiny.pt`` and ``mage_tiny.pt``; style names load ``preset``'s D_T."""
+    def default(cls, refine_steps: int = DEFAULT_REFINE_STEPS, preset: str | None = None) -> Stylizer:
+        """The shipped tiny head, ``ds_tiny.pt`` and ``mage_tiny.pt``; style names load ``preset``'s D_T
+        (None: ``DEFAULT_STYLE_PRESET``)."""
         from lego.checkpoints import load_network
         from lego.mage import load_mage
         from lego.synthetic import load_tiny_head
@@ -159,7 +160,8 @@ class Stylizer:
             raise FileNotFoundError(f"the shipped D_S is missing ({path}); restore it from git or retrain it "
                                     "with `lego pretrain --preset tiny --force`")
         ds, _ = load_network(path)
-        return cls(model, ds.eval(), load_mage(ds=ds), preset=preset, refine_steps=refine_steps)
+        return cls(model, ds.eval(), load_mage(ds=ds), preset=preset or DEFAULT_STYLE_PRESET,
+                   refine_steps=refine_steps)
 
     def style(self, name_or_path: str | PathLike | SurfaceDeformationNetwork) -> SurfaceDeformationNetwork:
         """A D_T: a shipped style's name, a D_T file (checked against this D_S), or a network as is."""
@@ -314,8 +316,7 @@ def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequ
         if target.faces is None:
             raise ValueError(f"{topology}: a desired topology must be a mesh with faces, not a point cloud")
     psi = _parse_floats(expression, "--expression")
-    stylizer = Stylizer.default(DEFAULT_REFINE_STEPS if refine_steps is None else refine_steps,
-                                preset=preset or DEFAULT_STYLE_PRESET)
+    stylizer = Stylizer.default(DEFAULT_REFINE_STEPS if refine_steps is None else refine_steps, preset=preset)
     if len(styles) > 1:
         w = _parse_floats(weights, "--weights") if isinstance(weights, str) or weights is None else list(weights)
         if w is None:

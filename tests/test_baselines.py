@@ -18,7 +18,8 @@ from lego.baselines import (
 )
 from lego.checkpoints import load_network
 from lego.exemplar import load_exemplar, second_exemplar
-from lego.styles import STYLES, Anchors, apply_style, gaussian_bumps, radial_scaling, random_style_warp
+from lego.metrics import random_warp
+from lego.styles import STYLES, Anchors, apply_style, gaussian_bumps, radial_scaling
 from lego.utils import data_dir
 
 
@@ -269,10 +270,7 @@ def test_a_second_pair_tells_the_priors_apart(head):
         choice = choose_prior(head, first.source, first.target, second.source, second.target)
         assert choice.preset == "field" and choice.errors["field"] < choice.errors["copy"] < 0.3, (style, choice)
     first, second = load_exemplar("goblin").source, second_exemplar(head, "goblin").source
-
-    def warp(v):
-        return random_style_warp(head, v[None], torch.Generator().manual_seed(1000))[0]
-
+    warp = random_warp(head, 0)
     choice = choose_prior(head, first, warp(first), second, warp(second))
     assert choice.preset == "copy" and choice.errors["copy"] < choice.errors["field"], choice
 

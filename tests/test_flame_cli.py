@@ -104,6 +104,10 @@ def test_a_flame_user_pretrains_and_finetunes_from_the_command_line(flame_pkl, t
         assert dt.deform_template(flame, payload["extra"]["z_ref"]).shape == (1, N_VERTS, 3)
     assert main(["finetune", "--model", str(flame_pkl), "--style", "elf", "--ds", str(ds_path)]) == 2
     assert "--exemplar" in capsys.readouterr().err
+    # The field preset measures the landmarks of lego.styles.Anchors (it raised KeyError 'nose_tip' on FLAME).
+    assert main(["finetune", "--model", str(flame_pkl), "--exemplar", "me.obj", "me_nose.obj", "--preset", "field",
+                 "--steps", "2", "--ds", str(ds_path)]) == 0
+    assert "dt_me_nose_field.pt" in capsys.readouterr().out and (tmp_path / "dt_me_nose_field.pt").is_file()
 
 
 def test_a_flame_model_has_the_landmarks_of_the_named_styles_and_the_field(flame_pkl):
@@ -127,19 +131,3 @@ def test_a_flame_model_has_the_landmarks_of_the_named_styles_and_the_field(flame
                              flame.weights, flame.kintree_table, regions)
     with pytest.raises(ValueError, match=r"lacks \['left_ear', 'right_ear'\].*regions="):
         LandmarkField(earless, v, v + bump)
-
-
-def test_a_flame_user_finetunes_with_the_field_preset(flame_pkl, tmp_path, capsys, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    assert main(["pretrain", "--model", str(flame_pkl), "--preset", "paper", "--steps", "1",
-                 "--eval-faces", "1"]) == 0
-    flame = load_model(flame_pkl)
-    v = flame.v_template.numpy()
-    tip = v[flame.landmarks["nose_tip"]]
-    bump = 0.01 * np.exp(-np.square(v - tip).sum(1) / (2 * 0.015**2))[:, None] * np.array([0.0, 0.0, 1.0])
-    save_mesh(tmp_path / "me.obj", v, flame.faces.numpy())
-    save_mesh(tmp_path / "me_nose.obj", v + bump, flame.faces.numpy())
-    capsys.readouterr()
-    assert main(["finetune", "--model", str(flame_pkl), "--exemplar", "me.obj", "me_nose.obj", "--preset", "field",
-                 "--steps", "2", "--ds", "ds_paper_generic_model.pt"]) == 0
-    assert "dt_me_nose_field.pt" in capsys.readouterr().out and (tmp_path / "dt_me_nose_field.pt").is_file()
