@@ -12,9 +12,12 @@ style(FLAME(beta, psi)) as a fraction of the style's own displacement RMS
   (Sumner & Popovic 2004; ``--area`` adds the area-weighted variant);
 - landmark field: ``lego.baselines.LandmarkFieldNetwork`` (beyond the paper), the
   exemplar's displacement refitted as a field anchored to the face's landmarks;
+- field + DT hybrid: ``lego.baselines.HybridTransferNetwork`` (beyond the paper), the field
+  where it fits the exemplar, Deformation Transfer where the field would only copy;
 - D_T tiny preset: ``data/synthetic/styles/dt_STYLE_tiny.pt`` (LeGO's losses at CPU size);
-- D_T copy preset: ``data/synthetic/styles/dt_STYLE_copy.pt`` (the copy as a network, what
-  ``lego stylize`` loads).
+- D_T copy preset: ``data/synthetic/styles/dt_STYLE_copy.pt`` (the copy as a network);
+- D_T hybrid preset: ``data/synthetic/styles/dt_STYLE_hybrid.pt`` (the hybrid as a network,
+  what ``lego stylize`` loads).
 
 With ``--inside``, also the neutral error at 5,000 random points *inside* the template's
 triangles (what a desired topology asks for), against the true face's surface there
@@ -42,7 +45,7 @@ import time
 
 import torch
 
-from lego.baselines import DeformationTransferNetwork, ExemplarOffset, LandmarkFieldNetwork
+from lego.baselines import DeformationTransferNetwork, ExemplarOffset, HybridTransferNetwork, LandmarkFieldNetwork
 from lego.checkpoints import load_network
 from lego.exemplar import load_exemplar
 from lego.finetune import finetuned_path, load_finetuned
@@ -72,11 +75,13 @@ def main() -> None:
             "copy M_T - M_S": ExemplarOffset(ds, exemplar),
             "Deformation Transfer": DeformationTransferNetwork(ds, exemplar, model.faces),
             "landmark field": LandmarkFieldNetwork(ds, model, exemplar),
+            "field + DT hybrid": HybridTransferNetwork(ds, model, exemplar),
         }
         if args.area:
             methods["DT area-weighted"] = DeformationTransferNetwork(ds, exemplar, model.faces, weighting="area")
         methods["D_T tiny preset"] = load_finetuned(finetuned_path(style, "tiny"), ds)[0]
         methods["D_T copy preset"] = load_finetuned(finetuned_path(style, "copy"), ds)[0]
+        methods["D_T hybrid preset"] = load_finetuned(finetuned_path(style, "hybrid"), ds)[0]
         rows = {}
         for name, net in methods.items():
             start = time.perf_counter()

@@ -18,6 +18,9 @@ The transfers:
   and with one of its settings changed (``field ridge=...`` and so on);
 - ``field, DT residual``: the field, with what it leaves on the exemplar carried by
   Deformation Transfer instead of the copy;
+- ``field + DT hybrid``: ``lego.baselines.HybridTransfer``, the field where its Gaussians
+  fit the exemplar's displacement, Deformation Transfer where the field would only copy
+  (the ``hybrid`` preset's prior);
 - ``mean of P + Q``: the average of the transfers named (an equal-weight average of
   priors that all fit the exemplar exactly).
 
@@ -44,7 +47,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from lego.baselines import DeformationTransfer, LandmarkField
+from lego.baselines import HybridTransfer, DeformationTransfer, LandmarkField
 from lego.exemplar import exemplar_coefficients, make_exemplar, second_exemplar_coefficients
 from lego.metrics import HELD_OUT_SEED, held_out_coefficients, random_warp
 from lego.morphable import MorphableModel
@@ -71,6 +74,7 @@ def transfers(model: MorphableModel, source: np.ndarray, target: np.ndarray) -> 
     # The field's part alone moves M_S to M_T less the residual; DT carries the rest from there.
     rest = DeformationTransfer(target - shipped.residual, target, model.faces)
     out["field, DT residual"] = lambda x: rest.transfer(x + shipped.displacement(x) - shipped.residual)
+    out["field + DT hybrid"] = HybridTransfer(model, source, target).transfer
     for name, parts in MEANS.items():
         out[name] = (lambda ps: lambda x: sum(out[p](x) for p in ps) / len(ps))(parts)
     return out
@@ -135,6 +139,7 @@ def main() -> None:
         return min(among, key=lambda name: mean(val[name]))
 
     for label, among in (("the three priors (copy, DT, field)", ["copy", "DT", "field"]),
+                         ("the copy and the hybrid", ["copy", "field + DT hybrid"]),
                          ("every transfer above", names)):
         print(f"\nChosen among {label} on a second exemplar (the lowest error on it), then on the held-out faces:")
         picks = {s: chosen(validation[s], among) for s in STYLES}

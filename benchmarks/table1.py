@@ -4,10 +4,13 @@ Rows, each a stylizing method measured on the 10 held-out identities of
 ``lego.metrics.stylization_errors`` (the same faces for every row):
 
 - ``LeGO (tiny preset)``: ``data/synthetic/styles/dt_STYLE_tiny.pt``, the paper's losses at CPU size;
-- ``copy preset D_T``: ``data/synthetic/styles/dt_STYLE_copy.pt``, the D_T ``lego stylize`` loads
-  (beyond the paper: fitted to carry the exemplar's offset to every face, no image losses);
+- ``copy preset D_T``: ``data/synthetic/styles/dt_STYLE_copy.pt`` (beyond the paper: fitted to
+  carry the exemplar's offset to every face, no image losses);
 - ``field preset D_T``: ``data/synthetic/styles/dt_STYLE_field.pt`` (beyond the paper: the same
   fit to the landmark field's transfer, ``lego.baselines.LandmarkField``);
+- ``hybrid preset D_T``: ``data/synthetic/styles/dt_STYLE_hybrid.pt``, the D_T ``lego stylize`` loads
+  (beyond the paper: the same fit to the field blended with Deformation Transfer,
+  ``lego.baselines.HybridTransfer``);
 - the paper's three ablations, fine-tuned here with the tiny file's own recipe
   (its stored ``finetune_config``) and one switch changed: ``w/o L_style``,
   ``direct L_style``, ``w/o hierarchical``;
@@ -19,9 +22,11 @@ Rows, each a stylizing method measured on the 10 held-out identities of
   of ``lego.baselines``, and ``D_S (no style)``;
 - ``landmark field``: ``lego.baselines.LandmarkFieldNetwork`` (beyond the paper), the
   exemplar's displacement refitted as a field anchored to the face's landmarks;
-- ``copy preset D_T via MAGE (KIND)``: what ``lego stylize`` does, the copy preset's D_T on the
+- ``field + DT hybrid``: ``lego.baselines.HybridTransferNetwork`` (beyond the paper), the field
+  where its Gaussians fit the exemplar, Deformation Transfer where the field would only copy;
+- ``hybrid preset D_T via MAGE (KIND)``: what ``lego stylize`` does, the default preset's D_T on the
   latent read from the face given as a simplified mesh or a 3k noisy point cloud (no 3DMM
-  coefficients, foreign topology): MAGE, then ``lego.mage.refine_latent``; ``copy preset D_T
+  coefficients, foreign topology): MAGE, then ``lego.mage.refine_latent``; ``hybrid preset D_T
   via MAGE alone (KIND)``: MAGE's latent unrefined, the paper's feed-forward path.
 
 Columns: ``clip_sp``, ``clip_ip`` and their mean (``lego.metrics.stylization_scores``,
@@ -50,7 +55,7 @@ from pathlib import Path
 
 import torch
 
-from lego.baselines import DeformationTransferNetwork, ExemplarOffset, LandmarkFieldNetwork
+from lego.baselines import HybridTransferNetwork, DeformationTransferNetwork, ExemplarOffset, LandmarkFieldNetwork
 from lego.checkpoints import load_network
 from lego.encoders import load_tiny_encoder
 from lego.exemplar import load_exemplar
@@ -155,14 +160,16 @@ def main() -> None:
         exemplar = load_exemplar(style)
         dt, payload = load_finetuned(finetuned_path(style, "tiny"), ds)
         shipped = FinetuneConfig.from_dict(payload["extra"]["finetune_config"])
-        dt_copy, payload_copy = load_finetuned(finetuned_path(style, DEFAULT_STYLE_PRESET), ds)
+        dt_copy, payload_copy = load_finetuned(finetuned_path(style, "copy"), ds)
         rig = HierarchicalRig.default(model, image_size=64)
         eval_rig = HierarchicalRig.default(model, image_size=64, jitter=None)
         dt_field, payload_field = load_finetuned(finetuned_path(style, "field"), ds)
-        recipes[style] = {"tiny": shipped.to_dict(), DEFAULT_STYLE_PRESET: payload_copy["extra"]["finetune_config"],
-                          "field": payload_field["extra"]["finetune_config"]}
+        dt_hybrid, payload_hybrid = load_finetuned(finetuned_path(style, "hybrid"), ds)
+        recipes[style] = {"tiny": shipped.to_dict(), "copy": payload_copy["extra"]["finetune_config"],
+                          "field": payload_field["extra"]["finetune_config"],
+                          "hybrid": payload_hybrid["extra"]["finetune_config"]}
         methods: dict[str, torch.nn.Module] = {"LeGO (tiny preset)": dt, "copy preset D_T": dt_copy,
-                                               "field preset D_T": dt_field}
+                                               "field preset D_T": dt_field, "hybrid preset D_T": dt_hybrid}
         runs: dict[str, FinetuneConfig] = {}
         if not args.no_ablations:  # (the names are filtered by --only below)
             runs.update({name: dataclasses.replace(shipped, **change) for name, change in ABLATIONS.items()})
@@ -181,12 +188,14 @@ def main() -> None:
         methods["Deformation Transfer"] = DeformationTransferNetwork(ds, exemplar, model.faces)
         methods["copy M_T - M_S"] = ExemplarOffset(ds, exemplar)
         methods["landmark field"] = LandmarkFieldNetwork(ds, model, exemplar)
+        methods["field + DT hybrid"] = HybridTransferNetwork(ds, model, exemplar)
         methods["D_S (no style)"] = ds
         if mage is not None:
             for kind in MAGE_KINDS:
-                for name, steps in ((f"copy preset D_T via MAGE ({kind})", DEFAULT_REFINE_STEPS),
-                                    (f"copy preset D_T via MAGE alone ({kind})", 0)):
-                    methods[name] = ThroughMAGE(dt_copy, Stylizer(model, ds, mage, refine_steps=steps), kind, latents)
+                for name, steps in ((f"{DEFAULT_STYLE_PRESET} preset D_T via MAGE ({kind})", DEFAULT_REFINE_STEPS),
+                                    (f"{DEFAULT_STYLE_PRESET} preset D_T via MAGE alone ({kind})", 0)):
+                    methods[name] = ThroughMAGE(methods[f"{DEFAULT_STYLE_PRESET} preset D_T"],
+                                                Stylizer(model, ds, mage, refine_steps=steps), kind, latents)
         rows = dict(kept.get(style, {}))
         for name, net in methods.items():
             if args.only is not None and not fnmatch.fnmatchcase(name, args.only):

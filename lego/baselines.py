@@ -1,4 +1,4 @@
-"""The baselines LeGO is compared with: the copied offset, Deformation Transfer and a landmark field.
+"""The baselines LeGO is compared with: the copied offset, Deformation Transfer, a landmark field and their hybrid.
 
 Each takes the one exemplar pair (M_S, M_T) in template topology and stylizes
 another face of the same topology without any learning:
@@ -30,8 +30,12 @@ matters, in ``T_f``: it makes a rotation + uniform scale of the pair give
 exactly ``T_f = s R``, so such a style transfers exactly (a unit normal would
 scale the normal direction by 1, not s).
 
+``HybridTransfer`` (beyond the paper) blends the field and Deformation Transfer per
+vertex: the field where its Gaussians fit the exemplar's displacement, Deformation
+Transfer where the field would only copy.
+
 ``choose_prior`` (beyond the paper) settles between the copy's prior and the
-field's with a *second* pair of the same style on another identity: each
+hybrid's with a *second* pair of the same style on another identity: each
 transfers the first pair onto the second identity, and the one closer to the
 second stylized face wins. ``lego finetune --preset auto`` fits D_T to it.
 
@@ -57,8 +61,8 @@ from scipy.sparse.linalg import splu
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 
-__all__ = ["DeformationTransfer", "DeformationTransferNetwork", "ExemplarOffset", "LandmarkField",
-           "LandmarkFieldNetwork", "PriorChoice", "choose_prior"]
+__all__ = ["DeformationTransfer", "DeformationTransferNetwork", "ExemplarOffset", "HybridTransfer",
+           "HybridTransferNetwork", "LandmarkField", "LandmarkFieldNetwork", "PriorChoice", "choose_prior"]
 
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
@@ -416,13 +420,99 @@ class LandmarkFieldNetwork(torch.nn.Module):
         return faces + self.field.displacement(faces.detach())
 
 
+def _neighbour_average(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    """``(n, n)`` row-stochastic: each vertex's value becomes the mean over itself and its edge neighbours."""
+    a = sp.coo_matrix((np.ones(faces.size), (faces.ravel(), np.roll(faces, 1, 1).ravel())), shape=(n, n))
+    a = ((a + a.T + sp.eye(n)) > 0).astype(np.float64).tocsr()  # each edge both ways, and the vertex itself
+    return sp.diags(1.0 / np.asarray(a.sum(1)).ravel()) @ a
+
+
+class HybridTransfer:
+    """The landmark field where it explains the exemplar, Deformation Transfer where it only copies (beyond the paper).
+
+    ``LandmarkField`` carries what its Gaussians fit of M_T - M_S by the new face's
+    landmarks, and copies the rest (its residual) vertex by vertex. Where the
+    residual is most of the displacement, the field is the copy's prior; there
+    Deformation Transfer, which carries the exemplar's stretch on the new face's own
+    triangles, is the other candidate. Per vertex,
+    ``out = w * field(X) + (1 - w) * DT(X)``, with ``w`` the share of the exemplar's
+    squared displacement there that the field's Gaussians fit,
+    ``|field part|^2 / (|field part|^2 + |residual|^2)``, averaged ``smoothing`` times
+    over each vertex and its neighbours so the blend has no seams. Both transfers give
+    M_T on M_S, so the hybrid does too; a neutral pair changes nothing.
+
+    Measured on the true faces (``benchmarks/priors.py``, 10 held-out faces): it beats
+    both the copy and Deformation Transfer on all five named styles, neutral and with
+    expressions (mean 0.140 / 0.161; the field 0.143 / 0.159, DT 0.178 / 0.208). On the
+    alien, whose cranium term the field hardly fits, it leaves 0.105 (DT 0.108, the copy
+    and the field 0.126). On random surface-riding warps it loses to the copy, as the field does.
+
+    Args:
+        model: the morphable model (landmarks, triangles).
+        source, target: ``(N, 3)`` M_S and M_T in the model's template topology, meters.
+        smoothing: rounds of neighbour averaging of the weight (>= 0).
+        **field_kwargs: ``LandmarkField``'s settings.
+
+    Attributes:
+        field, dt: the two transfers.
+        weight: ``(N, 1)`` the field's share per vertex, in ``[0, 1]``.
+    """
+
+    def __init__(self, model: MorphableModel, source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor,
+                 *, smoothing: int = 5, **field_kwargs) -> None:
+        if not (isinstance(smoothing, int) and smoothing >= 0):
+            raise ValueError(f"smoothing must be an integer >= 0, got {smoothing!r}")
+        self.field = LandmarkField(model, source, target, **field_kwargs)
+        src, tgt = _as_f64(source, "source"), _as_f64(target, "target")
+        self.dt = DeformationTransfer(src, tgt, model.faces)
+        fitted = np.square(tgt - src - self.field.residual).sum(1)
+        rest = np.square(self.field.residual).sum(1)
+        total = fitted + rest
+        # Where the exemplar does not move, neither transfer has anything to carry: DT's share (0) is as good.
+        share = np.divide(fitted, total, out=np.zeros_like(total), where=total > 0)
+        average = _neighbour_average(self.dt.faces, len(src))
+        for _ in range(smoothing):
+            share = average @ share
+        self.weight = share[:, None]
+
+    def transfer(self, verts: ArrayT) -> ArrayT:
+        """The stylized ``(N, 3)`` or ``(B, N, 3)`` faces in template topology, meters, same type."""
+        v = _as_f64(verts, "face")
+        if v.shape[-2:] != self.weight.shape[:1] + (3,):
+            raise ValueError(f"the face must be in the exemplar's topology ({len(self.weight)}, 3), got {v.shape}")
+        out = self.weight * (v + self.field.displacement(v)) + (1.0 - self.weight) * self.dt.transfer(v)
+        if isinstance(verts, torch.Tensor):
+            return torch.as_tensor(out, dtype=verts.dtype, device=verts.device)
+        return out
+
+    def displacement(self, verts: ArrayT) -> ArrayT:
+        """``transfer(verts) - verts``: the style's displacement on those faces, meters, same type."""
+        return self.transfer(verts) - verts
+
+
+class HybridTransferNetwork(torch.nn.Module):
+    """``HybridTransfer`` on ``D_S(z)``, with the network interface of ``lego.metrics.stylization_errors``."""
+
+    def __init__(self, ds: SurfaceDeformationNetwork, model: MorphableModel, exemplar, **kwargs) -> None:
+        super().__init__()
+        self.ds, self.hybrid = ds, HybridTransfer(model, exemplar.source, exemplar.target, **kwargs)
+
+    def encode(self, shape: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
+        return self.ds.encode(shape, expression)
+
+    def deform_template(self, model: MorphableModel, z: torch.Tensor) -> torch.Tensor:
+        """``(B, Z) -> (B, N, 3)`` meters (no gradient through the transfers)."""
+        return self.hybrid.transfer(self.ds.deform_template(model, z).detach())
+
+
 @dataclass(frozen=True)
 class PriorChoice:
     """What a second pair says: the D_T preset whose prior it supports, and the evidence.
 
     Attributes:
-        preset: ``"copy"`` (the style rides on the surface points) or ``"field"`` (it
-            follows the face's landmarks and size).
+        preset: ``"copy"`` (the style rides on the surface points) or ``"hybrid"`` (it
+            follows the face's landmarks and size where the landmark field fits it, and the
+            face's own triangles elsewhere: ``HybridTransfer``).
         errors: per preset, the RMS error of its transfer of the first pair onto the
             second identity against the second stylized face, as a fraction of the
             second pair's own displacement.
@@ -434,14 +524,14 @@ class PriorChoice:
 
 def choose_prior(model: MorphableModel, source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor,
                  second_source: np.ndarray | torch.Tensor, second_target: np.ndarray | torch.Tensor) -> PriorChoice:
-    """Choose between the copy's prior and the landmark field's with a second pair (beyond the paper).
+    """Choose between the copy's prior and the hybrid's with a second pair (beyond the paper).
 
     One pair cannot tell them apart: both reproduce it exactly. The same style made on
     another identity can, since each prior predicts it differently. Measured with
     ``benchmarks/priors.py`` (``lego.exemplar.second_exemplar``'s identity, then 10 held-out
-    faces): it chose the field for all five named styles and the copy for all 20 random
-    warps. On the held-out faces the field leaves less than the copy on four of the styles
-    and ties it on the alien, and the copy leaves less than the field on every warp.
+    faces): it chose the hybrid for all five named styles, where the hybrid beats the copy,
+    and the copy for 19 of 20 random warps, where the copy beats the hybrid on every warp
+    (over the 20 warps the chosen transfer leaves 0.158, the copy 0.154).
 
     Args:
         model: the morphable model (the field's landmarks).
@@ -465,7 +555,7 @@ def choose_prior(model: MorphableModel, source: np.ndarray | torch.Tensor, targe
     if rms(second[0] - first[0]) < 1e-3 * shown:
         raise ValueError("the second pair must be on another identity: on the first identity every prior gives "
                          "the first pair's target back, so it cannot tell them apart")
-    field = LandmarkField(model, first[0], first[1])
-    predictions = {"copy": second[0] + (first[1] - first[0]), "field": second[0] + field.displacement(second[0])}
+    hybrid = HybridTransfer(model, first[0], first[1])
+    predictions = {"copy": second[0] + (first[1] - first[0]), "hybrid": hybrid.transfer(second[0])}
     errors = {name: rms(p - second[1]) / shown for name, p in predictions.items()}
     return PriorChoice(min(errors, key=errors.get), errors)

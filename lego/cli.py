@@ -121,7 +121,7 @@ def _run_finetune(args: argparse.Namespace) -> None:
     if "prior_choice" in report:
         choice = report["prior_choice"]
         print(f"--preset auto chose {choice['preset']}: carried onto the second identity, the copy leaves "
-              f"{choice['errors']['copy']:.0%} of its style and the landmark field {choice['errors']['field']:.0%}")
+              f"{choice['errors']['copy']:.0%} of its style and the hybrid {choice['errors']['hybrid']:.0%}")
     print(f"wrote {report['checkpoint']} in {report['seconds']} s")
     if "ground_truth" in report:
         gt, floor = report["ground_truth"], report["ground_truth_ds"]
@@ -136,8 +136,9 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
     from lego.finetune import SHIPPED_PRESETS
 
     preset_option = dict(choices=SHIPPED_PRESETS, default=None,
-                         help="which shipped D_T a style name loads: copy (the default), field (fitted to the "
-                              "landmark field: more accurate on the shipped styles, under its prior) or tiny "
+                         help="which shipped D_T a style name loads: hybrid (the default: fitted to the landmark "
+                              "field blended with Deformation Transfer, the most accurate on the shipped styles), "
+                              "field (the landmark field alone), copy (the exemplar's offset on every face) or tiny "
                               "(the paper's losses at CPU size)")
     for name in ("stylize", "blend"):
         p = sub.add_parser(name, help="stylize a face in any topology (OBJ/PLY/GLB, mesh or point cloud)"
@@ -240,9 +241,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="your own pair, both in template topology")
     p.add_argument("--preset", choices=PRESETS + ("auto",), default="tiny",
                    help="tiny: the paper's losses at CPU size; paper: the official recipe (CLIP, GPU); "
-                        "copy: the exemplar's offset carried to every face, no image losses (what lego stylize "
-                        "loads by default); field: fitted to the landmark field; auto: copy or field, whichever "
-                        "a second pair supports (--second-exemplar; for --style, the style on a second identity)")
+                        "copy: the exemplar's offset carried to every face, no image losses; field: fitted to the "
+                        "landmark field; hybrid: fitted to the field blended with Deformation Transfer (what lego "
+                        "stylize loads by default); auto: copy or hybrid, whichever a second pair supports "
+                        "(--second-exemplar; for --style, the style on a second identity)")
     p.add_argument("--second-exemplar", nargs=2, type=Path, default=None, metavar=("IDENTITY2.obj", "STYLE2.obj"),
                    help="for --preset auto: the same style made on another identity, both in template topology")
     p.add_argument("--steps", type=int, default=None, help="override the preset's steps (copy: its warm start's)")

@@ -45,7 +45,7 @@ from lego.utils import (
 )
 
 TRAINABLE = ("hyper", "hyper_bias", "hyper_last", "deform")
-INITS = ("ds", "copy", "field")
+INITS = ("ds", "copy", "field", "hybrid")
 
 #: ``FinetuneConfig.preset`` names and their overrides of the defaults (the ``tiny`` preset).
 _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
@@ -57,10 +57,12 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
     "copy": dict(init="copy", init_steps=1500, init_lr=1e-4, samples_per_step=4, train="hyper", steps=0),
     # Beyond the paper: the same fit to the landmark field's transfer (lego.baselines.LandmarkField).
     "field": dict(init="field", init_steps=1500, init_lr=1e-4, samples_per_step=4, train="hyper", steps=0),
+    # Beyond the paper: the same fit to the field blended with Deformation Transfer (lego.baselines.HybridTransfer).
+    "hybrid": dict(init="hybrid", init_steps=1500, init_lr=1e-4, samples_per_step=4, train="hyper", steps=0),
 }
 PRESETS = tuple(_PRESET_OVERRIDES)
 #: The presets whose D_T ships for every named style (``data/synthetic/styles/dt_STYLE_PRESET.pt``).
-SHIPPED_PRESETS = ("copy", "field", "tiny")
+SHIPPED_PRESETS = ("copy", "field", "hybrid", "tiny")
 
 #: The paper's Table 1 ablations as ``FinetuneConfig`` overrides.
 ABLATIONS: dict[str, dict[str, Any]] = {
@@ -72,7 +74,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 
 @dataclass(frozen=True)
 class FinetuneConfig:
-    """Fine-tuning schedule, loss weights and ablation switches. ``preset("tiny" | "paper" | "copy" | "field")``.
+    """Fine-tuning schedule, loss weights and ablation switches. ``preset(name)``, ``name`` in ``PRESETS``.
 
     The defaults are the ``tiny`` preset (CPU, tiny encoder, about two minutes):
     only the hypernetworks' output biases train (``train="hyper_bias"``), the part of
@@ -95,6 +97,12 @@ class FinetuneConfig:
     exemplar's displacement as a field anchored to each face's landmarks
     (``lego.baselines.LandmarkField``), a prior that beats the copy on the shipped styles
     and loses to it on random surface-riding warps (``benchmarks/baselines.py --random-warps``).
+
+    The ``hybrid`` preset (beyond the paper) fits D_T the same way to
+    ``lego.baselines.HybridTransfer``: the field where its Gaussians fit the exemplar's
+    displacement, Deformation Transfer where the field would only copy (the alien's
+    cranium). Deformation Transfer solves a sparse system per sampled face, so its warm
+    start takes about 4.5 minutes on one core.
     """
 
     steps: int = 300
@@ -112,7 +120,8 @@ class FinetuneConfig:
     # Beyond the paper: "copy" first fits D_T(z) to D_S(z) + (M_T - M_S) on sampled faces
     # (warm_start_from_offset), so the losses start from the exemplar's displacement on every
     # face instead of from no style at all; "field" fits it to the landmark field's transfer
-    # (lego.baselines.LandmarkField). "ds" is the paper's start, D_T = D_S.
+    # (lego.baselines.LandmarkField), "hybrid" to lego.baselines.HybridTransfer's. "ds" is the
+    # paper's start, D_T = D_S.
     init: str = "ds"
     init_steps: int = 400
     init_lr: float = 1e-4
@@ -338,13 +347,14 @@ def finetune(
         if config.init == "copy":
             history["warm_start"] = warm_start_from_offset(dt, ds, model, source, target, z_ref, params, config,
                                                            progress=progress)
-        elif config.init == "field":
-            from lego.baselines import LandmarkField
+        elif config.init in ("field", "hybrid"):
+            from lego.baselines import HybridTransfer, LandmarkField
 
-            landmark_field = LandmarkField(model, source, target)
+            kind, label = ((LandmarkField, "landmark field") if config.init == "field"
+                           else (HybridTransfer, "field + DT hybrid"))
             history["warm_start"] = warm_start_from_transfer(dt, ds, model, target, z_ref, params, config,
-                                                             landmark_field.displacement, progress=progress,
-                                                             label="landmark field")
+                                                             kind(model, source, target).displacement,
+                                                             progress=progress, label=label)
         # A fresh optimizer: never a pretraining optimizer's state or learning rate.
         optimizer = torch.optim.Adam(params, lr=config.lr)
         for step in tqdm(range(config.steps), desc=f"fine-tune D_T ({exemplar.style})", disable=not progress,
@@ -403,7 +413,7 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
                    fit_steps: int | None = None, second_exemplar: list[Path] | None = None) -> dict:
     """Fine-tune a D_S (the shipped one by default) on a procedural style or a user's OBJ pair.
 
-    ``preset="auto"`` (beyond the paper) fits the ``copy`` or the ``field`` preset, whichever
+    ``preset="auto"`` (beyond the paper) fits the ``copy`` or the ``hybrid`` preset, whichever
     prior a second pair of the same style supports (``lego.baselines.choose_prior``): the
     user's ``second_exemplar`` OBJ pair, or for a procedural style that style on
     ``lego.exemplar.second_exemplar``'s identity. The report then has ``prior_choice``.
@@ -439,7 +449,7 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
         raise ValueError("--second-exemplar is read only by --preset auto, which it decides")
     if preset == "auto" and style is None and second_exemplar is None:
         raise ValueError("--preset auto needs --second-exemplar IDENTITY2.obj STYLE2.obj, the same style on another "
-                         "identity: one pair cannot tell the copy's prior from the landmark field's")
+                         "identity: one pair cannot tell the copy's prior from the hybrid's")
     seed_everything(seed)
     model = load_model(model_spec)
     pair = load_exemplar(style) if style is not None else load_exemplar_pair(model, exemplar[0], exemplar[1])

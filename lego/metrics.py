@@ -173,10 +173,10 @@ def random_warp_errors(model: MorphableModel, n_warps: int = 20, n_faces: int = 
     directly, with no D_S, so this is the transfer alone.
 
     Returns:
-        ``{"copy M_T - M_S" | "Deformation Transfer" | "landmark field": [n_warps floats]}``: per warp,
-        the mean over faces of the RMS error as a fraction of that warp's own displacement.
+        ``{"copy M_T - M_S" | "Deformation Transfer" | "landmark field" | "field + DT hybrid": [n_warps
+        floats]}``: per warp, the mean over faces of the RMS error as a fraction of that warp's own displacement.
     """
-    from lego.baselines import DeformationTransfer, LandmarkField
+    from lego.baselines import HybridTransfer
     from lego.exemplar import exemplar_coefficients
 
     if n_warps < 1 or n_faces < 1:
@@ -184,14 +184,14 @@ def random_warp_errors(model: MorphableModel, n_warps: int = 20, n_faces: int = 
     source = model(*exemplar_coefficients(model))[0]
     beta, psi = held_out_coefficients(model, n_faces, seed=HELD_OUT_SEED + 2, expression_std=0.0)
     faces = model(beta, psi)
-    out: dict[str, list[float]] = {"copy M_T - M_S": [], "Deformation Transfer": [], "landmark field": []}
+    out: dict[str, list[float]] = {"copy M_T - M_S": [], "Deformation Transfer": [], "landmark field": [],
+                                   "field + DT hybrid": []}
     for k in range(n_warps):
         warp = random_warp(model, k, seed)
         target = warp(source)
-        field = LandmarkField(model, source, target)
-        transfers = {"copy M_T - M_S": lambda x: x + (target - source),
-                     "Deformation Transfer": DeformationTransfer(source, target, model.faces).transfer,
-                     "landmark field": lambda x: x + field.displacement(x)}
+        hybrid = HybridTransfer(model, source, target)  # its two parts are the other two transfers
+        transfers = {"copy M_T - M_S": lambda x: x + (target - source), "Deformation Transfer": hybrid.dt.transfer,
+                     "landmark field": lambda x: x + hybrid.field.displacement(x), "field + DT hybrid": hybrid.transfer}
         truths = [warp(x) for x in faces]
         for name, transfer in transfers.items():
             out[name].append(sum(float((transfer(x) - t).square().sum(-1).mean().sqrt()

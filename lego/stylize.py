@@ -44,7 +44,7 @@ from lego.nets import SurfaceDeformationNetwork
 from lego.remesh import closest_point
 
 #: The preset of the shipped D_T files a style name loads (``lego.finetune.FinetuneConfig.preset``).
-DEFAULT_STYLE_PRESET = "copy"
+DEFAULT_STYLE_PRESET = "hybrid"
 
 __all__ = ["Stylized", "Stylizer", "blend", "TOPOLOGIES", "locate_points", "displace_points"]
 
@@ -120,11 +120,12 @@ class Stylizer:
         model: the morphable model (its template defines the head's frame).
         ds: the D_S the styles and MAGE belong to.
         mage: the encoder (bound to ``ds``).
-        preset: the D_T files' preset (``dt_NAME_PRESET.pt``): ``copy`` by default
-            (``DEFAULT_STYLE_PRESET``: as accurate as copying the exemplar's displacement),
-            ``field`` (more accurate on the shipped styles, for styles anchored to the
-            face's landmarks; ``lego.baselines.LandmarkField``), ``tiny`` for the paper's
-            losses at CPU size.
+        preset: the D_T files' preset (``dt_NAME_PRESET.pt``): ``hybrid`` by default
+            (``DEFAULT_STYLE_PRESET``: fitted to ``lego.baselines.HybridTransfer``, ahead of
+            the copy and of Deformation Transfer on every shipped style), ``field`` (fitted to
+            the landmark field alone), ``copy`` (as accurate as copying the exemplar's
+            displacement, the prior for styles that ride on the surface), ``tiny`` for the
+            paper's losses at CPU size.
         refine_steps: steps of :func:`lego.mage.refine_latent` after MAGE (0: MAGE
             alone). Measured in ``benchmarks/mage_quality.py``: the refinement takes
             a 2,289-vertex face from about 1.7 mm to 0.21 mm in about 2.8 s.

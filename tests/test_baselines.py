@@ -9,6 +9,8 @@ import torch
 import lego.baselines
 import lego.metrics
 from lego.baselines import (
+    HybridTransfer,
+    HybridTransferNetwork,
     DeformationTransfer,
     DeformationTransferNetwork,
     ExemplarOffset,
@@ -251,11 +253,79 @@ def test_landmark_field_network_and_bad_input(head, pair, shipped_ds):
         LandmarkField(head, source, target).displacement(source[:-1])
 
 
+# -- the hybrid: the field blended with Deformation Transfer ---------------------------------------
+
+
+def test_hybrid_onto_the_source_gives_the_target_and_a_neutral_pair_moves_nothing(head, pair, faces_unseen):
+    source, target = pair
+    hybrid = HybridTransfer(head, source, target)
+    np.testing.assert_allclose(hybrid.transfer(source), target, rtol=0, atol=1e-9)
+    assert hybrid.weight.shape == (len(source), 1) and 0.0 <= hybrid.weight.min() < hybrid.weight.max() <= 1.0
+    # DT's solve gives the face back to rounding (1e-14 m), the field's part is exactly zero.
+    neutral = HybridTransfer(head, source, source)
+    np.testing.assert_allclose(neutral.transfer(faces_unseen), faces_unseen, rtol=0, atol=1e-10)
+
+
+def test_hybrid_leaves_the_cranium_to_deformation_transfer(head):
+    """The alien's cranium term is far from every landmark: the field's Gaussians hardly fit it, so
+    there the hybrid is mostly DT's; on the face, which the field fits, mostly the field's."""
+    ex = load_exemplar("alien")
+    hybrid = HybridTransfer(head, ex.source, ex.target)
+    height = ex.source[:, 1].numpy()
+    crown = height > np.quantile(height, 0.9)
+    face = np.asarray(head.regions["face"])
+    # Measured: the field's share is 0.27 on the crown (the top tenth of the head), 0.72 on the face.
+    assert hybrid.weight[crown].mean() < 0.35 < 0.6 < hybrid.weight[face].mean()
+
+
+def test_hybrid_beats_the_copy_and_deformation_transfer_on_every_named_style(head):
+    """On the true held-out faces of ``stylization_errors`` (the first 4, neutral and with
+    expressions), as a fraction of the style. Measured, neutral, hybrid / copy / DT: cartoon
+    0.144 / 0.207 / 0.197, goblin 0.174 / 0.234 / 0.238, ogre 0.172 / 0.235 / 0.249, elf
+    0.181 / 0.240 / 0.247, and the alien, where DT is close, 0.099 / 0.110 / 0.100."""
+    from lego.metrics import HELD_OUT_SEED, held_out_coefficients
+
+    rms = lambda d: np.sqrt(np.square(d).sum(-1).mean(-1))  # noqa: E731
+    for std in (0.0, 1.0):
+        with torch.no_grad():
+            faces = head(*held_out_coefficients(head, 4, seed=HELD_OUT_SEED + 1, expression_std=std)).double()
+        for style in STYLES:
+            ex = load_exemplar(style)
+            source, target = ex.source.double().numpy(), ex.target.double().numpy()
+            truth = apply_style(style, head, faces).numpy()
+            x = faces.numpy()
+            hybrid = HybridTransfer(head, source, target)
+            frac = lambda out: float(np.mean(rms(out - truth) / rms(truth - x)))  # noqa: E731
+            ours, copy, dt = frac(hybrid.transfer(x)), frac(x + (target - source)), frac(hybrid.dt.transfer(x))
+            assert ours < min(copy, dt), (style, std, ours, copy, dt)
+
+
+def test_hybrid_network_and_bad_input(head, pair, shipped_ds):
+    source, target = pair
+    ex = load_exemplar("goblin")
+    beta, psi = head.sample_coefficients(2, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        z = shipped_ds.encode(beta, psi)
+        base = shipped_ds.deform_template(head, z)
+        out = HybridTransferNetwork(shipped_ds, head, ex).deform_template(head, z)
+    expected = HybridTransfer(head, ex.source, ex.target).transfer(base)
+    assert out.dtype == base.dtype and torch.allclose(out, expected)
+    assert torch.allclose(HybridTransfer(head, ex.source, ex.target).displacement(base), expected - base)
+    with pytest.raises(ValueError, match="smoothing"):
+        HybridTransfer(head, source, target, smoothing=-1)
+    with pytest.raises(ValueError, match="width and ridge"):
+        HybridTransfer(head, source, target, ridge=0.0)
+    with pytest.raises(ValueError, match="template topology"):
+        HybridTransfer(head, source[:-1], target[:-1])
+    with pytest.raises(ValueError, match="topology"):
+        HybridTransfer(head, source, target).transfer(source[:-1])
+
+
 def test_random_warp_errors_report_every_transfer_per_warp(head):
     from lego.metrics import random_warp_errors
 
     errors = random_warp_errors(head, n_warps=2, n_faces=2)
-    assert set(errors) == {"copy M_T - M_S", "Deformation Transfer", "landmark field"}
+    assert set(errors) == {"copy M_T - M_S", "Deformation Transfer", "landmark field", "field + DT hybrid"}
     assert all(len(v) == 2 and all(0.0 < f < 1.0 for f in v) for v in errors.values()), errors
     with pytest.raises(ValueError, match="n_warps"):
         random_warp_errors(head, n_warps=0)
@@ -263,16 +333,16 @@ def test_random_warp_errors_report_every_transfer_per_warp(head):
 
 def test_a_second_pair_tells_the_priors_apart(head):
     """Both priors reproduce the first pair; carried onto a second identity they differ. The named
-    styles are made around landmarks (measured: the field leaves 0.12-0.18 of the second pair's
+    styles are made around landmarks (measured: the hybrid leaves 0.08-0.21 of the second pair's
     style, the copy 0.13-0.26); a random warp is mostly bumps riding on vertices (the copy wins)."""
     for style in STYLES:
         first, second = load_exemplar(style), second_exemplar(head, style)
         choice = choose_prior(head, first.source, first.target, second.source, second.target)
-        assert choice.preset == "field" and choice.errors["field"] < choice.errors["copy"] < 0.3, (style, choice)
+        assert choice.preset == "hybrid" and choice.errors["hybrid"] < choice.errors["copy"] < 0.3, (style, choice)
     first, second = load_exemplar("goblin").source, second_exemplar(head, "goblin").source
     warp = random_warp(head, 0)
     choice = choose_prior(head, first, warp(first), second, warp(second))
-    assert choice.preset == "copy" and choice.errors["copy"] < choice.errors["field"], choice
+    assert choice.preset == "copy" and choice.errors["copy"] < choice.errors["hybrid"], choice
 
 
 def test_choose_prior_refuses_a_second_pair_that_cannot_decide(head, pair):

@@ -93,14 +93,15 @@ def test_finetune_command_copy_preset_takes_steps_as_its_warm_start(tmp_path, ca
     assert len(extra["history"]["warm_start"]) == 5
 
 
-def test_finetune_command_field_preset(tmp_path, capsys):
+@pytest.mark.parametrize("preset", ["field", "hybrid"])
+def test_finetune_command_field_and_hybrid_presets(tmp_path, capsys, preset):
     from lego.checkpoints import read_checkpoint
 
-    out = tmp_path / "dt_field.pt"
-    assert main(["finetune", "--style", "elf", "--preset", "field", "--steps", "3", "--out", str(out)]) == 0
+    out = tmp_path / f"dt_{preset}.pt"
+    assert main(["finetune", "--style", "elf", "--preset", preset, "--steps", "3", "--out", str(out)]) == 0
     assert "ground truth" in capsys.readouterr().out
     extra = read_checkpoint(out)["extra"]
-    assert extra["finetune_config"]["init"] == "field" and len(extra["history"]["warm_start"]) == 3
+    assert extra["finetune_config"]["init"] == preset and len(extra["history"]["warm_start"]) == 3
 
 
 def test_finetune_command_auto_preset_lets_a_second_pair_choose(tmp_path, capsys):
@@ -112,8 +113,8 @@ def test_finetune_command_auto_preset_lets_a_second_pair_choose(tmp_path, capsys
     out = tmp_path / "dt_auto.pt"
     assert main(["finetune", "--style", "ogre", "--preset", "auto", "--steps", "2", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "--preset auto chose field" in printed and "ground truth" in printed
-    assert read_checkpoint(out)["extra"]["finetune_config"]["init"] == "field"
+    assert "--preset auto chose hybrid" in printed and "ground truth" in printed
+    assert read_checkpoint(out)["extra"]["finetune_config"]["init"] == "hybrid"
     head = load_tiny_head()
     faces = head.faces.numpy()
     for name, ex in (("me", make_exemplar(head, "ogre")), ("other", second_exemplar(head, "ogre"))):
@@ -132,7 +133,7 @@ def test_finetune_command_auto_preset_lets_a_second_pair_choose(tmp_path, capsys
     mine = tmp_path / "mine.pt"
     assert main(["finetune", *pair, *second, "--preset", "auto", "--steps", "2", "--fit-steps", "2",
                  "--out", str(mine)]) == 0
-    assert "--preset auto chose field" in capsys.readouterr().out and mine.is_file()
+    assert "--preset auto chose hybrid" in capsys.readouterr().out and mine.is_file()
 
 
 def test_finetune_command(tmp_path, capsys):

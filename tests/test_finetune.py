@@ -188,7 +188,8 @@ def test_copy_preset_has_no_loss_steps_and_its_steps_option_sets_the_warm_start(
     assert config.init == "copy" and config.steps == 0 and config.train == "hyper"
     assert FinetuneConfig.preset("copy", init_steps=10).init_steps == 10
     assert {name: FinetuneConfig.preset(name).init for name in PRESETS} == {"tiny": "ds", "paper": "ds", "copy": "copy",
-                                                                          "field": "field"}
-    assert FinetuneConfig.preset("field").steps == 0 and FinetuneConfig.preset("field").train == "hyper"
+                                                                          "field": "field", "hybrid": "hybrid"}
+    for name in ("field", "hybrid"):
+        assert FinetuneConfig.preset(name).steps == 0 and FinetuneConfig.preset(name).train == "hyper"
     with pytest.raises(ValueError, match="unknown preset"):
         FinetuneConfig.preset("huge")

@@ -169,20 +169,23 @@ def test_stylize_and_blend_commands(stylizer, faces, tmp_path, capsys):
 
 
 def test_the_preset_option_loads_that_presets_shipped_dt(stylizer, faces, tmp_path, capsys):
-    from lego.stylize import Stylizer
+    from lego.stylize import DEFAULT_STYLE_PRESET, Stylizer
 
     truth, _ = faces
     src = save_mesh(tmp_path / "face.obj", truth[0], stylizer.model.faces)
     args = ["stylize", str(src), "--style", "goblin", "--refine-steps", "0"]
-    assert main(args + ["--out", str(tmp_path / "copy.obj")]) == 0
-    assert main(args + ["--preset", "field", "--out", str(tmp_path / "field.obj")]) == 0
-    field = Stylizer(stylizer.model, stylizer.ds, stylizer.mage, preset="field", refine_steps=0)
-    expected = field.stylize(load_mesh(src), "goblin").verts
-    np.testing.assert_allclose(load_mesh(tmp_path / "field.obj").verts, expected, atol=1e-5)
-    assert _rms_mm(load_mesh(tmp_path / "copy.obj").verts, expected) > 0.05  # not the copy preset (0.19 mm)
+    assert main(args + ["--out", str(tmp_path / "default.obj")]) == 0
+    assert main(args + ["--preset", "copy", "--out", str(tmp_path / "copy.obj")]) == 0
+    for preset, name in ((DEFAULT_STYLE_PRESET, "default.obj"), ("copy", "copy.obj")):
+        expected = Stylizer(stylizer.model, stylizer.ds, stylizer.mage, preset=preset, refine_steps=0)
+        np.testing.assert_allclose(load_mesh(tmp_path / name).verts,
+                                   expected.stylize(load_mesh(src), "goblin").verts, atol=1e-5)
+    assert DEFAULT_STYLE_PRESET == "hybrid"
+    # Measured 0.19 mm apart: the copy preset's D_T is not the default's.
+    assert _rms_mm(load_mesh(tmp_path / "copy.obj").verts, load_mesh(tmp_path / "default.obj").verts) > 0.05
     capsys.readouterr()
     with pytest.raises(SystemExit):  # argparse: paper D_Ts are not shipped
         main(args + ["--preset", "paper", "--out", str(tmp_path / "paper.obj")])
     assert "invalid choice" in capsys.readouterr().err and not (tmp_path / "paper.obj").exists()
-    with pytest.raises(ValueError, match="unknown preset 'fields'.*copy, field, tiny"):
+    with pytest.raises(ValueError, match="unknown preset 'fields'.*copy, field, hybrid, tiny"):
         Stylizer(stylizer.model, stylizer.ds, stylizer.mage, preset="fields")
