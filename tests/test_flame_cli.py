@@ -111,7 +111,7 @@ def test_a_flame_user_pretrains_and_finetunes_from_the_command_line(flame_pkl, t
 
 
 def test_a_flame_model_has_the_landmarks_of_the_named_styles_and_the_field(flame_pkl):
-    from lego.baselines import LandmarkField
+    from lego.baselines import HybridTransfer, LandmarkField
     from lego.styles import Anchors
 
     flame = load_model(flame_pkl)
@@ -126,6 +126,9 @@ def test_a_flame_model_has_the_landmarks_of_the_named_styles_and_the_field(flame
     bump = 0.005 * np.exp(-np.square(v - v[flame.landmarks["nose_tip"]]).sum(1) / (2 * 0.015**2))[:, None]
     field = LandmarkField(flame, v, v + bump * np.array([0.0, 0.0, 1.0]))
     np.testing.assert_allclose(v + field.displacement(v), v + bump * np.array([0.0, 0.0, 1.0]), atol=1e-9)
+    # The hybrid runs Deformation Transfer on FLAME's own triangles too.
+    hybrid = HybridTransfer(flame, v, v + bump * np.array([0.0, 0.0, 1.0]))
+    np.testing.assert_allclose(hybrid.transfer(v), v + bump * np.array([0.0, 0.0, 1.0]), atol=1e-9)
     regions = {k: r for k, r in flame_regions(v).items() if not k.endswith("_ear")}  # e.g. hand-made regions
     earless = MorphableModel(flame.v_template, flame.faces, flame.shapedirs, 300, flame.posedirs, flame.J_regressor,
                              flame.weights, flame.kintree_table, regions)

@@ -181,7 +181,7 @@ def test_the_preset_option_loads_that_presets_shipped_dt(stylizer, faces, tmp_pa
         np.testing.assert_allclose(load_mesh(tmp_path / name).verts,
                                    expected.stylize(load_mesh(src), "goblin").verts, atol=1e-5)
     assert DEFAULT_STYLE_PRESET == "hybrid"
-    # Measured 0.19 mm apart: the copy preset's D_T is not the default's.
+    # Measured 0.16 mm apart: the copy preset's D_T is not the default's.
     assert _rms_mm(load_mesh(tmp_path / "copy.obj").verts, load_mesh(tmp_path / "default.obj").verts) > 0.05
     capsys.readouterr()
     with pytest.raises(SystemExit):  # argparse: paper D_Ts are not shipped
