@@ -83,7 +83,7 @@ class FinetuneConfig:
     ``paper`` preset is the official recipe for CLIP on FLAME: the whole hypernetwork,
     the official weights.
 
-    The ``copy`` preset (beyond the paper; the D_T ``lego stylize`` uses by default) has no
+    The ``copy`` preset (beyond the paper) has no
     image losses: the whole hypernetwork is fitted so that D_T(z_ref) is M_T and every
     sampled face carries the exemplar's displacement, D_T(z) = D_S(z) + (M_T - M_S)
     (``warm_start_from_offset``, 1,500 steps of 4 faces, about 100 s on one core). That is
@@ -102,7 +102,9 @@ class FinetuneConfig:
     ``lego.baselines.HybridTransfer``: the field where its Gaussians fit the exemplar's
     displacement, Deformation Transfer where the field would only copy (the alien's
     cranium). Deformation Transfer solves a sparse system per sampled face, so its warm
-    start takes about 4.5 minutes on one core.
+    start takes about 190 s on one core. It is the D_T ``lego stylize`` loads by default: it
+    leaves 0.16 / 0.19 of the style (neutral / with expressions) and beats the copy and
+    Deformation Transfer on all five shipped styles, the alien narrowly (``benchmarks/table1.py``).
     """
 
     steps: int = 300
