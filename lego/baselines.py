@@ -71,7 +71,27 @@ ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 DEGENERATE_REL = 1e-14
 
 
-class ExemplarOffset(torch.nn.Module):
+class _OnDS(torch.nn.Module):
+    """A transfer applied to ``D_S(z)``, with a network's ``encode`` / ``deform_template`` interface
+    (what ``lego.metrics.stylization_errors`` measures). Subclasses say how D_S's faces are stylized."""
+
+    def __init__(self, ds: SurfaceDeformationNetwork) -> None:
+        super().__init__()
+        self.ds = ds
+
+    def encode(self, shape: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
+        return self.ds.encode(shape, expression)
+
+    def deform_template(self, model: MorphableModel, z: torch.Tensor) -> torch.Tensor:
+        """``(B, Z) -> (B, N, 3)`` meters."""
+        return self.stylize(self.ds.deform_template(model, z))
+
+    def stylize(self, faces: torch.Tensor) -> torch.Tensor:
+        """``(B, N, 3)`` D_S faces -> the stylized faces, meters."""
+        raise NotImplementedError
+
+
+class ExemplarOffset(_OnDS):
     """The naive transfer: ``D_S(z) + (M_T - M_S)``, the exemplar's displacement added to every face.
 
     A reference for ``stylization_errors`` (it has the ``encode`` / ``deform_template``
@@ -79,22 +99,17 @@ class ExemplarOffset(torch.nn.Module):
     """
 
     def __init__(self, ds: SurfaceDeformationNetwork, exemplar) -> None:
-        super().__init__()
         source, target = torch.as_tensor(exemplar.source), torch.as_tensor(exemplar.target)
         if source.shape != target.shape or source.ndim != 2 or source.shape[-1] != 3:
             raise ValueError(f"the exemplar pair must be two (N, 3) meshes of one topology, got "
                              f"{tuple(source.shape)} and {tuple(target.shape)}")
         if not (torch.isfinite(source).all() and torch.isfinite(target).all()):
             raise ValueError("the exemplar pair has NaN or infinite coordinates")
-        self.ds = ds
+        super().__init__(ds)
         self.register_buffer("offset", (target - source).detach().clone())
 
-    def encode(self, shape: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
-        return self.ds.encode(shape, expression)
-
-    def deform_template(self, model: MorphableModel, z: torch.Tensor) -> torch.Tensor:
-        """``(B, Z) -> (B, N, 3)`` meters."""
-        return self.ds.deform_template(model, z) + self.offset.to(z.device)
+    def stylize(self, faces: torch.Tensor) -> torch.Tensor:
+        return faces + self.offset.to(faces.device)
 
 
 # -- Deformation Transfer ---------------------------------------------------------------------------
@@ -280,7 +295,7 @@ class DeformationTransfer:
     __call__ = transfer
 
 
-class DeformationTransferNetwork(torch.nn.Module):
+class DeformationTransferNetwork(_OnDS):
     """``DeformationTransfer(M_S -> M_T)`` applied to ``D_S(z)``: a baseline with a network's
     ``encode`` / ``deform_template`` interface, for ``lego.metrics.stylization_errors``.
 
@@ -289,16 +304,11 @@ class DeformationTransferNetwork(torch.nn.Module):
     """
 
     def __init__(self, ds: SurfaceDeformationNetwork, exemplar, faces: np.ndarray | torch.Tensor, **kwargs) -> None:
-        super().__init__()
-        self.ds = ds
+        super().__init__(ds)
         self.deformation_transfer = DeformationTransfer(exemplar.source, exemplar.target, faces, **kwargs)
 
-    def encode(self, shape: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
-        return self.ds.encode(shape, expression)
-
-    def deform_template(self, model: MorphableModel, z: torch.Tensor) -> torch.Tensor:
-        """``(B, Z) -> (B, N, 3)`` meters."""
-        return self.deformation_transfer(self.ds.deform_template(model, z))
+    def stylize(self, faces: torch.Tensor) -> torch.Tensor:
+        return self.deformation_transfer(faces)
 
 
 # -- the landmark field ----------------------------------------------------------------------------
@@ -404,19 +414,15 @@ class LandmarkField:
         return out
 
 
-class LandmarkFieldNetwork(torch.nn.Module):
+class LandmarkFieldNetwork(_OnDS):
     """``LandmarkField`` on ``D_S(z)``, with the network interface of ``lego.metrics.stylization_errors``."""
 
     def __init__(self, ds: SurfaceDeformationNetwork, model: MorphableModel, exemplar, **kwargs) -> None:
-        super().__init__()
-        self.ds, self.field = ds, LandmarkField(model, exemplar.source, exemplar.target, **kwargs)
+        super().__init__(ds)
+        self.field = LandmarkField(model, exemplar.source, exemplar.target, **kwargs)
 
-    def encode(self, shape: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
-        return self.ds.encode(shape, expression)
-
-    def deform_template(self, model: MorphableModel, z: torch.Tensor) -> torch.Tensor:
-        """``(B, Z) -> (B, N, 3)`` meters (no gradient through the field)."""
-        faces = self.ds.deform_template(model, z)
+    def stylize(self, faces: torch.Tensor) -> torch.Tensor:
+        """No gradient through the field."""
         return faces + self.field.displacement(faces.detach())
 
 
@@ -490,19 +496,16 @@ class HybridTransfer:
         return self.transfer(verts) - verts
 
 
-class HybridTransferNetwork(torch.nn.Module):
+class HybridTransferNetwork(_OnDS):
     """``HybridTransfer`` on ``D_S(z)``, with the network interface of ``lego.metrics.stylization_errors``."""
 
     def __init__(self, ds: SurfaceDeformationNetwork, model: MorphableModel, exemplar, **kwargs) -> None:
-        super().__init__()
-        self.ds, self.hybrid = ds, HybridTransfer(model, exemplar.source, exemplar.target, **kwargs)
+        super().__init__(ds)
+        self.hybrid = HybridTransfer(model, exemplar.source, exemplar.target, **kwargs)
 
-    def encode(self, shape: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
-        return self.ds.encode(shape, expression)
-
-    def deform_template(self, model: MorphableModel, z: torch.Tensor) -> torch.Tensor:
-        """``(B, Z) -> (B, N, 3)`` meters (no gradient through the transfers)."""
-        return self.hybrid.transfer(self.ds.deform_template(model, z).detach())
+    def stylize(self, faces: torch.Tensor) -> torch.Tensor:
+        """No gradient through the transfers."""
+        return self.hybrid.transfer(faces.detach())
 
 
 @dataclass(frozen=True)

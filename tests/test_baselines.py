@@ -18,11 +18,9 @@ from lego.baselines import (
     LandmarkFieldNetwork,
     choose_prior,
 )
-from lego.checkpoints import load_network
 from lego.exemplar import load_exemplar, second_exemplar
 from lego.metrics import random_warp
 from lego.styles import STYLES, Anchors, apply_style, gaussian_bumps, radial_scaling
-from lego.utils import data_dir
 
 
 def rotation(axis_angle: np.ndarray) -> np.ndarray:
@@ -44,6 +42,15 @@ def faces_unseen(head):
     beta, psi = head.sample_coefficients(3, generator=torch.Generator().manual_seed(99))
     with torch.no_grad():
         return head(beta, psi).double().numpy()
+
+
+@pytest.fixture(scope="module")
+def ds_faces(head, shipped_ds):
+    """Two unseen faces through the shipped D_S: their latents ``(2, Z)`` and ``D_S(z)`` ``(2, N, 3)``."""
+    beta, psi = head.sample_coefficients(2, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        z = shipped_ds.encode(beta, psi)
+        return z, shipped_ds.deform_template(head, z)
 
 
 @pytest.mark.parametrize("weighting", ["uniform", "area"])
@@ -153,14 +160,11 @@ def test_bad_input_is_refused(head, pair):
         dt.transfer(np.stack([source, flat]))
 
 
-def test_network_baselines(head):
-    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+def test_network_baselines(head, shipped_ds, ds_faces):
+    ds, (z, base) = shipped_ds, ds_faces
     ex = load_exemplar("elf")
     assert lego.metrics.ExemplarOffset is lego.baselines.ExemplarOffset  # the old import still works
-    beta, psi = head.sample_coefficients(2, generator=torch.Generator().manual_seed(5))
     with torch.no_grad():
-        z = ds.encode(beta, psi)
-        base = ds.deform_template(head, z)
         copy = ExemplarOffset(ds, ex).deform_template(head, z)
         dt = DeformationTransferNetwork(ds, ex, head.faces).deform_template(head, z)
     assert torch.allclose(copy, base + ex.target - ex.source)
@@ -233,13 +237,11 @@ def test_each_prior_wins_on_the_warps_built_its_way(head, pair, faces_unseen):
             assert (field_error < copy_error) == field_wins, (warp.__name__, copy_error, field_error)
 
 
-def test_landmark_field_network_and_bad_input(head, pair, shipped_ds):
+def test_landmark_field_network_and_bad_input(head, pair, shipped_ds, ds_faces):
     source, target = pair
     ex = load_exemplar("goblin")
-    beta, psi = head.sample_coefficients(2, generator=torch.Generator().manual_seed(5))
+    z, base = ds_faces
     with torch.no_grad():
-        z = shipped_ds.encode(beta, psi)
-        base = shipped_ds.deform_template(head, z)
         out = LandmarkFieldNetwork(shipped_ds, head, ex).deform_template(head, z)
     expected = base + LandmarkField(head, ex.source, ex.target).displacement(base)
     assert out.dtype == base.dtype and torch.allclose(out, expected)
@@ -300,13 +302,11 @@ def test_hybrid_beats_the_copy_and_deformation_transfer_on_every_named_style(hea
             assert ours < min(copy, dt), (style, std, ours, copy, dt)
 
 
-def test_hybrid_network_and_bad_input(head, pair, shipped_ds):
+def test_hybrid_network_and_bad_input(head, pair, shipped_ds, ds_faces):
     source, target = pair
     ex = load_exemplar("goblin")
-    beta, psi = head.sample_coefficients(2, generator=torch.Generator().manual_seed(5))
+    z, base = ds_faces
     with torch.no_grad():
-        z = shipped_ds.encode(beta, psi)
-        base = shipped_ds.deform_template(head, z)
         out = HybridTransferNetwork(shipped_ds, head, ex).deform_template(head, z)
     expected = HybridTransfer(head, ex.source, ex.target).transfer(base)
     assert out.dtype == base.dtype and torch.allclose(out, expected)
