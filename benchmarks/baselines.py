@@ -16,8 +16,9 @@ style(FLAME(beta, psi)) as a fraction of the style's own displacement RMS
   where it fits the exemplar, Deformation Transfer where the field would only copy;
 - D_T tiny preset: ``data/synthetic/styles/dt_STYLE_tiny.pt`` (LeGO's losses at CPU size);
 - D_T copy preset: ``data/synthetic/styles/dt_STYLE_copy.pt`` (the copy as a network);
-- D_T hybrid preset: ``data/synthetic/styles/dt_STYLE_hybrid.pt`` (the hybrid as a network,
-  what ``lego stylize`` loads).
+- D_T hybrid preset: ``data/synthetic/styles/dt_STYLE_hybrid.pt`` (the hybrid as a network);
+- D_T auto preset: ``data/synthetic/styles/dt_STYLE_auto.pt`` (the hybrid at the field settings
+  three validation pairs chose, as a network: what ``lego stylize`` loads).
 
 With ``--inside``, also the neutral error at 5,000 random points *inside* the template's
 triangles (what a desired topology asks for), against the true face's surface there
@@ -82,6 +83,7 @@ def main() -> None:
         methods["D_T tiny preset"] = load_finetuned(finetuned_path(style, "tiny"), ds)[0]
         methods["D_T copy preset"] = load_finetuned(finetuned_path(style, "copy"), ds)[0]
         methods["D_T hybrid preset"] = load_finetuned(finetuned_path(style, "hybrid"), ds)[0]
+        methods["D_T auto preset"] = load_finetuned(finetuned_path(style, "auto"), ds)[0]
         rows = {}
         for name, net in methods.items():
             start = time.perf_counter()

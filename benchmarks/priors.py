@@ -33,6 +33,11 @@ identity (``lego.exemplar.second_exemplar``'s, in no other face set) is a valida
 pair, and for each style and warp the transfer with the lowest error on it is chosen. Its error on the
 held-out faces is set beside the copy's and the best single transfer's.
 
+Last, ``lego.baselines.choose_prior`` as ``lego finetune --preset auto`` runs it: on the three
+validation pairs of ``lego.exemplar.validation_exemplars`` it chooses the copy or the hybrid
+at one of ``HYBRID_SETTINGS`` (the field's ridge and width), for each style and warp; the
+chosen transfer's error on the held-out faces, neutral and with expressions.
+
     python benchmarks/priors.py [--warps 20] [--out FILE]
 
 About 2 minutes on one core (Deformation Transfer factorizes a sparse system per face).
@@ -47,8 +52,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from lego.baselines import HybridTransfer, DeformationTransfer, LandmarkField
-from lego.exemplar import exemplar_coefficients, make_exemplar, second_exemplar_coefficients
+from lego.baselines import HybridTransfer, DeformationTransfer, LandmarkField, choose_prior
+from lego.exemplar import exemplar_coefficients, make_exemplar, second_exemplar_coefficients, validation_exemplars
 from lego.metrics import HELD_OUT_SEED, held_out_coefficients, random_warp
 from lego.morphable import MorphableModel
 from lego.styles import STYLES, apply_style
@@ -158,10 +163,54 @@ def main() -> None:
             print(f"  random warps: chosen {mean(per_warp):.3f}, copy {mean([mean(w['copy']) for w in warps]):.3f}, "
                   f"best single transfer ({best_fixed}) {mean([mean(w[best_fixed]) for w in warps]):.3f}; "
                   f"choices: {', '.join(f'{p} {k}' for p, k in counts.items())}")
+    validated = validated_choices(model, held_out, args.warps)
     if args.out:
         with open(args.out, "w") as fh:
             json.dump({"named styles": named, "random warps": warps, "second exemplar": validation,
-                       "second exemplar, random warps": warp_validation}, fh, indent=1)
+                       "second exemplar, random warps": warp_validation, "choose_prior": validated}, fh, indent=1)
+
+
+def validated_choices(model: MorphableModel, held_out: dict[str, torch.Tensor], n_warps: int) -> dict:
+    """``choose_prior`` on the three validation pairs for each style and warp, then the chosen
+    transfer on the held-out faces; printed, and returned per style and warp."""
+    f64 = lambda t: t.detach().double().numpy()  # noqa: E731
+    rms = lambda d: np.sqrt(np.square(d).sum(-1).mean(-1))  # noqa: E731  per face
+
+    def chosen_error(choice, source, target, faces, truths) -> float:
+        out = (faces + (target - source) if choice.preset == "copy"
+               else HybridTransfer(model, source, target, **choice.settings).transfer(faces))
+        return float(np.mean(rms(out - truths) / rms(truths - faces)))
+
+    print("
+Chosen by lego.baselines.choose_prior on three validation pairs (the copy, or the hybrid at one of "
+          "HYBRID_SETTINGS), then on the held-out faces (neutral / expressive):")
+    out: dict = {"styles": {}, "warps": []}
+    for style in STYLES:
+        pair, pairs = make_exemplar(model, style), validation_exemplars(model, style)
+        choice = choose_prior(model, pair.source, pair.target, torch.stack([p.source for p in pairs]),
+                              torch.stack([p.target for p in pairs]))
+        errors = {c: chosen_error(choice, f64(pair.source), f64(pair.target), f64(faces),
+                                  f64(apply_style(style, model, faces))) for c, faces in held_out.items()}
+        out["styles"][style] = {"choice": choice.label, **errors}
+        print(f"  {style:8s} chose {choice.label:30s} {errors['neutral']:.3f} / {errors['expressive']:.3f}")
+    mean = {c: float(np.mean([r[c] for r in out["styles"].values()])) for c in held_out}
+    print(f"  named styles, mean neutral / expressive: {mean['neutral']:.3f} / {mean['expressive']:.3f}")
+    if n_warps:
+        source = model(*exemplar_coefficients(model))[0].detach()
+        sources = torch.stack([p.source for p in validation_exemplars(model, "goblin")])  # the identities only
+        faces = model(*held_out_coefficients(model, 10, seed=HELD_OUT_SEED + 2, expression_std=0.0)).detach()
+        for k in range(n_warps):
+            warp = random_warp(model, k)
+            choice = choose_prior(model, source, warp(source), sources, torch.stack([warp(v) for v in sources]))
+            truths = torch.stack([warp(x) for x in faces])
+            copy = float(np.mean(rms(f64(faces + (warp(source) - source)) - f64(truths)) / rms(f64(truths - faces))))
+            out["warps"].append({"choice": choice.label, "chosen": chosen_error(
+                choice, f64(source), f64(warp(source)), f64(faces), f64(truths)), "copy": copy})
+        labels = [w["choice"] for w in out["warps"]]
+        print(f"  random warps: chosen {np.mean([w['chosen'] for w in out['warps']]):.3f}, copy "
+              f"{np.mean([w['copy'] for w in out['warps']]):.3f}; the copy chosen for {labels.count('copy')} of "
+              f"{len(labels)}")
+    return out
 
 
 if __name__ == "__main__":

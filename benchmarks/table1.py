@@ -8,9 +8,11 @@ Rows, each a stylizing method measured on the 10 held-out identities of
   carry the exemplar's offset to every face, no image losses);
 - ``field preset D_T``: ``data/synthetic/styles/dt_STYLE_field.pt`` (beyond the paper: the same
   fit to the landmark field's transfer, ``lego.baselines.LandmarkField``);
-- ``hybrid preset D_T``: ``data/synthetic/styles/dt_STYLE_hybrid.pt``, the D_T ``lego stylize`` loads
-  (beyond the paper: the same fit to the field blended with Deformation Transfer,
-  ``lego.baselines.HybridTransfer``);
+- ``hybrid preset D_T``: ``data/synthetic/styles/dt_STYLE_hybrid.pt`` (beyond the paper: the same
+  fit to the field blended with Deformation Transfer, ``lego.baselines.HybridTransfer``);
+- ``auto preset D_T``: ``data/synthetic/styles/dt_STYLE_auto.pt``, the D_T ``lego stylize`` loads
+  (beyond the paper: the hybrid preset's fit at the field settings three validation pairs of the
+  style chose, ``lego finetune --style STYLE --preset auto``);
 - the paper's three ablations, fine-tuned here with the tiny file's own recipe
   (its stored ``finetune_config``) and one switch changed: ``w/o L_style``,
   ``direct L_style``, ``w/o hierarchical``;
@@ -24,9 +26,10 @@ Rows, each a stylizing method measured on the 10 held-out identities of
   exemplar's displacement refitted as a field anchored to the face's landmarks;
 - ``field + DT hybrid``: ``lego.baselines.HybridTransferNetwork`` (beyond the paper), the field
   where its Gaussians fit the exemplar, Deformation Transfer where the field would only copy;
-- ``hybrid preset D_T via MAGE (KIND)``: what ``lego stylize`` does, the default preset's D_T on the
+  ``validated hybrid``: the same at the auto preset's field settings (the transfer it is fitted to);
+- ``auto preset D_T via MAGE (KIND)``: what ``lego stylize`` does, the default preset's D_T on the
   latent read from the face given as a simplified mesh or a 3k noisy point cloud (no 3DMM
-  coefficients, foreign topology): MAGE, then ``lego.mage.refine_latent``; ``hybrid preset D_T
+  coefficients, foreign topology): MAGE, then ``lego.mage.refine_latent``; ``auto preset D_T
   via MAGE alone (KIND)``: MAGE's latent unrefined, the paper's feed-forward path.
 
 Columns: ``clip_sp``, ``clip_ip`` and their mean (``lego.metrics.stylization_scores``,
@@ -165,11 +168,14 @@ def main() -> None:
         eval_rig = HierarchicalRig.default(model, image_size=64, jitter=None)
         dt_field, payload_field = load_finetuned(finetuned_path(style, "field"), ds)
         dt_hybrid, payload_hybrid = load_finetuned(finetuned_path(style, "hybrid"), ds)
+        dt_auto, payload_auto = load_finetuned(finetuned_path(style, "auto"), ds)
+        auto = FinetuneConfig.from_dict(payload_auto["extra"]["finetune_config"])
         recipes[style] = {"tiny": shipped.to_dict(), "copy": payload_copy["extra"]["finetune_config"],
                           "field": payload_field["extra"]["finetune_config"],
-                          "hybrid": payload_hybrid["extra"]["finetune_config"]}
+                          "hybrid": payload_hybrid["extra"]["finetune_config"], "auto": auto.to_dict()}
         methods: dict[str, torch.nn.Module] = {"LeGO (tiny preset)": dt, "copy preset D_T": dt_copy,
-                                               "field preset D_T": dt_field, "hybrid preset D_T": dt_hybrid}
+                                               "field preset D_T": dt_field, "hybrid preset D_T": dt_hybrid,
+                                               "auto preset D_T": dt_auto}
         runs: dict[str, FinetuneConfig] = {}
         if not args.no_ablations:  # (the names are filtered by --only below)
             runs.update({name: dataclasses.replace(shipped, **change) for name, change in ABLATIONS.items()})
@@ -189,6 +195,9 @@ def main() -> None:
         methods["copy M_T - M_S"] = ExemplarOffset(ds, exemplar)
         methods["landmark field"] = LandmarkFieldNetwork(ds, model, exemplar)
         methods["field + DT hybrid"] = HybridTransferNetwork(ds, model, exemplar)
+        if auto.init == "hybrid":
+            methods["validated hybrid (no network)"] = HybridTransferNetwork(
+                ds, model, exemplar, ridge=auto.field_ridge, width=auto.field_width)
         methods["D_S (no style)"] = ds
         if mage is not None:
             for kind in MAGE_KINDS:

@@ -35,9 +35,9 @@ vertex: the field where its Gaussians fit the exemplar's displacement, Deformati
 Transfer where the field would only copy.
 
 ``choose_prior`` (beyond the paper) settles between the copy's prior and the
-hybrid's with a *second* pair of the same style on another identity: each
-transfers the first pair onto the second identity, and the one closer to the
-second stylized face wins. ``lego finetune --preset auto`` fits D_T to it.
+hybrid's, and the hybrid's field settings, with validation pairs: the same style
+on other identities. Each candidate transfers the first pair onto them, and the
+one closer to their stylized faces wins. ``lego finetune --preset auto`` fits D_T to it.
 
 Translation is not determined by gradients. Convention: in every connected
 component, the output's vertex centroid is the input's moved by the
@@ -62,7 +62,8 @@ from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 
 __all__ = ["DeformationTransfer", "DeformationTransferNetwork", "ExemplarOffset", "HybridTransfer",
-           "HybridTransferNetwork", "LandmarkField", "LandmarkFieldNetwork", "PriorChoice", "choose_prior"]
+           "HybridTransferNetwork", "LandmarkField", "LandmarkFieldNetwork", "PriorChoice", "HYBRID_SETTINGS",
+           "choose_prior", "settings_label"]
 
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
@@ -457,7 +458,9 @@ class HybridTransfer:
         model: the morphable model (landmarks, triangles).
         source, target: ``(N, 3)`` M_S and M_T in the model's template topology, meters.
         smoothing: rounds of neighbour averaging of the weight (>= 0).
-        **field_kwargs: ``LandmarkField``'s settings.
+        dt: a ``DeformationTransfer`` of this same pair to reuse (its factorizations are cached
+            per face, so hybrids of one pair with different field settings share them).
+        **field_kwargs: ``LandmarkField``'s settings (``ridge``, ``width``, ``grid``).
 
     Attributes:
         field, dt: the two transfers.
@@ -465,12 +468,17 @@ class HybridTransfer:
     """
 
     def __init__(self, model: MorphableModel, source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor,
-                 *, smoothing: int = 5, **field_kwargs) -> None:
+                 *, smoothing: int = 5, dt: DeformationTransfer | None = None, **field_kwargs) -> None:
         if not (isinstance(smoothing, int) and smoothing >= 0):
             raise ValueError(f"smoothing must be an integer >= 0, got {smoothing!r}")
         self.field = LandmarkField(model, source, target, **field_kwargs)
         src, tgt = _as_f64(source, "source"), _as_f64(target, "target")
-        self.dt = DeformationTransfer(src, tgt, model.faces)
+        if dt is None:
+            dt = DeformationTransfer(src, tgt, model.faces)
+        elif not (dt.n_verts == len(src) and np.array_equal(dt.faces, np.asarray(model.faces))
+                  and np.allclose(dt.gradients, frames(tgt, dt.faces) @ np.linalg.inv(frames(src, dt.faces)))):
+            raise ValueError("dt must be a DeformationTransfer of this same pair, in the model's topology")
+        self.dt = dt
         fitted = np.square(tgt - src - self.field.residual).sum(1)
         rest = np.square(self.field.residual).sum(1)
         total = fitted + rest
@@ -508,57 +516,96 @@ class HybridTransferNetwork(_OnDS):
         return self.hybrid.transfer(faces.detach())
 
 
+#: The landmark field settings ``choose_prior`` tries for the hybrid: a log grid of four ridges
+#: around the default 1e-2 and three Gaussian widths around the default 0.3 eye distances.
+HYBRID_SETTINGS: tuple[dict[str, float], ...] = tuple(
+    {"ridge": ridge, "width": width} for ridge in (1e-3, 3e-3, 1e-2, 3e-2) for width in (0.25, 0.3, 0.4))
+
+
+def settings_label(preset: str, settings: dict[str, float]) -> str:
+    """``"copy"``, or ``"hybrid ridge=0.003 width=0.3"``: how ``PriorChoice.errors`` names a candidate."""
+    return " ".join([preset] + [f"{k}={v:g}" for k, v in sorted(settings.items())])
+
+
 @dataclass(frozen=True)
 class PriorChoice:
-    """What a second pair says: the D_T preset whose prior it supports, and the evidence.
+    """What the validation pairs say: the D_T preset whose prior they support, its settings, and the evidence.
 
     Attributes:
         preset: ``"copy"`` (the style rides on the surface points) or ``"hybrid"`` (it
             follows the face's landmarks and size where the landmark field fits it, and the
             face's own triangles elsewhere: ``HybridTransfer``).
-        errors: per preset, the RMS error of its transfer of the first pair onto the
-            second identity against the second stylized face, as a fraction of the
-            second pair's own displacement.
+        settings: the landmark field's ``ridge`` and ``width`` for the hybrid (empty for the copy):
+            ``FinetuneConfig``'s ``field_ridge`` and ``field_width``.
+        errors: per candidate (``settings_label``), the RMS error of its transfer of the first
+            pair onto each validation identity against that identity's stylized face, as a
+            fraction of that pair's own displacement, averaged over the validation pairs.
     """
 
     preset: str
+    settings: dict[str, float]
     errors: dict[str, float]
+
+    @property
+    def label(self) -> str:
+        """The chosen candidate's key in ``errors``."""
+        return settings_label(self.preset, self.settings)
 
 
 def choose_prior(model: MorphableModel, source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor,
-                 second_source: np.ndarray | torch.Tensor, second_target: np.ndarray | torch.Tensor) -> PriorChoice:
-    """Choose between the copy's prior and the hybrid's with a second pair (beyond the paper).
+                 second_source: np.ndarray | torch.Tensor, second_target: np.ndarray | torch.Tensor, *,
+                 settings: tuple[dict[str, float], ...] = HYBRID_SETTINGS) -> PriorChoice:
+    """Choose the copy's prior or the hybrid's, and the hybrid's field settings, with validation pairs
+    (beyond the paper).
 
-    One pair cannot tell them apart: both reproduce it exactly. The same style made on
-    another identity can, since each prior predicts it differently. Measured with
-    ``benchmarks/priors.py`` (``lego.exemplar.second_exemplar``'s identity, then 10 held-out
-    faces): it chose the hybrid for all five named styles, where the hybrid beats the copy,
-    and the copy for 19 of 20 random warps, where the copy beats the hybrid on every warp
-    (over the 20 warps the chosen transfer leaves 0.158, the copy 0.154).
+    One pair cannot tell the candidates apart: every one reproduces it exactly. The same
+    style made on other identities can, since each predicts it differently. The candidates
+    are the copy and ``HybridTransfer`` with each of ``settings``; the one with the lowest
+    mean error over the validation pairs wins. Measured with ``benchmarks/priors.py`` on
+    ``lego.exemplar.validation_exemplars``'s three identities, then on 10 held-out faces:
+    it chose the hybrid for all five named styles, at settings that leave 0.121 / 0.141 of the
+    style (neutral / with expressions) where the field's defaults leave 0.140 / 0.160, and the
+    copy for 19 of the 20 random warps (there the chosen transfer leaves 0.155, the copy 0.154).
 
     Args:
         model: the morphable model (the field's landmarks).
         source, target: ``(N, 3)`` the pair D_T is fitted to, meters, template topology.
-        second_source, second_target: ``(N, 3)`` the same style on another identity.
+        second_source, second_target: ``(N, 3)`` the same style on another identity, or
+            ``(K, N, 3)`` on K other identities.
+        settings: the hybrid's ``LandmarkField`` settings to try (at least one);
+            ``({},)`` tries its defaults only.
 
     Raises:
-        ValueError: shapes or topology, a second identity equal to the first (every
-            transfer gives the first pair back there), or a second pair with no displacement.
+        ValueError: shapes or topology, no settings, a validation identity equal to the
+            first (every transfer gives the first pair back there), or a validation pair
+            with no displacement.
     """
     first = [_as_f64(source, "source"), _as_f64(target, "target")]
     second = [_as_f64(second_source, "second source"), _as_f64(second_target, "second target")]
     n = model.v_template.shape[0]
-    if any(v.shape != (n, 3) for v in first + second):
-        raise ValueError(f"both pairs must be ({n}, 3) meshes in the model's template topology, got "
+    second = [v[None] if v.ndim == 2 else v for v in second]
+    if (any(v.shape != (n, 3) for v in first) or any(v.ndim != 3 or v.shape[1:] != (n, 3) for v in second)
+            or len(second[0]) != len(second[1]) or len(second[0]) == 0):
+        raise ValueError(f"the pairs must be ({n}, 3) meshes in the model's template topology (the validation "
+                         f"pairs (N, 3) or (K, N, 3), as many sources as targets), got "
                          f"{[v.shape for v in first + second]}")
-    rms = lambda d: float(np.sqrt(np.square(d).sum(-1).mean()))  # noqa: E731
+    if len(settings) == 0:
+        raise ValueError("settings must name at least one setting of the hybrid ({} for its defaults)")
+    rms = lambda d: np.sqrt(np.square(d).sum(-1).mean(-1))  # noqa: E731  (K,) per validation pair
     shown = rms(second[1] - second[0])
-    if shown == 0.0:
-        raise ValueError("the second pair shows no style: its two meshes are identical")
-    if rms(second[0] - first[0]) < 1e-3 * shown:
-        raise ValueError("the second pair must be on another identity: on the first identity every prior gives "
+    if np.any(shown == 0.0):
+        raise ValueError("a validation pair shows no style: its two meshes are identical")
+    if np.any(rms(second[0] - first[0]) < 1e-3 * shown):
+        raise ValueError("the validation pairs must be on other identities: on the first identity every prior gives "
                          "the first pair's target back, so it cannot tell them apart")
-    hybrid = HybridTransfer(model, first[0], first[1])
-    predictions = {"copy": second[0] + (first[1] - first[0]), "hybrid": hybrid.transfer(second[0])}
-    errors = {name: rms(p - second[1]) / shown for name, p in predictions.items()}
-    return PriorChoice(min(errors, key=errors.get), errors)
+    dt = DeformationTransfer(first[0], first[1], model.faces, cache_size=len(second[0]))
+    candidates = {settings_label("copy", {}): ("copy", {})}
+    candidates.update({settings_label("hybrid", setting): ("hybrid", dict(setting)) for setting in settings})
+    errors = {}
+    for name, (preset, setting) in candidates.items():
+        if preset == "copy":
+            prediction = second[0] + (first[1] - first[0])
+        else:
+            prediction = HybridTransfer(model, first[0], first[1], dt=dt, **setting).transfer(second[0])
+        errors[name] = float(np.mean(rms(prediction - second[1]) / shown))
+    return PriorChoice(*candidates[min(errors, key=errors.get)], errors)

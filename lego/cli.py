@@ -111,17 +111,21 @@ def _run_export_rig(args: argparse.Namespace) -> None:
 
 
 def _run_finetune(args: argparse.Namespace) -> None:
+    from lego.baselines import settings_label
     from lego.finetune import run_finetuning
 
     report = run_finetuning(args.style, args.exemplar, args.preset, args.steps, args.seed, args.out,
                             args.image_size, ds_path=args.ds, clip_model=args.clip_model,
                             clip_weights=args.clip_weights, clip_config=args.clip_config, device=args.device,
                             force=args.force, train=args.train, model_spec=args.model, fit_steps=args.fit_steps,
-                            second_exemplar=args.second_exemplar)
+                            second_exemplars=args.second_exemplar)
     if "prior_choice" in report:
         choice = report["prior_choice"]
-        print(f"--preset auto chose {choice['preset']}: carried onto the second identity, the copy leaves "
-              f"{choice['errors']['copy']:.0%} of its style and the hybrid {choice['errors']['hybrid']:.0%}")
+        errors = choice["errors"]
+        default = errors.get(settings_label("hybrid", {"ridge": 1e-2, "width": 0.3}))
+        print(f"--preset auto chose {choice['label']}: carried onto the validation identities, it leaves "
+              f"{errors[choice['label']]:.1%} of the style, the copy {errors['copy']:.1%}"
+              + ("" if default is None else f", the hybrid at the field's defaults {default:.1%}"))
     print(f"wrote {report['checkpoint']} in {report['seconds']} s")
     if "ground_truth" in report:
         gt, floor = report["ground_truth"], report["ground_truth_ds"]
@@ -136,10 +140,11 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
     from lego.finetune import SHIPPED_PRESETS
 
     preset_option = dict(choices=SHIPPED_PRESETS, default=None,
-                         help="which shipped D_T a style name loads: hybrid (the default: fitted to the landmark "
-                              "field blended with Deformation Transfer, the most accurate on the shipped styles), "
-                              "field (the landmark field alone), copy (the exemplar's offset on every face) or tiny "
-                              "(the paper's losses at CPU size)")
+                         help="which shipped D_T a style name loads: auto (the default: fitted to the landmark "
+                              "field blended with Deformation Transfer, at the field settings three validation pairs "
+                              "of the style chose; the most accurate on the shipped styles), hybrid (the same at the "
+                              "field's defaults, one-shot), field (the landmark field alone), copy (the exemplar's "
+                              "offset on every face) or tiny (the paper's losses at CPU size)")
     for name in ("stylize", "blend"):
         p = sub.add_parser(name, help="stylize a face in any topology (OBJ/PLY/GLB, mesh or point cloud)"
                            if name == "stylize" else "stylize a face with a blend of styles")
@@ -242,11 +247,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=PRESETS + ("auto",), default="tiny",
                    help="tiny: the paper's losses at CPU size; paper: the official recipe (CLIP, GPU); "
                         "copy: the exemplar's offset carried to every face, no image losses; field: fitted to the "
-                        "landmark field; hybrid: fitted to the field blended with Deformation Transfer (what lego "
-                        "stylize loads by default); auto: copy or hybrid, whichever a second pair supports "
-                        "(--second-exemplar; for --style, the style on a second identity)")
-    p.add_argument("--second-exemplar", nargs=2, type=Path, default=None, metavar=("IDENTITY2.obj", "STYLE2.obj"),
-                   help="for --preset auto: the same style made on another identity, both in template topology")
+                        "landmark field; hybrid: fitted to the field blended with Deformation Transfer; auto: "
+                        "copy, or hybrid with the field settings, whichever validation pairs support "
+                        "(--second-exemplar; for --style, the style on three other identities), written as "
+                        "dt_STYLE_auto.pt (what lego stylize loads by default)")
+    p.add_argument("--second-exemplar", nargs=2, type=Path, default=None, action="append",
+                   metavar=("IDENTITY2.obj", "STYLE2.obj"),
+                   help="for --preset auto: the same style made on another identity, both in template topology; "
+                        "repeat it for more validation pairs")
     p.add_argument("--steps", type=int, default=None, help="override the preset's steps (copy: its warm start's)")
     p.add_argument("--fit-steps", type=int, default=None, metavar="N",
                    help="steps fitting z_ref to your --exemplar identity through D_S (default 300)")

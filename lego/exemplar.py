@@ -26,8 +26,11 @@ from lego.utils import atomic_path, data_dir
 #: The exemplar identity: beta drawn with this seed, scaled toward the mean.
 EXEMPLAR_SEED, EXEMPLAR_SCALE = 7, 0.8
 #: The identity of ``second_exemplar``: a neutral face drawn with this seed, in no evaluation set
-#: (those of ``lego.metrics`` are drawn with ``HELD_OUT_SEED`` + 0, 1, 2).
+#: (those of ``lego.metrics`` are drawn with ``HELD_OUT_SEED`` + 0, 1, 2). Validation identity k
+#: of ``validation_exemplars`` is drawn with this seed + k, so the first is ``second_exemplar``'s.
 SECOND_EXEMPLAR_SEED = 20240620
+#: How many validation pairs ``validation_exemplars`` makes for a procedural style by default.
+VALIDATION_PAIRS = 3
 
 
 @dataclass(frozen=True)
@@ -61,14 +64,29 @@ def make_exemplar(model: MorphableModel, style: str) -> Exemplar:
 
 
 def second_exemplar(model: MorphableModel, style: str) -> Exemplar:
-    """The same procedural style on another identity: the second pair ``lego.baselines.choose_prior``
-    (``lego finetune --style NAME --preset auto``) decides with."""
+    """The same procedural style on another identity: the first of ``validation_exemplars``."""
     return _procedural_pair(model, style, *second_exemplar_coefficients(model))
+
+
+def validation_exemplars(model: MorphableModel, style: str, n: int = VALIDATION_PAIRS) -> list[Exemplar]:
+    """The same procedural style on ``n`` other identities: the validation pairs
+    ``lego.baselines.choose_prior`` decides with (``lego finetune --style NAME --preset auto``).
+
+    Identity k is a neutral face drawn with seed ``SECOND_EXEMPLAR_SEED + k`` (the first is
+    ``second_exemplar``'s), none of them the exemplar's or in an evaluation set.
+    """
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"n must be an integer >= 1, got {n!r}")
+    return [_procedural_pair(model, style, *_validation_coefficients(model, k)) for k in range(n)]
 
 
 def second_exemplar_coefficients(model: MorphableModel) -> tuple[Tensor, Tensor]:
     """The identity of ``second_exemplar``: ``(beta (1, S), psi (1, E))``, neutral."""
-    g = torch.Generator().manual_seed(SECOND_EXEMPLAR_SEED)
+    return _validation_coefficients(model, 0)
+
+
+def _validation_coefficients(model: MorphableModel, k: int) -> tuple[Tensor, Tensor]:
+    g = torch.Generator().manual_seed(SECOND_EXEMPLAR_SEED + k)
     return model.sample_coefficients(1, expression_std=0.0, generator=g)
 
 

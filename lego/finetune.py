@@ -61,8 +61,9 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
     "hybrid": dict(init="hybrid", init_steps=1500, init_lr=1e-4, samples_per_step=4, train="hyper", steps=0),
 }
 PRESETS = tuple(_PRESET_OVERRIDES)
-#: The presets whose D_T ships for every named style (``data/synthetic/styles/dt_STYLE_PRESET.pt``).
-SHIPPED_PRESETS = ("copy", "field", "hybrid", "tiny")
+#: The presets whose D_T ships for every named style (``data/synthetic/styles/dt_STYLE_PRESET.pt``);
+#: ``auto`` is ``lego finetune --preset auto``'s choice of preset and field settings.
+SHIPPED_PRESETS = ("auto", "copy", "field", "hybrid", "tiny")
 
 #: The paper's Table 1 ablations as ``FinetuneConfig`` overrides.
 ABLATIONS: dict[str, dict[str, Any]] = {
@@ -102,9 +103,16 @@ class FinetuneConfig:
     ``lego.baselines.HybridTransfer``: the field where its Gaussians fit the exemplar's
     displacement, Deformation Transfer where the field would only copy (the alien's
     cranium). Deformation Transfer solves a sparse system per sampled face, so its warm
-    start takes about 190 s on one core. It is the D_T ``lego stylize`` loads by default: it
-    leaves 0.16 / 0.19 of the style (neutral / with expressions) and beats the copy and
-    Deformation Transfer on all five shipped styles, the alien narrowly (``benchmarks/table1.py``).
+    start takes about 150-190 s on one core. It leaves 0.16 / 0.19 of the style (neutral /
+    with expressions) and beats the copy and Deformation Transfer on all five shipped
+    styles, the alien narrowly (``benchmarks/table1.py``).
+
+    ``lego finetune --preset auto`` (beyond the paper, and beyond one shot) lets validation
+    pairs, the same style on other identities, choose between the ``copy`` and the ``hybrid``
+    preset and the hybrid's field settings (``field_ridge``, ``field_width``;
+    ``lego.baselines.choose_prior``). Its D_T, ``dt_STYLE_auto.pt``, is what ``lego stylize``
+    loads: fitted at the settings three validation pairs of each shipped style chose, it
+    leaves AUTO_MEASURED.
     """
 
     steps: int = 300
@@ -127,6 +135,10 @@ class FinetuneConfig:
     init: str = "ds"
     init_steps: int = 400
     init_lr: float = 1e-4
+    # The landmark field's ridge and width (lego.baselines.LandmarkField) for init="field" and
+    # "hybrid"; lego finetune --preset auto sets them to what its validation pairs choose.
+    field_ridge: float = 1e-2
+    field_width: float = 0.3
 
     def __post_init__(self) -> None:
         if self.style not in STYLE_MODES:
@@ -139,6 +151,8 @@ class FinetuneConfig:
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
         if self.init != "ds" and (self.init_steps < 1 or not self.init_lr > 0):
             raise ValueError(f"init={self.init!r} needs init_steps >= 1 and init_lr > 0")
+        if not (self.field_ridge > 0 and self.field_width > 0):
+            raise ValueError(f"field_ridge and field_width must be > 0, got {self.field_ridge}, {self.field_width}")
         if self.init == "ds" and self.steps < 1:
             raise ValueError("steps must be >= 1 (only a warm start, init='copy' or 'field', may skip the losses' steps)")
 
@@ -355,7 +369,8 @@ def finetune(
             kind, label = ((LandmarkField, "landmark field") if config.init == "field"
                            else (HybridTransfer, "field + DT hybrid"))
             history["warm_start"] = warm_start_from_transfer(dt, ds, model, target, z_ref, params, config,
-                                                             kind(model, source, target).displacement,
+                                                             kind(model, source, target, ridge=config.field_ridge,
+                                                                  width=config.field_width).displacement,
                                                              progress=progress, label=label)
         # A fresh optimizer: never a pretraining optimizer's state or learning rate.
         optimizer = torch.optim.Adam(params, lr=config.lr)
@@ -412,13 +427,15 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
                    out: Path | None, image_size: int, *, ds_path: Path | None = None, clip_model: str | None = None,
                    clip_weights: Path | None = None, clip_config: Path | None = None, device: str = "cpu",
                    force: bool = False, train: str | None = None, model_spec: str = "tiny",
-                   fit_steps: int | None = None, second_exemplar: list[Path] | None = None) -> dict:
+                   fit_steps: int | None = None, second_exemplars: list[list[Path]] | None = None) -> dict:
     """Fine-tune a D_S (the shipped one by default) on a procedural style or a user's OBJ pair.
 
-    ``preset="auto"`` (beyond the paper) fits the ``copy`` or the ``hybrid`` preset, whichever
-    prior a second pair of the same style supports (``lego.baselines.choose_prior``): the
-    user's ``second_exemplar`` OBJ pair, or for a procedural style that style on
-    ``lego.exemplar.second_exemplar``'s identity. The report then has ``prior_choice``.
+    ``preset="auto"`` (beyond the paper) fits the ``copy`` preset, or the ``hybrid`` preset
+    with the field settings, whichever validation pairs of the same style support
+    (``lego.baselines.choose_prior``): the user's ``second_exemplars``, each an
+    ``[IDENTITY.obj, STYLE.obj]`` pair, or for a procedural style that style on
+    ``lego.exemplar.validation_exemplars``'s three identities. The D_T is written as
+    ``dt_STYLE_auto.pt``, and the report has ``prior_choice``.
 
     The image encoder is the shipped tiny one, or a CLIP from ``clip_model`` with local
     ``clip_weights`` (never downloaded). Reports the ground truth for the shipped styles
@@ -427,7 +444,7 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
     """
     from lego.baselines import choose_prior
     from lego.encoders import load_tiny_encoder
-    from lego.exemplar import load_exemplar, load_exemplar_pair, second_exemplar as procedural_second
+    from lego.exemplar import load_exemplar, load_exemplar_pair, validation_exemplars
     from lego.metrics import stylization_errors
     from lego.morphable import load_model
     from lego.render import HierarchicalRig
@@ -447,25 +464,30 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
                          "with --exemplar IDENTITY.obj STYLE.obj")
     if model_spec != "tiny" and ds_path is None:
         raise ValueError("--model needs --ds: the D_S pretrained on that model (lego pretrain --model ...)")
-    if second_exemplar is not None and preset != "auto":
+    if second_exemplars is not None and preset != "auto":
         raise ValueError("--second-exemplar is read only by --preset auto, which it decides")
-    if preset == "auto" and style is None and second_exemplar is None:
-        raise ValueError("--preset auto needs --second-exemplar IDENTITY2.obj STYLE2.obj, the same style on another "
-                         "identity: one pair cannot tell the copy's prior from the hybrid's")
+    if preset == "auto" and style is None and not second_exemplars:
+        raise ValueError("--preset auto needs --second-exemplar IDENTITY2.obj STYLE2.obj (repeat it for more pairs), "
+                         "the same style on another identity: one pair cannot tell the copy's prior from the hybrid's")
+    if second_exemplars is not None and any(len(p) != 2 for p in second_exemplars):
+        raise ValueError("each --second-exemplar is two OBJ files, IDENTITY.obj STYLE.obj")
     seed_everything(seed)
     model = load_model(model_spec)
     pair = load_exemplar(style) if style is not None else load_exemplar_pair(model, exemplar[0], exemplar[1])
-    choice = None
+    choice, asked = None, preset
+    field_settings: dict[str, float] = {}
     if preset == "auto":
-        second = (procedural_second(model, style) if second_exemplar is None
-                  else load_exemplar_pair(model, second_exemplar[0], second_exemplar[1]))
-        choice = choose_prior(model, pair.source, pair.target, second.source, second.target)
+        validation = (validation_exemplars(model, style) if not second_exemplars
+                      else [load_exemplar_pair(model, a, b) for a, b in second_exemplars])
+        choice = choose_prior(model, pair.source, pair.target, torch.stack([v.source for v in validation]),
+                              torch.stack([v.target for v in validation]))
         preset = choice.preset
+        field_settings = {f"field_{k}": v for k, v in choice.settings.items()}
     # The copy preset has no loss steps: its --steps is the length of its warm start.
     steps_field = "init_steps" if FinetuneConfig.preset(preset).steps == 0 else "steps"
     overrides = {"seed": seed, **({} if steps is None else {steps_field: steps}),
                  **({} if train is None else {"train": train}),
-                 **({} if fit_steps is None else {"fit_steps": fit_steps})}
+                 **({} if fit_steps is None else {"fit_steps": fit_steps}), **field_settings}
     config = FinetuneConfig.preset(preset, **overrides)
     ds_path = ds_path or data_dir() / "ds_tiny.pt"
     ds, _ = load_network(ds_path)
@@ -473,7 +495,7 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
         raise ValueError(f"{ds_path}: D_S takes {ds.cfg.n_shape}/{ds.cfg.n_expr} coefficients, the model "
                          f"{model.name} has {model.n_shape}/{model.n_expr}")
     # Shipped styles go next to the shipped D_S; a user's pair into the working folder.
-    out = out or (finetuned_path(pair.style, preset) if style is not None else Path(f"dt_{pair.style}_{preset}.pt"))
+    out = out or (finetuned_path(pair.style, asked) if style is not None else Path(f"dt_{pair.style}_{asked}.pt"))
     check_new_output(out, force=force, what="D_T")
     trainable_parameters(ds, config.train)  # a FiLM D_S with a hypernetwork-only recipe fails here, not later
     ds = ds.to(torch_device)
@@ -490,7 +512,8 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
               "final_losses": {k: history[k][-1] for k in history if k.startswith("raw_") or k == "warm_start"}}
     report["model"] = model.name
     if choice is not None:
-        report["prior_choice"] = {"preset": choice.preset, "errors": choice.errors}
+        report["prior_choice"] = {"preset": choice.preset, "settings": choice.settings, "label": choice.label,
+                                  "errors": choice.errors}
     if style is not None and pair.style in STYLES:  # a user's "elf.obj" is not the procedural elf
         dt, ds, model = dt.cpu(), ds.cpu(), model.cpu()
         report["ground_truth"] = stylization_errors(dt, model, pair.style)

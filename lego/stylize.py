@@ -43,8 +43,8 @@ from lego.mesh import Mesh, load_mesh
 from lego.nets import SurfaceDeformationNetwork
 from lego.remesh import closest_point
 
-#: The preset of the shipped D_T files a style name loads (``lego.finetune.FinetuneConfig.preset``).
-DEFAULT_STYLE_PRESET = "hybrid"
+#: The preset of the shipped D_T files a style name loads (``lego.finetune.SHIPPED_PRESETS``).
+DEFAULT_STYLE_PRESET = "auto"
 
 __all__ = ["Stylized", "Stylizer", "blend", "TOPOLOGIES", "locate_points", "displace_points"]
 
@@ -120,12 +120,13 @@ class Stylizer:
         model: the morphable model (its template defines the head's frame).
         ds: the D_S the styles and MAGE belong to.
         mage: the encoder (bound to ``ds``).
-        preset: the D_T files' preset (``dt_NAME_PRESET.pt``): ``hybrid`` by default
-            (``DEFAULT_STYLE_PRESET``: fitted to ``lego.baselines.HybridTransfer``, ahead of
-            the copy and of Deformation Transfer on every shipped style), ``field`` (fitted to
-            the landmark field alone), ``copy`` (as accurate as copying the exemplar's
-            displacement, the prior for styles that ride on the surface), ``tiny`` for the
-            paper's losses at CPU size.
+        preset: the D_T files' preset (``dt_NAME_PRESET.pt``): ``auto`` by default
+            (``DEFAULT_STYLE_PRESET``: fitted to ``lego.baselines.HybridTransfer`` with the field
+            settings three validation pairs of the style chose, ahead of the copy and of
+            Deformation Transfer on every shipped style), ``hybrid`` (the same at the field's
+            default settings, one-shot), ``field`` (fitted to the landmark field alone), ``copy``
+            (as accurate as copying the exemplar's displacement, the prior for styles that ride
+            on the surface), ``tiny`` for the paper's losses at CPU size.
         refine_steps: steps of :func:`lego.mage.refine_latent` after MAGE (0: MAGE
             alone). Measured in ``benchmarks/mage_quality.py``: the refinement takes
             a 2,289-vertex face from about 1.7 mm to 0.21 mm in about 2.8 s.
@@ -140,7 +141,7 @@ class Stylizer:
 
         if refine_steps < 0:
             raise ValueError(f"refine_steps must be >= 0, got {refine_steps}")
-        if preset not in PRESETS:
+        if preset not in PRESETS + ("auto",):
             raise ValueError(f"unknown preset {preset!r}: the shipped styles come as {', '.join(SHIPPED_PRESETS)}")
         self.model, self.ds, self.mage, self.preset = model, ds, mage, preset
         self.refine_steps = refine_steps

@@ -17,8 +17,9 @@ from lego.baselines import (
     LandmarkField,
     LandmarkFieldNetwork,
     choose_prior,
+    settings_label,
 )
-from lego.exemplar import load_exemplar, second_exemplar
+from lego.exemplar import load_exemplar, second_exemplar, validation_exemplars
 from lego.metrics import random_warp
 from lego.styles import STYLES, Anchors, apply_style, gaussian_bumps, radial_scaling
 
@@ -331,26 +332,76 @@ def test_random_warp_errors_report_every_transfer_per_warp(head):
         random_warp_errors(head, n_warps=0)
 
 
-def test_a_second_pair_tells_the_priors_apart(head):
-    """Both priors reproduce the first pair; carried onto a second identity they differ. The named
-    styles are made around landmarks (measured: the hybrid leaves 0.08-0.21 of the second pair's
-    style, the copy 0.13-0.26); a random warp is mostly bumps riding on vertices (the copy wins)."""
+def _validation(head, style, warp=None):
+    """The first pair and the stacked validation pairs of a style (or of a warp on the same identities)."""
+    first, pairs = load_exemplar(style), validation_exemplars(head, style)
+    if warp is None:
+        return first.source, first.target, torch.stack([p.source for p in pairs]), torch.stack([p.target for p in pairs])
+    sources = torch.stack([p.source for p in pairs])
+    return first.source, warp(first.source), sources, torch.stack([warp(v) for v in sources])
+
+
+def test_validation_pairs_tell_the_priors_apart_and_choose_the_settings(head):
+    """Every candidate reproduces the first pair; carried onto other identities they differ. The named
+    styles are made around landmarks (measured on the three validation identities: the chosen hybrid
+    leaves 0.07-0.12 of their style, the copy 0.11-0.20); a random warp is mostly bumps riding on
+    vertices (the copy wins)."""
     for style in STYLES:
-        first, second = load_exemplar(style), second_exemplar(head, style)
-        choice = choose_prior(head, first.source, first.target, second.source, second.target)
-        assert choice.preset == "hybrid" and choice.errors["hybrid"] < choice.errors["copy"] < 0.3, (style, choice)
-    first, second = load_exemplar("goblin").source, second_exemplar(head, "goblin").source
-    warp = random_warp(head, 0)
-    choice = choose_prior(head, first, warp(first), second, warp(second))
-    assert choice.preset == "copy" and choice.errors["copy"] < choice.errors["hybrid"], choice
+        choice = choose_prior(head, *_validation(head, style))
+        assert choice.preset == "hybrid" and choice.settings in lego.baselines.HYBRID_SETTINGS, (style, choice)
+        assert set(choice.errors) == {"copy"} | {settings_label("hybrid", s) for s in lego.baselines.HYBRID_SETTINGS}
+        assert choice.errors[choice.label] == min(choice.errors.values()) < choice.errors["copy"] < 0.3, choice
+    choice = choose_prior(head, *_validation(head, "goblin", warp=random_warp(head, 0)))
+    assert choice.preset == "copy" and choice.settings == {} and choice.label == "copy", choice
+    assert choice.errors["copy"] == min(choice.errors.values())
+    # One validation pair, the field's defaults only: the hybrid of last session's choice.
+    first, second = load_exemplar("elf"), second_exemplar(head, "elf")
+    one = choose_prior(head, first.source, first.target, second.source, second.target, settings=({},))
+    assert one.preset == "hybrid" and one.settings == {} and set(one.errors) == {"copy", "hybrid"}
+    single = HybridTransfer(head, first.source, first.target).transfer(second.source)
+    rms = lambda d: float(d.square().sum(-1).mean().sqrt())  # noqa: E731
+    assert one.errors["hybrid"] == pytest.approx(rms(single - second.target) / rms(second.target - second.source))
+
+
+def test_settings_chosen_on_validation_pairs_carry_to_unseen_faces(head):
+    """What the choice is for: on 4 unseen faces the chosen settings leave less of the style than the
+    field's defaults, averaged over the five styles (measured on these faces: 0.122 against 0.154; it is
+    better on every style, by 0.005 on the alien and 0.07 on the goblin)."""
+    from lego.metrics import HELD_OUT_SEED, held_out_coefficients
+
+    faces = head(*held_out_coefficients(head, 4, seed=HELD_OUT_SEED + 1, expression_std=0.0)).detach()
+    rms = lambda d: d.square().sum(-1).mean(-1).sqrt()  # noqa: E731
+    chosen, default = [], []
+    for style in STYLES:
+        source, target, *validation = _validation(head, style)
+        choice = choose_prior(head, source, target, *validation)
+        truth = apply_style(style, head, faces)
+        shown = rms(truth - faces)
+        hybrid = HybridTransfer(head, source, target)
+        tuned = HybridTransfer(head, source, target, dt=hybrid.dt, **choice.settings)
+        chosen.append(float((rms(tuned.transfer(faces) - truth) / shown).mean()))
+        default.append(float((rms(hybrid.transfer(faces) - truth) / shown).mean()))
+    assert np.mean(chosen) < np.mean(default) - 0.01, (chosen, default)
 
 
 def test_choose_prior_refuses_a_second_pair_that_cannot_decide(head, pair):
     source, target = pair
     other = second_exemplar(head, "goblin")
-    with pytest.raises(ValueError, match="another identity"):
+    with pytest.raises(ValueError, match="other identities"):
         choose_prior(head, source, target, source, target)
+    with pytest.raises(ValueError, match="other identities"):  # one of several on the first identity
+        o_source, o_target = other.source.double().numpy(), other.target.double().numpy()
+        choose_prior(head, source, target, np.stack([o_source, source]), np.stack([o_target, target]))
     with pytest.raises(ValueError, match="no style"):
         choose_prior(head, source, target, other.source, other.source)
     with pytest.raises(ValueError, match="template topology"):
         choose_prior(head, source, target, other.source[:-1], other.target[:-1])
+    with pytest.raises(ValueError, match="as many sources as targets"):
+        choose_prior(head, source, target, torch.stack([other.source] * 2), other.target[None])
+    with pytest.raises(ValueError, match="at least one setting"):
+        choose_prior(head, source, target, other.source, other.target, settings=())
+    with pytest.raises(ValueError, match="width and ridge"):
+        choose_prior(head, source, target, other.source, other.target, settings=({"ridge": -1.0},))
+    hybrid = HybridTransfer(head, source, target)
+    with pytest.raises(ValueError, match="DeformationTransfer of this same pair"):
+        HybridTransfer(head, source, other.target, dt=hybrid.dt)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 
 from conftest import assert_same_data
 from lego.cli import main
@@ -113,9 +114,19 @@ def test_finetune_command_auto_preset_lets_a_second_pair_choose(tmp_path, capsys
     out = tmp_path / "dt_auto.pt"
     assert main(["finetune", "--style", "ogre", "--preset", "auto", "--steps", "2", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "--preset auto chose hybrid" in printed and "ground truth" in printed
-    assert read_checkpoint(out)["extra"]["finetune_config"]["init"] == "hybrid"
+    assert "--preset auto chose hybrid ridge=" in printed and "ground truth" in printed
+    config = read_checkpoint(out)["extra"]["finetune_config"]
     head = load_tiny_head()
+    # The field settings written are the ones the style's three validation pairs choose.
+    from lego.baselines import choose_prior
+    from lego.exemplar import validation_exemplars
+
+    validation = validation_exemplars(head, "ogre")
+    first = make_exemplar(head, "ogre")
+    choice = choose_prior(head, first.source, first.target, torch.stack([v.source for v in validation]),
+                          torch.stack([v.target for v in validation]))
+    assert config["init"] == "hybrid" and f"chose {choice.label}:" in printed
+    assert (config["field_ridge"], config["field_width"]) == (choice.settings["ridge"], choice.settings["width"])
     faces = head.faces.numpy()
     for name, ex in (("me", make_exemplar(head, "ogre")), ("other", second_exemplar(head, "ogre"))):
         save_mesh(tmp_path / f"{name}.obj", ex.source.numpy(), faces)
@@ -128,10 +139,11 @@ def test_finetune_command_auto_preset_lets_a_second_pair_choose(tmp_path, capsys
     assert "only by --preset auto" in capsys.readouterr().err
     same = ["--second-exemplar", str(tmp_path / "me.obj"), str(tmp_path / "me_ogre.obj")]
     assert main(["finetune", *pair, *same, "--preset", "auto", "--out", str(tmp_path / "z.pt")]) == 2
-    assert "another identity" in capsys.readouterr().err
+    assert "other identities" in capsys.readouterr().err
     assert not any((tmp_path / n).exists() for n in ("x.pt", "y.pt", "z.pt"))
     mine = tmp_path / "mine.pt"
-    assert main(["finetune", *pair, *second, "--preset", "auto", "--steps", "2", "--fit-steps", "2",
+    # Two validation pairs: the flag repeated.
+    assert main(["finetune", *pair, *second, *second, "--preset", "auto", "--steps", "2", "--fit-steps", "2",
                  "--out", str(mine)]) == 0
     assert "--preset auto chose hybrid" in capsys.readouterr().out and mine.is_file()
 

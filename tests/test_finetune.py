@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -201,6 +202,50 @@ def test_shipped_hybrid_preset_d_t_beats_both_baselines(head, style):
         margin = 0.005 if (style, key) == ("alien", "neutral_frac") else 0.0
         assert ours[key] < min(copy[key], dt[key]) + margin, (key, ours[key], copy[key], dt[key])
     assert ours["expression_mm"] < 1.2 * copy["expression_mm"]
+
+
+@pytest.fixture(scope="module")
+def shipped_auto_errors(head):
+    """Per style, the shipped auto preset's D_T, its config, and the baselines on 4 unseen faces."""
+    from lego.baselines import DeformationTransferNetwork, choose_prior
+    from lego.exemplar import validation_exemplars
+
+    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    out = {}
+    for style in sorted(STYLES):
+        dt, payload = load_finetuned(finetuned_path(style, "auto"), ds)
+        ex, validation = load_exemplar(style), validation_exemplars(head, style)
+        choice = choose_prior(head, ex.source, ex.target, torch.stack([v.source for v in validation]),
+                              torch.stack([v.target for v in validation]))
+        out[style] = dict(
+            config=FinetuneConfig.from_dict(payload["extra"]["finetune_config"]), choice=choice,
+            ours=stylization_errors(dt, head, style, n=4),
+            copy=stylization_errors(ExemplarOffset(ds, ex), head, style, n=4),
+            dt=stylization_errors(DeformationTransferNetwork(ds, ex, head.faces), head, style, n=4))
+    return out
+
+
+@pytest.mark.parametrize("style", sorted(STYLES))
+def test_shipped_auto_preset_d_t_is_the_validated_hybrid_and_beats_both_baselines(head, style, shipped_auto_errors):
+    """The D_T ``lego stylize`` loads: the hybrid preset's fit, at the field settings its three validation
+    pairs chose (``lego finetune --style NAME --preset auto``). On these 4 faces it is ahead of the copy
+    and Deformation Transfer on every style, neutral and with expressions (measured: by 0.003 / 0.009 on
+    the alien, DT's best style, and 0.06-0.13 on the others)."""
+    r = shipped_auto_errors[style]
+    choice = r["choice"]
+    assert choice.preset == "hybrid"
+    assert r["config"] == FinetuneConfig.preset("hybrid", field_ridge=choice.settings["ridge"],
+                                                field_width=choice.settings["width"])
+    for key in ("neutral_frac", "expressive_frac"):
+        assert r["ours"][key] < min(r["copy"][key], r["dt"][key]), (key, r["ours"][key], r["copy"][key], r["dt"][key])
+    assert r["ours"]["expression_mm"] < 1.2 * r["copy"]["expression_mm"]
+
+
+def test_shipped_auto_preset_leaves_at_most_015_of_the_style_on_average(shipped_auto_errors):
+    """Issue 13's goal, neutral: the mean over the five styles is at most 0.15 of the style (measured on
+    these 4 faces: 0.139; 0.103-0.158 per style)."""
+    mean = np.mean([r["ours"]["neutral_frac"] for r in shipped_auto_errors.values()])
+    assert mean <= 0.15, mean
 
 
 def test_copy_preset_has_no_loss_steps_and_its_steps_option_sets_the_warm_start():

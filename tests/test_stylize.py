@@ -180,12 +180,12 @@ def test_the_preset_option_loads_that_presets_shipped_dt(stylizer, faces, tmp_pa
         expected = Stylizer(stylizer.model, stylizer.ds, stylizer.mage, preset=preset, refine_steps=0)
         np.testing.assert_allclose(load_mesh(tmp_path / name).verts,
                                    expected.stylize(load_mesh(src), "goblin").verts, atol=1e-5)
-    assert DEFAULT_STYLE_PRESET == "hybrid"
+    assert DEFAULT_STYLE_PRESET == "auto"
     # Measured 0.16 mm apart: the copy preset's D_T is not the default's.
     assert _rms_mm(load_mesh(tmp_path / "copy.obj").verts, load_mesh(tmp_path / "default.obj").verts) > 0.05
     capsys.readouterr()
     with pytest.raises(SystemExit):  # argparse: paper D_Ts are not shipped
         main(args + ["--preset", "paper", "--out", str(tmp_path / "paper.obj")])
     assert "invalid choice" in capsys.readouterr().err and not (tmp_path / "paper.obj").exists()
-    with pytest.raises(ValueError, match="unknown preset 'fields'.*copy, field, hybrid, tiny"):
+    with pytest.raises(ValueError, match="unknown preset 'fields'.*auto, copy, field, hybrid, tiny"):
         Stylizer(stylizer.model, stylizer.ds, stylizer.mage, preset="fields")
