@@ -181,8 +181,7 @@ def validated_choices(model: MorphableModel, held_out: dict[str, torch.Tensor], 
                else HybridTransfer(model, source, target, **choice.settings).transfer(faces))
         return float(np.mean(rms(out - truths) / rms(truths - faces)))
 
-    print("
-Chosen by lego.baselines.choose_prior on three validation pairs (the copy, or the hybrid at one of "
+    print("\nChosen by lego.baselines.choose_prior on three validation pairs (the copy, or the hybrid at one of "
           "HYBRID_SETTINGS), then on the held-out faces (neutral / expressive):")
     out: dict = {"styles": {}, "warps": []}
     for style in STYLES:
