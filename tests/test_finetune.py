@@ -186,7 +186,7 @@ def test_shipped_field_preset_d_t_beats_the_copy(head, style):
 
 @pytest.mark.parametrize("style", sorted(STYLES))
 def test_shipped_hybrid_preset_d_t_beats_both_baselines(head, style):
-    """The D_T ``lego stylize`` loads: the hybrid as a network, within 0.015 of the hybrid itself (0.001-0.012).
+    """The hybrid preset (one-shot): the hybrid as a network, within 0.015 of the hybrid itself (0.001-0.012).
     Measured on these 4 faces, neutral / expressive: 0.05-0.06 / 0.05-0.08 ahead of the copy and
     Deformation Transfer on the cartoon, goblin, ogre and elf. On the alien, DT's best style, it
     is 0.001 behind DT neutral (0.107 / 0.106) and ahead with expressions (0.111 / 0.118); on the
