@@ -405,3 +405,16 @@ def test_choose_prior_refuses_a_second_pair_that_cannot_decide(head, pair):
     hybrid = HybridTransfer(head, source, target)
     with pytest.raises(ValueError, match="DeformationTransfer of this same pair"):
         HybridTransfer(head, source, other.target, dt=hybrid.dt)
+    with pytest.raises(ValueError, match="n must be an integer >= 1"):
+        validation_exemplars(head, "goblin", n=0)
+
+
+def test_validation_identities_are_new_faces(head):
+    """Three distinct identities, the first second_exemplar's, none the exemplar's; each pair is the style."""
+    pairs = validation_exemplars(head, "elf")
+    sources = torch.stack([p.source for p in pairs] + [load_exemplar("elf").source])
+    gaps = (sources[:, None] - sources[None]).norm(dim=-1).mean(-1)  # (4, 4) mean vertex distance, m
+    assert len(pairs) == 3 and float(gaps[~torch.eye(4, dtype=torch.bool)].min()) > 1e-3
+    assert torch.equal(pairs[0].source, second_exemplar(head, "elf").source)
+    for p in pairs:
+        torch.testing.assert_close(p.target, apply_style("elf", head, p.source))
