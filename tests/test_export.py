@@ -70,9 +70,9 @@ def test_animate_and_export_rig_commands(setup, tmp_path, capsys):
                  "--out", str(tmp_path / "own.gif")]) == 0
     assert main(["export-rig", str(src), "--style", "ogre", "--out", str(tmp_path / "rig")]) == 0
     assert "morph targets" in capsys.readouterr().out
-    assert main(["export-rig", str(src), "--style", "ogre", "--preset", "field", "--out", str(tmp_path / "rig_f")]) == 0
-    copy_neutral, field_neutral = (load_mesh(tmp_path / d / "neutral.obj").verts for d in ("rig", "rig_f"))
-    assert np.abs(copy_neutral - field_neutral).max() > 1e-3  # the field preset's D_T, not the copy's
+    assert main(["export-rig", str(src), "--style", "ogre", "--preset", "copy", "--out", str(tmp_path / "rig_c")]) == 0
+    default_neutral, copy_neutral = (load_mesh(tmp_path / d / "neutral.obj").verts for d in ("rig", "rig_c"))
+    assert np.abs(default_neutral - copy_neutral).max() > 1e-3  # the copy preset's D_T, not the default's
     assert main(["animate", str(src), "--style", "goblin", "--clip", "dance", "--out", str(tmp_path / "x.gif")]) == 2
     assert main(["animate", str(src), "--style", "goblin", "--out", str(tmp_path / "x.avi")]) == 2
     assert main(["export-rig", str(tmp_path / "missing.obj"), "--style", "ogre", "--out", str(tmp_path / "r2")]) == 2
