@@ -572,8 +572,9 @@ def choose_prior(model: MorphableModel, source: np.ndarray | torch.Tensor, targe
         source, target: ``(N, 3)`` the pair D_T is fitted to, meters, template topology.
         second_source, second_target: ``(N, 3)`` the same style on another identity, or
             ``(K, N, 3)`` on K other identities.
-        settings: the hybrid's ``LandmarkField`` settings to try (at least one);
-            ``({},)`` tries its defaults only.
+        settings: the hybrid's ``LandmarkField`` settings to try (at least one), each a dict
+            of ``ridge`` and ``width`` (a missing one is the field's default); ``({},)`` tries
+            its defaults only.
 
     Raises:
         ValueError: shapes or topology, no settings, a validation identity equal to the
@@ -591,6 +592,9 @@ def choose_prior(model: MorphableModel, source: np.ndarray | torch.Tensor, targe
                          f"{[v.shape for v in first + second]}")
     if len(settings) == 0:
         raise ValueError("settings must name at least one setting of the hybrid ({} for its defaults)")
+    unknown = sorted({k for setting in settings for k in setting} - {"ridge", "width"})
+    if unknown:  # FinetuneConfig carries these two (field_ridge, field_width), so a choice can be fitted
+        raise ValueError(f"a hybrid setting has a ridge and a width only, got {unknown}")
     rms = lambda d: np.sqrt(np.square(d).sum(-1).mean(-1))  # noqa: E731  (K,) per validation pair
     shown = rms(second[1] - second[0])
     if np.any(shown == 0.0):

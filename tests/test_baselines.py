@@ -400,6 +400,8 @@ def test_choose_prior_refuses_a_second_pair_that_cannot_decide(head, pair):
         choose_prior(head, source, target, torch.stack([other.source] * 2), other.target[None])
     with pytest.raises(ValueError, match="at least one setting"):
         choose_prior(head, source, target, other.source, other.target, settings=())
+    with pytest.raises(ValueError, match="a ridge and a width only, got \\['grid'\\]"):
+        choose_prior(head, source, target, other.source, other.target, settings=({"grid": 0.4},))
     with pytest.raises(ValueError, match="width and ridge"):
         choose_prior(head, source, target, other.source, other.target, settings=({"ridge": -1.0},))
     hybrid = HybridTransfer(head, source, target)
