@@ -195,9 +195,11 @@ def main() -> None:
         methods["copy M_T - M_S"] = ExemplarOffset(ds, exemplar)
         methods["landmark field"] = LandmarkFieldNetwork(ds, model, exemplar)
         methods["field + DT hybrid"] = HybridTransferNetwork(ds, model, exemplar)
-        if auto.init == "hybrid":
-            methods["validated hybrid (no network)"] = HybridTransferNetwork(
-                ds, model, exemplar, ridge=auto.field_ridge, width=auto.field_width)
+        # The transfer the auto D_T was fitted to: the hybrid at its settings, or the copy if that was chosen
+        # (every style needs every row for the mean).
+        methods["validated hybrid (no network)"] = (
+            HybridTransferNetwork(ds, model, exemplar, ridge=auto.field_ridge, width=auto.field_width)
+            if auto.init == "hybrid" else ExemplarOffset(ds, exemplar))
         methods["D_S (no style)"] = ds
         if mage is not None:
             for kind in MAGE_KINDS:

@@ -112,7 +112,7 @@ def _run_export_rig(args: argparse.Namespace) -> None:
 
 def _run_finetune(args: argparse.Namespace) -> None:
     from lego.baselines import settings_label
-    from lego.finetune import run_finetuning
+    from lego.finetune import FinetuneConfig, run_finetuning
 
     report = run_finetuning(args.style, args.exemplar, args.preset, args.steps, args.seed, args.out,
                             args.image_size, ds_path=args.ds, clip_model=args.clip_model,
@@ -122,7 +122,8 @@ def _run_finetune(args: argparse.Namespace) -> None:
     if "prior_choice" in report:
         choice = report["prior_choice"]
         errors = choice["errors"]
-        default = errors.get(settings_label("hybrid", {"ridge": 1e-2, "width": 0.3}))
+        defaults = FinetuneConfig()  # the hybrid preset's field settings
+        default = errors.get(settings_label("hybrid", {"ridge": defaults.field_ridge, "width": defaults.field_width}))
         print(f"--preset auto chose {choice['label']}: carried onto the validation identities, it leaves "
               f"{errors[choice['label']]:.1%} of the style, the copy {errors['copy']:.1%}"
               + ("" if default is None else f", the hybrid at the field's defaults {default:.1%}"))
