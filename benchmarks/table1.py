@@ -11,8 +11,9 @@ Rows, each a stylizing method measured on the 10 held-out identities of
 - ``hybrid preset D_T``: ``data/synthetic/styles/dt_STYLE_hybrid.pt`` (beyond the paper: the same
   fit to the field blended with Deformation Transfer, ``lego.baselines.HybridTransfer``);
 - ``auto preset D_T``: ``data/synthetic/styles/dt_STYLE_auto.pt``, the D_T ``lego stylize`` loads
-  (beyond the paper: the hybrid preset's fit at the field settings three validation pairs of the
-  style chose, ``lego finetune --style STYLE --preset auto``);
+  (beyond the paper: the hybrid preset's transfer at the field settings three validation pairs of the
+  style chose, fitted longer, on the model's own faces: ``lego.finetune.AUTO_WARM_START``;
+  ``lego finetune --style STYLE --preset auto``);
 - the paper's three ablations, fine-tuned here with the tiny file's own recipe
   (its stored ``finetune_config``) and one switch changed: ``w/o L_style``,
   ``direct L_style``, ``w/o hierarchical``;

@@ -141,10 +141,10 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
     from lego.finetune import SHIPPED_PRESETS
 
     preset_option = dict(choices=SHIPPED_PRESETS, default=None,
-                         help="which shipped D_T a style name loads: auto (the default: fitted to the landmark "
-                              "field blended with Deformation Transfer, at the field settings three validation pairs "
-                              "of the style chose; the most accurate on the shipped styles), hybrid (the same at the "
-                              "field's defaults, one-shot), field (the landmark field alone), copy (the exemplar's "
+                         help="which shipped D_T a style name loads: auto (the default: fitted longer to the "
+                              "landmark field blended with Deformation Transfer, at the field settings three validation "
+                              "pairs of the style chose; the most accurate on the shipped styles), hybrid (the same "
+                              "one-shot fit at the field's defaults), field (the landmark field alone), copy (the exemplar's "
                               "offset on every face) or tiny (the paper's losses at CPU size)")
     for name in ("stylize", "blend"):
         p = sub.add_parser(name, help="stylize a face in any topology (OBJ/PLY/GLB, mesh or point cloud)"
@@ -250,7 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "copy: the exemplar's offset carried to every face, no image losses; field: fitted to the "
                         "landmark field; hybrid: fitted to the field blended with Deformation Transfer; auto: "
                         "copy, or hybrid with the field settings, whichever validation pairs support "
-                        "(--second-exemplar; for --style, the style on three other identities), written as "
+                        "(--second-exemplar; for --style, the style on three other identities), fitted with a "
+                        "longer warm start on the model's own faces (about 6 minutes on one core), written as "
                         "dt_STYLE_auto.pt (what lego stylize loads by default)")
     p.add_argument("--second-exemplar", nargs=2, type=Path, default=None, action="append",
                    metavar=("IDENTITY2.obj", "STYLE2.obj"),

@@ -46,6 +46,8 @@ from lego.utils import (
 
 TRAINABLE = ("hyper", "hyper_bias", "hyper_last", "deform")
 INITS = ("ds", "copy", "field", "hybrid")
+#: Which faces a warm start transfers: D_S's reconstruction D_S(z), or the morphable model's own face.
+INIT_FACES = ("ds", "model")
 
 #: ``FinetuneConfig.preset`` names and their overrides of the defaults (the ``tiny`` preset).
 _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
@@ -64,6 +66,11 @@ PRESETS = tuple(_PRESET_OVERRIDES)
 #: The presets whose D_T ships for every named style (``data/synthetic/styles/dt_STYLE_PRESET.pt``);
 #: ``auto`` is ``lego finetune --preset auto``'s choice of preset and field settings.
 SHIPPED_PRESETS = ("auto", "copy", "field", "hybrid", "tiny")
+
+#: What ``lego finetune --preset auto`` adds to the preset it chooses (beyond the paper): a longer
+#: warm start, on a pool of the morphable model's faces transferred once (``FinetuneConfig.init_pool``).
+AUTO_WARM_START: dict[str, Any] = dict(init_steps=6000, samples_per_step=8, init_lr=3e-4, init_pool=3000,
+                                       init_faces="model")
 
 #: The paper's Table 1 ablations as ``FinetuneConfig`` overrides.
 ABLATIONS: dict[str, dict[str, Any]] = {
@@ -140,6 +147,13 @@ class FinetuneConfig:
     # "hybrid"; lego finetune --preset auto sets them to what its validation pairs choose.
     field_ridge: float = 1e-2
     field_width: float = 0.3
+    # The warm start's faces: "ds" transfers D_S(z) (the paper's sampled faces); "model" transfers
+    # the morphable model's face of the same coefficients, so D_T also makes up for D_S's own
+    # reconstruction error where it can. init_pool = 0 draws fresh faces every step and
+    # transfers them there; P > 0 draws and transfers P faces once (Deformation Transfer's
+    # solves are the warm start's cost) and every step draws its batch from them.
+    init_faces: str = "ds"
+    init_pool: int = 0
 
     def __post_init__(self) -> None:
         if self.style not in STYLE_MODES:
@@ -152,6 +166,10 @@ class FinetuneConfig:
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
         if self.init != "ds" and (self.init_steps < 1 or not self.init_lr > 0):
             raise ValueError(f"init={self.init!r} needs init_steps >= 1 and init_lr > 0")
+        if self.init_faces not in INIT_FACES:
+            raise ValueError(f"init_faces must be one of {INIT_FACES}, got {self.init_faces!r}")
+        if not (isinstance(self.init_pool, int) and self.init_pool >= 0):
+            raise ValueError(f"init_pool must be an integer >= 0 (0: fresh faces every step), got {self.init_pool!r}")
         if not (self.field_ridge > 0 and self.field_width > 0):
             raise ValueError(f"field_ridge and field_width must be > 0, got {self.field_ridge}, {self.field_width}")
         if self.init == "ds" and self.steps < 1:
@@ -281,27 +299,32 @@ def warm_start_from_transfer(dt: SurfaceDeformationNetwork, ds: SurfaceDeformati
                              target: torch.Tensor, z_ref: torch.Tensor, params: list[torch.nn.Parameter],
                              config: FinetuneConfig, displacement: Callable[[torch.Tensor], torch.Tensor],
                              progress: bool = False, label: str = "transfer") -> list[float]:
-    """Fit ``D_T(z)`` to ``D_S(z) + displacement(D_S(z))`` on sampled faces and ``D_T(z_ref)`` to M_T.
+    """Fit ``D_T(z)`` to ``F + displacement(F)`` on sampled faces F and ``D_T(z_ref)`` to M_T.
 
     ``displacement`` maps ``(B, N, 3)`` faces to the style's ``(B, N, 3)`` displacement, meters
-    (the copy's offset, or ``lego.baselines.LandmarkField.displacement``). ``config.init_steps``
-    Adam steps at ``config.init_lr`` (cosine to zero), ``config.samples_per_step`` faces per
-    step drawn with seeds apart from the main loop's. Returns the loss (normalized frame, mean
-    squared distance) of every step.
+    (the copy's offset, or ``lego.baselines.LandmarkField.displacement``). F is ``D_S(z)`` or,
+    with ``config.init_faces="model"``, the morphable model's face of the same coefficients.
+    ``config.init_steps`` Adam steps at ``config.init_lr`` (cosine to zero), ``config.samples_per_step``
+    faces per step, drawn with seeds apart from the main loop's: fresh each step, or with
+    ``config.init_pool`` > 0 from that many faces transferred once. Returns the loss
+    (normalized frame, mean squared distance) of every step.
     """
+    pool = (_transferred_pool(ds, model, config, displacement, progress=progress, label=label)
+            if config.init_pool else None)
     optimizer = torch.optim.Adam(params, lr=config.init_lr)
     history = []
+    scale = float(ds.scale)
     for step in tqdm(range(config.init_steps), desc=f"warm start D_T ({label})", disable=not progress, leave=False):
         for group in optimizer.param_groups:
             group["lr"] = warmup_cosine_lr(step, config.init_steps, 0, config.init_lr, 0.0)
         g = step_generator(config.seed + 7919, step + 1)  # a stream apart from the main loop's draws
-        beta, psi = model.sample_coefficients(config.samples_per_step, shape_std=config.shape_std,
-                                              expression_std=config.expression_std, generator=g)
-        with torch.no_grad():
-            z = ds.encode(beta, psi)
-            faces = ds.deform_template(model, z)
-            want = faces + displacement(faces)
-        scale = float(ds.scale)
+        if pool is None:
+            beta, psi = model.sample_coefficients(config.samples_per_step, shape_std=config.shape_std,
+                                                  expression_std=config.expression_std, generator=g)
+            z, want = _transferred(ds, model, beta, psi, displacement, config.init_faces)
+        else:
+            pick = torch.randint(len(pool[0]), (config.samples_per_step,), generator=g).to(pool[0].device)
+            z, want = pool[0][pick], pool[1][pick]
         loss = vert_loss(target, dt.deform_template(model, z_ref), scale) + \
             vert_loss(want, dt.deform_template(model, z), scale)
         optimizer.zero_grad(set_to_none=True)
@@ -309,6 +332,31 @@ def warm_start_from_transfer(dt: SurfaceDeformationNetwork, ds: SurfaceDeformati
         optimizer.step()
         history.append(float(loss.detach()))
     return history
+
+
+@torch.no_grad()
+def _transferred(ds: SurfaceDeformationNetwork, model: MorphableModel, beta: torch.Tensor, psi: torch.Tensor,
+                 displacement: Callable[[torch.Tensor], torch.Tensor], faces_from: str
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The latents ``(B, Z)`` of the coefficients and their transferred faces ``(B, N, 3)``, meters."""
+    z = ds.encode(beta, psi)
+    faces = ds.deform_template(model, z) if faces_from == "ds" else model(beta, psi)
+    return z, faces + displacement(faces)
+
+
+def _transferred_pool(ds: SurfaceDeformationNetwork, model: MorphableModel, config: FinetuneConfig,
+                      displacement: Callable[[torch.Tensor], torch.Tensor], *, progress: bool, label: str,
+                      chunk: int = 50) -> tuple[torch.Tensor, torch.Tensor]:
+    """``config.init_pool`` faces drawn once (step 0 of the warm start's stream) and transferred, in chunks;
+    never more than the warm start's steps draw in all."""
+    n = min(config.init_pool, config.init_steps * config.samples_per_step)
+    beta, psi = model.sample_coefficients(n, shape_std=config.shape_std,
+                                          expression_std=config.expression_std,
+                                          generator=step_generator(config.seed + 7919, 0))
+    parts = [_transferred(ds, model, beta[i:i + chunk], psi[i:i + chunk], displacement, config.init_faces)
+             for i in tqdm(range(0, n, chunk), desc=f"transfer pool ({label})",
+                           disable=not progress, leave=False)]
+    return torch.cat([z for z, _ in parts]), torch.cat([w for _, w in parts])
 
 
 def reference_latent(ds: SurfaceDeformationNetwork, model: MorphableModel, exemplar: Exemplar,
@@ -486,7 +534,8 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
         field_settings = {f"field_{k}": v for k, v in choice.settings.items()}
     # The copy preset has no loss steps: its --steps is the length of its warm start.
     steps_field = "init_steps" if FinetuneConfig.preset(preset).steps == 0 else "steps"
-    overrides = {"seed": seed, **({} if steps is None else {steps_field: steps}),
+    overrides = {**(AUTO_WARM_START if asked == "auto" else {}), "seed": seed,
+                 **({} if steps is None else {steps_field: steps}),
                  **({} if train is None else {"train": train}),
                  **({} if fit_steps is None else {"fit_steps": fit_steps}), **field_settings}
     config = FinetuneConfig.preset(preset, **overrides)

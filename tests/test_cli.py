@@ -127,6 +127,8 @@ def test_finetune_command_auto_preset_lets_a_second_pair_choose(tmp_path, capsys
                           torch.stack([v.target for v in validation]))
     assert config["init"] == "hybrid" and f"chose {choice.label}:" in printed
     assert (config["field_ridge"], config["field_width"]) == (choice.settings["ridge"], choice.settings["width"])
+    # auto's own warm start (AUTO_WARM_START): a pool of the model's faces; --steps still sets its length.
+    assert (config["init_faces"], config["init_pool"], config["init_steps"]) == ("model", 3000, 2)
     faces = head.faces.numpy()
     for name, ex in (("me", make_exemplar(head, "ogre")), ("other", second_exemplar(head, "ogre"))):
         save_mesh(tmp_path / f"{name}.obj", ex.source.numpy(), faces)

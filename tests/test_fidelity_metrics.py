@@ -121,3 +121,73 @@ def test_bad_init_options_are_refused():
         FinetuneConfig(init="field", init_lr=0.0)
     with pytest.raises(ValueError, match="steps must be >= 1"):
         FinetuneConfig(steps=0)
+    with pytest.raises(ValueError, match="init_faces must be one of"):
+        FinetuneConfig(init_faces="true")
+    for pool in (-1, 2.5):
+        with pytest.raises(ValueError, match="init_pool must be an integer >= 0"):
+            FinetuneConfig(init_pool=pool)
+
+
+def _warm_start_spy(head, shipped_ds, config):
+    """Run ``warm_start_from_transfer`` with a displacement that records the faces it is given."""
+    import copy
+
+    from lego.finetune import reference_latent, trainable_parameters, warm_start_from_transfer
+
+    ex = load_exemplar("goblin")
+    seen = []
+
+    def displacement(faces):
+        seen.append(faces.clone())
+        return (ex.target - ex.source)[None].expand_as(faces)
+
+    dt = copy.deepcopy(shipped_ds)
+    params = trainable_parameters(dt, config.train)
+    for p in params:
+        p.requires_grad_(True)
+    z_ref = reference_latent(shipped_ds, head, ex)
+    losses = warm_start_from_transfer(dt, shipped_ds, head, ex.target, z_ref, params, config, displacement)
+    return losses, seen
+
+
+def test_warm_start_pool_transfers_the_models_faces_once(head, shipped_ds):
+    """With ``init_pool`` the transfer runs once, before the first step, on at most the faces the steps
+    draw in all; ``init_faces="model"`` hands it the morphable model's faces, not D_S's reconstructions."""
+    from lego.utils import step_generator
+
+    config = FinetuneConfig(init="copy", init_steps=12, init_lr=1e-4, steps=0, train="hyper", samples_per_step=2,
+                            init_pool=5, init_faces="model")
+    losses, seen = _warm_start_spy(head, shipped_ds, config)
+    assert len(losses) == 12 and len(seen) == 1 and seen[0].shape == (5, *head.v_template.shape)
+    beta, psi = head.sample_coefficients(5, generator=step_generator(config.seed + 7919, 0))
+    torch.testing.assert_close(seen[0], head(beta, psi))
+    with torch.no_grad():
+        reconstructed = shipped_ds.deform_template(head, shipped_ds.encode(beta, psi))
+    assert (seen[0] - reconstructed).norm(dim=-1).mean() > 1e-5  # D_S's own error, about 0.2 mm
+
+    capped = FinetuneConfig(init="copy", init_steps=3, init_lr=1e-4, steps=0, train="hyper", samples_per_step=2,
+                            init_pool=100)
+    _, seen = _warm_start_spy(head, shipped_ds, capped)
+    assert len(seen) == 1 and len(seen[0]) == 6  # never more than 3 steps x 2 faces
+
+    fresh = FinetuneConfig(init="copy", init_steps=3, init_lr=1e-4, steps=0, train="hyper", samples_per_step=2)
+    _, seen = _warm_start_spy(head, shipped_ds, fresh)
+    assert [len(s) for s in seen] == [2, 2, 2]  # the default: fresh D_S faces every step
+    with torch.no_grad():
+        beta, psi = head.sample_coefficients(2, generator=step_generator(fresh.seed + 7919, 1))
+        torch.testing.assert_close(seen[0], shipped_ds.deform_template(head, shipped_ds.encode(beta, psi)))
+
+
+def test_warm_start_from_a_pool_of_model_faces_approaches_the_copy_of_them(head, shipped_ds):
+    ex = load_exemplar("goblin")
+    config = FinetuneConfig(init="copy", init_steps=40, init_lr=1e-4, steps=0, train="hyper", samples_per_step=2,
+                            init_pool=20, init_faces="model")
+    dt, history = finetune(shipped_ds, ex, None, None, config, model=head, progress=False)
+    assert len(history["warm_start"]) == 40 and history["warm_start"][-1] < history["warm_start"][0] / 3
+    beta, psi = head.sample_coefficients(3, generator=torch.Generator().manual_seed(5))
+    z = shipped_ds.encode(beta, psi)
+    with torch.no_grad():
+        want = head(beta, psi) + (ex.target - ex.source)
+        gap_before = (shipped_ds.deform_template(head, z) - want).square().mean().sqrt()
+        gap_after = (dt.deform_template(head, z) - want).square().mean().sqrt()
+    assert gap_after < gap_before / 2

@@ -9,7 +9,7 @@ import torch
 from lego.checkpoints import load_network, weights_id
 from lego.encoders import load_tiny_encoder
 from lego.exemplar import load_exemplar
-from lego.finetune import PRESETS, FinetuneConfig, finetune, finetuned_path, load_finetuned
+from lego.finetune import AUTO_WARM_START, PRESETS, FinetuneConfig, finetune, finetuned_path, load_finetuned
 from lego.losses import LossWeights
 from lego.metrics import ExemplarOffset, stylization_errors
 from lego.nets import SurfaceDeformationNetwork
@@ -234,7 +234,7 @@ def test_shipped_auto_preset_d_t_is_the_validated_hybrid_and_beats_both_baseline
     r = shipped_auto_errors[style]
     choice = r["choice"]
     assert choice.preset == "hybrid"
-    assert r["config"] == FinetuneConfig.preset("hybrid", field_ridge=choice.settings["ridge"],
+    assert r["config"] == FinetuneConfig.preset("hybrid", **AUTO_WARM_START, field_ridge=choice.settings["ridge"],
                                                 field_width=choice.settings["width"])
     for key in ("neutral_frac", "expressive_frac"):
         assert r["ours"][key] < min(r["copy"][key], r["dt"][key]), (key, r["ours"][key], r["copy"][key], r["dt"][key])
