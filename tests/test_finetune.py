@@ -227,10 +227,10 @@ def shipped_auto_errors(head):
 
 @pytest.mark.parametrize("style", sorted(STYLES))
 def test_shipped_auto_preset_d_t_is_the_validated_hybrid_and_beats_both_baselines(head, style, shipped_auto_errors):
-    """The D_T ``lego stylize`` loads: the hybrid preset's fit, at the field settings its three validation
-    pairs chose (``lego finetune --style NAME --preset auto``). On these 4 faces it is ahead of the copy
-    and Deformation Transfer on every style, neutral and with expressions (measured: by 0.003 / 0.009 on
-    the alien, DT's best style, and 0.06-0.13 on the others)."""
+    """The D_T ``lego stylize`` loads: fitted to the hybrid at the field settings its three validation
+    pairs chose, with auto's longer warm start on the model's faces (``lego finetune --style NAME --preset
+    auto``). On these 4 faces it is ahead of the copy and Deformation Transfer on every style, neutral and
+    with expressions (measured: by 0.007 / 0.013 on the alien, DT's best style, and 0.07-0.15 on the others)."""
     r = shipped_auto_errors[style]
     choice = r["choice"]
     assert choice.preset == "hybrid"
@@ -243,7 +243,7 @@ def test_shipped_auto_preset_d_t_is_the_validated_hybrid_and_beats_both_baseline
 
 def test_shipped_auto_preset_leaves_at_most_015_of_the_style_on_average(shipped_auto_errors):
     """Issue 13's goal, neutral: the mean over the five styles is at most 0.15 of the style (measured on
-    these 4 faces: 0.139; 0.103-0.158 per style)."""
+    these 4 faces: 0.129; 0.100-0.148 per style)."""
     mean = np.mean([r["ours"]["neutral_frac"] for r in shipped_auto_errors.values()])
     assert mean <= 0.15, mean
 
