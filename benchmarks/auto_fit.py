@@ -27,12 +27,12 @@ import torch
 from lego.baselines import HybridTransfer
 from lego.checkpoints import load_network
 from lego.exemplar import load_exemplar
-from lego.finetune import FinetuneConfig, finetuned_path, load_finetuned
+from lego.finetune import FinetuneConfig, finetuned_path, load_finetuned, warm_start_pool_coefficients
 from lego.metrics import stylization_errors
 from lego.morphable import MorphableModel
 from lego.styles import STYLES
 from lego.synthetic import load_tiny_head
-from lego.utils import data_dir, step_generator
+from lego.utils import data_dir
 
 
 class TransferOfTrueFaces(torch.nn.Module):
@@ -68,9 +68,7 @@ def main() -> None:
                                   width=config.field_width)
         ideal = stylization_errors(TransferOfTrueFaces(transfer), model, style)
         ours = stylization_errors(dt, model, style)
-        # The pool's first faces: the warm start draws its pool from step 0 of its own stream.
-        beta, psi = model.sample_coefficients(max(config.init_pool, args.faces),
-                                              generator=step_generator(config.seed + 7919, 0))
+        beta, psi = warm_start_pool_coefficients(model, config)  # the faces it was fitted to
         fresh = model.sample_coefficients(args.faces, generator=torch.Generator().manual_seed(99))
         gaps = []
         for b, p in ((beta[:args.faces], psi[:args.faces]), fresh):

@@ -348,17 +348,21 @@ def _transferred(ds: SurfaceDeformationNetwork, model: MorphableModel, beta: tor
     return z, faces + displacement(faces)
 
 
+def warm_start_pool_coefficients(model: MorphableModel, config: FinetuneConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The coefficients ``(beta (P, S), psi (P, E))`` of the warm start's pool (``config.init_pool`` > 0):
+    step 0 of the warm start's stream, never more faces than its steps draw in all."""
+    n = min(config.init_pool, config.init_steps * config.samples_per_step)
+    return model.sample_coefficients(n, shape_std=config.shape_std, expression_std=config.expression_std,
+                                     generator=step_generator(config.seed + 7919, 0))
+
+
 def _transferred_pool(ds: SurfaceDeformationNetwork, model: MorphableModel, config: FinetuneConfig,
                       displacement: Callable[[torch.Tensor], torch.Tensor], *, progress: bool, label: str,
                       chunk: int = 50) -> tuple[torch.Tensor, torch.Tensor]:
-    """``config.init_pool`` faces drawn once (step 0 of the warm start's stream) and transferred, in chunks;
-    never more than the warm start's steps draw in all."""
-    n = min(config.init_pool, config.init_steps * config.samples_per_step)
-    beta, psi = model.sample_coefficients(n, shape_std=config.shape_std,
-                                          expression_std=config.expression_std,
-                                          generator=step_generator(config.seed + 7919, 0))
+    """The pool's latents and transferred faces, transferred once, in chunks."""
+    beta, psi = warm_start_pool_coefficients(model, config)
     parts = [_transferred(ds, model, beta[i:i + chunk], psi[i:i + chunk], displacement, config.init_faces)
-             for i in tqdm(range(0, n, chunk), desc=f"transfer pool ({label})",
+             for i in tqdm(range(0, len(beta), chunk), desc=f"transfer pool ({label})",
                            disable=not progress, leave=False)]
     return torch.cat([z for z, _ in parts]), torch.cat([w for _, w in parts])
 
@@ -484,7 +488,8 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
     """Fine-tune a D_S (the shipped one by default) on a procedural style or a user's OBJ pair.
 
     ``preset="auto"`` (beyond the paper) fits the ``copy`` preset, or the ``hybrid`` preset
-    with the field settings, whichever validation pairs of the same style support
+    with the field settings, whichever validation pairs of the same style support, with the
+    longer warm start of ``AUTO_WARM_START``
     (``lego.baselines.choose_prior``): the user's ``second_exemplars``, each an
     ``[IDENTITY.obj, STYLE.obj]`` pair, or for a procedural style that style on
     ``lego.exemplar.validation_exemplars``'s three identities. The D_T is written as

@@ -417,6 +417,7 @@ def test_validation_identities_are_new_faces(head):
     sources = torch.stack([p.source for p in pairs] + [load_exemplar("elf").source])
     gaps = (sources[:, None] - sources[None]).norm(dim=-1).mean(-1)  # (4, 4) mean vertex distance, m
     assert len(pairs) == 3 and float(gaps[~torch.eye(4, dtype=torch.bool)].min()) > 1e-3
+    # Exact by construction: both are the same model evaluation of the same seed's coefficients.
     assert torch.equal(pairs[0].source, second_exemplar(head, "elf").source)
     for p in pairs:
         torch.testing.assert_close(p.target, apply_style("elf", head, p.source))

@@ -153,13 +153,14 @@ def _warm_start_spy(head, shipped_ds, config):
 def test_warm_start_pool_transfers_the_models_faces_once(head, shipped_ds):
     """With ``init_pool`` the transfer runs once, before the first step, on at most the faces the steps
     draw in all; ``init_faces="model"`` hands it the morphable model's faces, not D_S's reconstructions."""
+    from lego.finetune import warm_start_pool_coefficients
     from lego.utils import step_generator
 
     config = FinetuneConfig(init="copy", init_steps=12, init_lr=1e-4, steps=0, train="hyper", samples_per_step=2,
                             init_pool=5, init_faces="model")
     losses, seen = _warm_start_spy(head, shipped_ds, config)
     assert len(losses) == 12 and len(seen) == 1 and seen[0].shape == (5, *head.v_template.shape)
-    beta, psi = head.sample_coefficients(5, generator=step_generator(config.seed + 7919, 0))
+    beta, psi = warm_start_pool_coefficients(head, config)
     torch.testing.assert_close(seen[0], head(beta, psi))
     with torch.no_grad():
         reconstructed = shipped_ds.deform_template(head, shipped_ds.encode(beta, psi))
