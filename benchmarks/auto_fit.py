@@ -64,8 +64,7 @@ def main() -> None:
         dt, payload = load_finetuned(finetuned_path(style, "auto"), ds)
         config = FinetuneConfig.from_dict(payload["extra"]["finetune_config"])
         exemplar = load_exemplar(style)
-        transfer = HybridTransfer(model, exemplar.source, exemplar.target, ridge=config.field_ridge,
-                                  width=config.field_width)
+        transfer = HybridTransfer(model, exemplar.source, exemplar.target, **config.field_settings)
         ideal = stylization_errors(TransferOfTrueFaces(transfer), model, style)
         ours = stylization_errors(dt, model, style)
         beta, psi = warm_start_pool_coefficients(model, config)  # the faces it was fitted to

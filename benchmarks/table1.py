@@ -199,7 +199,7 @@ def main() -> None:
         # The transfer the auto D_T was fitted to: the hybrid at its settings, or the copy if that was chosen
         # (every style needs every row for the mean).
         methods["validated hybrid (no network)"] = (
-            HybridTransferNetwork(ds, model, exemplar, ridge=auto.field_ridge, width=auto.field_width)
+            HybridTransferNetwork(ds, model, exemplar, **auto.field_settings)
             if auto.init == "hybrid" else ExemplarOffset(ds, exemplar))
         methods["D_S (no style)"] = ds
         if mage is not None:

@@ -49,13 +49,15 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Literal, TypeVar
+from typing import Callable, Iterator, Literal, TypeVar
 
 import numpy as np
 import scipy.sparse as sp
 import torch
 from scipy.sparse.csgraph import connected_components
+from scipy.linalg import cho_factor, cho_solve
 from scipy.sparse.linalg import splu
 
 from lego.morphable import MorphableModel
@@ -327,14 +329,44 @@ def _landmarks(model: MorphableModel, verts: torch.Tensor) -> tuple[np.ndarray, 
     return points, float(a.unit.reshape(-1)[0])
 
 
+#: Inside ``_sharing_designs()``, the last fine design and its Gram matrix; ``None`` outside.
+_GRAM_CACHE: dict[bytes, tuple[np.ndarray, np.ndarray]] | None = None
+
+
+@contextmanager
+def _sharing_designs() -> Iterator[None]:
+    """Let the fields built inside reuse the last design and Gram matrix (``choose_prior`` tries several
+    ridges on one design, and building it and its ``(N, N)`` product is most of a fine grid's fit)."""
+    global _GRAM_CACHE
+    _GRAM_CACHE = {}
+    try:
+        yield
+    finally:
+        _GRAM_CACHE = None  # for the shipped head a 5x5x5 design is 82 MB, its Gram 42 MB
+
+
+def _cached_design_gram(key: tuple, design: Callable[[], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """``(design, design @ design.T)``, from ``_sharing_designs``'s one entry when the key is the last one."""
+    if _GRAM_CACHE is None:
+        d = design()
+        return d, d @ d.T
+    digest = hashlib.sha256(repr(key).encode()).digest()
+    if digest not in _GRAM_CACHE:
+        _GRAM_CACHE.clear()
+        d = design()
+        _GRAM_CACHE[digest] = (d, d @ d.T)
+    return _GRAM_CACHE[digest]
+
+
 class LandmarkField:
     """The exemplar's displacement as a field anchored to the face's landmarks (beyond the paper).
 
     The displacement of M_S -> M_T is fitted, by ridge regression, as a sum of
     Gaussians with affine terms, ``sum_k g_k(p) (b_k + A_k (p - c_k) / u)``, times
-    ``u``. The centres ``c_k`` are the 9 landmarks of ``lego.styles.Anchors`` and a
-    3x3x3 grid around each, ``grid`` eye distances apart. The width is ``width``
-    eye distances, and ``u`` is the eye distance. On a new face the field is
+    ``u``. The centres ``c_k`` are a ``grid_points`` x ``grid_points`` x ``grid_points``
+    grid around each of the 9 landmarks of ``lego.styles.Anchors``, reaching ``grid`` eye
+    distances from it along each axis (the default: 3x3x3, ``grid`` apart). The width is
+    ``width`` eye distances, and ``u`` is the eye distance. On a new face the field is
     evaluated at *its* landmarks and size. What the field could not explain on the
     exemplar (the residual) is added vertex by vertex, as the copy would. So the
     transfer onto M_S gives M_T exactly, and ``ridge -> inf`` gives the copy.
@@ -350,8 +382,10 @@ class LandmarkField:
         model: the morphable model (regions and landmarks).
         source, target: ``(N, 3)`` M_S and M_T in the model's template topology, meters.
         width: Gaussian width in eye distances (> 0).
-        grid: spacing of the centres around each landmark, eye distances (>= 0).
+        grid: how far the centres around each landmark reach along each axis, eye distances (>= 0).
         ridge: weight of the ridge, relative to the number of vertices (> 0).
+        grid_points: centres per axis around each landmark, an odd integer (1: the landmarks alone).
+            A finer grid (5) fits more of the styles' landmark-anchored terms; the ridge keeps it smooth.
 
     Attributes:
         explained: how much of the exemplar's displacement the field carries, ``1 - RMS(residual) /
@@ -359,7 +393,7 @@ class LandmarkField:
     """
 
     def __init__(self, model: MorphableModel, source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor,
-                 *, width: float = 0.3, grid: float = 0.5, ridge: float = 1e-2) -> None:
+                 *, width: float = 0.3, grid: float = 0.5, ridge: float = 1e-2, grid_points: int = 3) -> None:
         src, tgt = _as_f64(source, "source"), _as_f64(target, "target")
         n = model.v_template.shape[0]
         if src.shape != (n, 3) or tgt.shape != (n, 3):
@@ -367,15 +401,27 @@ class LandmarkField:
                              f"got {src.shape} and {tgt.shape}")
         if not width > 0 or not ridge > 0 or not grid >= 0:
             raise ValueError(f"width and ridge must be > 0 and grid >= 0, got {width}, {ridge}, {grid}")
+        if isinstance(grid_points, bool) or not isinstance(grid_points, int) or grid_points < 1 or grid_points % 2 == 0:
+            raise ValueError(f"grid_points must be an odd integer >= 1 (the landmark is the middle one), "
+                             f"got {grid_points!r}")
         self.model, self.width, self.grid, self.ridge = model, float(width), float(grid), float(ridge)
-        axis = (-self.grid, 0.0, self.grid)
-        self._offsets = np.array([(x, y, z) for x in axis for y in axis for z in axis])  # (27, 3)
+        self.grid_points = grid_points
+        axis = np.linspace(-self.grid, self.grid, grid_points)
+        self._offsets = np.array([(x, y, z) for x in axis for y in axis for z in axis])  # (grid_points^3, 3)
         landmarks, unit = _landmarks(model, torch.as_tensor(src))
-        design = self._design(src, landmarks, unit)
         d = (tgt - src) / unit
-        normal = design.T @ design + self.ridge * len(src) * np.eye(design.shape[1])
-        self.weights = np.linalg.solve(normal, design.T @ d)  # (K * 4, 3), eye-distance units
-        self.residual = (tgt - src) - design @ self.weights * unit  # (N, 3) meters
+        lam = self.ridge * len(src)
+        if 4 * len(landmarks) * len(self._offsets) <= len(src):
+            design = self._design(src, landmarks, unit)
+            normal = design.T @ design + lam * np.eye(design.shape[1])
+            self.weights = np.linalg.solve(normal, design.T @ d)  # (K * 4, 3), eye-distance units
+            fitted = design @ self.weights
+        else:  # more terms than vertices: the same ridge solution from the (N, N) system, far cheaper
+            key = (src.tobytes(), landmarks.tobytes(), unit, self.width, self.grid, grid_points)
+            design, gram = _cached_design_gram(key, lambda: self._design(src, landmarks, unit))
+            alpha = cho_solve(cho_factor(gram + lam * np.eye(len(src))), d)
+            self.weights, fitted = design.T @ alpha, gram @ alpha
+        self.residual = (tgt - src) - fitted * unit  # (N, 3) meters
         total = float(np.square(tgt - src).sum(1).mean())
         self.explained = 1.0 - float(np.sqrt(np.square(self.residual).sum(1).mean() / total)) if total > 0 else 1.0
 
@@ -516,10 +562,19 @@ class HybridTransferNetwork(_OnDS):
         return self.hybrid.transfer(faces.detach())
 
 
-#: The landmark field settings ``choose_prior`` tries for the hybrid: a log grid of four ridges
-#: around the default 1e-2 and three Gaussian widths around the default 0.3 eye distances.
+#: The landmark field settings ``choose_prior`` tries for the hybrid: on the default 3x3x3 centres
+#: around each landmark, a log grid of four ridges around the default 1e-2 and three Gaussian widths
+#: around the default 0.3 eye distances; on 5x5x5 centres reaching 0.5 or 0.75 eye distances, the
+#: three lower ridges and the two narrower widths (the wider ones never won on the validation pairs
+#: of the named styles), each geometry's ridges in a row: they share one design (``_cached_design_gram``).
 HYBRID_SETTINGS: tuple[dict[str, float], ...] = tuple(
-    {"ridge": ridge, "width": width} for ridge in (1e-3, 3e-3, 1e-2, 3e-2) for width in (0.25, 0.3, 0.4))
+    {"ridge": ridge, "width": width} for ridge in (1e-3, 3e-3, 1e-2, 3e-2) for width in (0.25, 0.3, 0.4)) + tuple(
+    {"ridge": ridge, "width": width, "grid": grid, "grid_points": 5}
+    for grid in (0.5, 0.75) for width in (0.25, 0.3) for ridge in (1e-3, 3e-3, 1e-2))
+
+
+#: The ``LandmarkField`` settings a hybrid candidate may set; ``FinetuneConfig`` carries each as ``field_NAME``.
+FIELD_SETTINGS = ("ridge", "width", "grid", "grid_points")
 
 
 def settings_label(preset: str, settings: dict[str, float]) -> str:
@@ -535,8 +590,8 @@ class PriorChoice:
         preset: ``"copy"`` (the style rides on the surface points) or ``"hybrid"`` (it
             follows the face's landmarks and size where the landmark field fits it, and the
             face's own triangles elsewhere: ``HybridTransfer``).
-        settings: the landmark field's ``ridge`` and ``width`` for the hybrid (empty for the copy):
-            ``FinetuneConfig``'s ``field_ridge`` and ``field_width``.
+        settings: the landmark field's settings for the hybrid (``FIELD_SETTINGS``; empty for the copy):
+            ``FinetuneConfig``'s ``field_ridge``, ``field_width``, ``field_grid`` and ``field_grid_points``.
         errors: per candidate (``settings_label``), the RMS error of its transfer of the first
             pair onto each validation identity against that identity's stylized face, as a
             fraction of that pair's own displacement, averaged over the validation pairs.
@@ -592,9 +647,9 @@ def choose_prior(model: MorphableModel, source: np.ndarray | torch.Tensor, targe
                          f"{[v.shape for v in first + second]}")
     if len(settings) == 0:
         raise ValueError("settings must name at least one setting of the hybrid ({} for its defaults)")
-    unknown = sorted({k for setting in settings for k in setting} - {"ridge", "width"})
-    if unknown:  # FinetuneConfig carries these two (field_ridge, field_width), so a choice can be fitted
-        raise ValueError(f"a hybrid setting has a ridge and a width only, got {unknown}")
+    unknown = sorted({k for setting in settings for k in setting} - set(FIELD_SETTINGS))
+    if unknown:  # FinetuneConfig carries these (field_ridge, field_width, ...), so a choice can be fitted
+        raise ValueError(f"a hybrid setting has only {list(FIELD_SETTINGS)}, got {unknown}")
     rms = lambda d: np.sqrt(np.square(d).sum(-1).mean(-1))  # noqa: E731  (K,) per validation pair
     shown = rms(second[1] - second[0])
     if np.any(shown == 0.0):
@@ -606,10 +661,11 @@ def choose_prior(model: MorphableModel, source: np.ndarray | torch.Tensor, targe
     candidates = {settings_label("copy", {}): ("copy", {})}
     candidates.update({settings_label("hybrid", setting): ("hybrid", dict(setting)) for setting in settings})
     errors = {}
-    for name, (preset, setting) in candidates.items():
-        if preset == "copy":
-            prediction = second[0] + (first[1] - first[0])
-        else:
-            prediction = HybridTransfer(model, first[0], first[1], dt=dt, **setting).transfer(second[0])
-        errors[name] = float(np.mean(rms(prediction - second[1]) / shown))
+    with _sharing_designs():
+        for name, (preset, setting) in candidates.items():
+            if preset == "copy":
+                prediction = second[0] + (first[1] - first[0])
+            else:
+                prediction = HybridTransfer(model, first[0], first[1], dt=dt, **setting).transfer(second[0])
+            errors[name] = float(np.mean(rms(prediction - second[1]) / shown))
     return PriorChoice(*candidates[min(errors, key=errors.get)], errors)

@@ -147,10 +147,13 @@ class FinetuneConfig:
     init: str = "ds"
     init_steps: int = 400
     init_lr: float = 1e-4
-    # The landmark field's ridge and width (lego.baselines.LandmarkField) for init="field" and
-    # "hybrid"; lego finetune --preset auto sets them to what its validation pairs choose.
+    # The landmark field's settings (lego.baselines.LandmarkField: ridge, Gaussian width, how far
+    # and how finely its centres surround each landmark) for init="field" and "hybrid"; lego
+    # finetune --preset auto sets them to what its validation pairs choose.
     field_ridge: float = 1e-2
     field_width: float = 0.3
+    field_grid: float = 0.5
+    field_grid_points: int = 3
     # The warm start's faces: "ds" transfers D_S(z) (the paper's sampled faces); "model" transfers
     # the morphable model's face of the same coefficients, so D_T also makes up for D_S's own
     # reconstruction error where it can. init_pool = 0 draws fresh faces every step and
@@ -174,10 +177,20 @@ class FinetuneConfig:
             raise ValueError(f"init_faces must be one of {INIT_FACES}, got {self.init_faces!r}")
         if not (isinstance(self.init_pool, int) and self.init_pool >= 0):
             raise ValueError(f"init_pool must be an integer >= 0 (0: fresh faces every step), got {self.init_pool!r}")
-        if not (self.field_ridge > 0 and self.field_width > 0):
-            raise ValueError(f"field_ridge and field_width must be > 0, got {self.field_ridge}, {self.field_width}")
+        if not (self.field_ridge > 0 and self.field_width > 0 and self.field_grid >= 0):
+            raise ValueError(f"field_ridge and field_width must be > 0 and field_grid >= 0, got {self.field_ridge}, "
+                             f"{self.field_width}, {self.field_grid}")
+        points = self.field_grid_points
+        if isinstance(points, bool) or not isinstance(points, int) or points < 1 or points % 2 == 0:
+            raise ValueError(f"field_grid_points must be an odd integer >= 1, got {points!r}")
         if self.init == "ds" and self.steps < 1:
             raise ValueError("steps must be >= 1 (only a warm start, init='copy' or 'field', may skip the losses' steps)")
+
+    @property
+    def field_settings(self) -> dict[str, Any]:
+        """The keyword arguments of ``lego.baselines.LandmarkField`` (and ``HybridTransfer``) this config names."""
+        return dict(ridge=self.field_ridge, width=self.field_width, grid=self.field_grid,
+                    grid_points=self.field_grid_points)
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> "FinetuneConfig":
@@ -426,8 +439,7 @@ def finetune(
             kind, label = ((LandmarkField, "landmark field") if config.init == "field"
                            else (HybridTransfer, "field + DT hybrid"))
             history["warm_start"] = warm_start_from_transfer(dt, ds, model, target, z_ref, params, config,
-                                                             kind(model, source, target, ridge=config.field_ridge,
-                                                                  width=config.field_width).displacement,
+                                                             kind(model, source, target, **config.field_settings).displacement,
                                                              progress=progress, label=label)
         # A fresh optimizer: never a pretraining optimizer's state or learning rate.
         optimizer = torch.optim.Adam(params, lr=config.lr)

@@ -63,6 +63,24 @@ def head() -> MorphableModel:
 
 
 @pytest.fixture(scope="session")
+def named_style_choices(head: MorphableModel) -> dict:
+    """Per named style, ``choose_prior`` on its shipped exemplar and its three validation pairs (what
+    ``lego finetune --style NAME --preset auto`` chooses), computed once: each call tries 25 settings."""
+    import torch
+
+    from lego.baselines import choose_prior
+    from lego.exemplar import load_exemplar, validation_exemplars
+    from lego.styles import STYLES
+
+    out = {}
+    for style in sorted(STYLES):
+        first, pairs = load_exemplar(style), validation_exemplars(head, style)
+        out[style] = choose_prior(head, first.source, first.target, torch.stack([p.source for p in pairs]),
+                                  torch.stack([p.target for p in pairs]))
+    return out
+
+
+@pytest.fixture(scope="session")
 def shipped_ds():
     """The shipped D_S (``data/synthetic/ds_tiny.pt``); tests that change weights load their own copy."""
     from lego.checkpoints import load_network

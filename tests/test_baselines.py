@@ -196,6 +196,37 @@ def test_landmark_field_onto_the_source_gives_the_target(head, pair):
     assert 0.0 < field.explained < 1.0  # part refitted as the field, the rest copied
 
 
+def test_a_finer_landmark_field_is_the_same_ridge_regression_solved_on_the_vertices(head, pair, faces_unseen):
+    """5x5x5 centres a landmark give more terms (4500) than the head has vertices (2289): the field
+    solves the (N, N) system instead, which must give the normal equations' weights; it still gives M_T
+    on M_S, and the design choose_prior shares between ridges gives the weights a fresh one gives."""
+    source, target = pair
+    fine = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=3e-3)
+    assert fine.weights.shape == (9 * 125 * 4, 3)
+    np.testing.assert_allclose(source + fine.displacement(source), target, rtol=0, atol=1e-9)
+    landmarks, unit = lego.baselines._landmarks(head, torch.as_tensor(source))
+    design = fine._design(source, landmarks, unit)
+    normal = design.T @ design + 3e-3 * len(source) * np.eye(design.shape[1])
+    primal = np.linalg.solve(normal, design.T @ ((target - source) / unit))
+    scale = np.abs(primal).max()
+    np.testing.assert_allclose(fine.weights, primal, rtol=0, atol=1e-6 * scale)
+    with lego.baselines._sharing_designs():  # as choose_prior builds them: the second reuses the first's design
+        first = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=3e-3)
+        cached = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=3e-3)
+        other = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=1e-2)
+    assert lego.baselines._GRAM_CACHE is None  # nothing held once choose_prior is done
+    np.testing.assert_allclose(first.weights, fine.weights, rtol=0, atol=1e-9 * scale)
+    assert np.array_equal(cached.weights, first.weights)
+    alone = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=1e-2)
+    np.testing.assert_allclose(other.weights, alone.weights, rtol=0, atol=1e-9 * scale)
+    # the 3x3x3 default is the old field: linspace's three points are exactly -grid, 0, grid
+    assert LandmarkField(head, source, target)._offsets.tolist() == [
+        [x, y, z] for x in (-0.5, 0.0, 0.5) for y in (-0.5, 0.0, 0.5) for z in (-0.5, 0.0, 0.5)]
+    for bad in (0, 4, -1, True, 5.0):
+        with pytest.raises(ValueError, match="grid_points must be an odd integer"):
+            LandmarkField(head, source, target, grid_points=bad)
+
+
 def test_landmark_field_of_a_neutral_pair_moves_nothing(head, pair, faces_unseen):
     source, _ = pair
     field = LandmarkField(head, source, source)
@@ -341,13 +372,13 @@ def _validation(head, style, warp=None):
     return first.source, warp(first.source), sources, torch.stack([warp(v) for v in sources])
 
 
-def test_validation_pairs_tell_the_priors_apart_and_choose_the_settings(head):
+def test_validation_pairs_tell_the_priors_apart_and_choose_the_settings(head, named_style_choices):
     """Every candidate reproduces the first pair; carried onto other identities they differ. The named
     styles are made around landmarks (measured on the three validation identities: the chosen hybrid
     leaves 0.07-0.12 of their style, the copy 0.11-0.20); a random warp is mostly bumps riding on
     vertices (the copy wins)."""
     for style in STYLES:
-        choice = choose_prior(head, *_validation(head, style))
+        choice = named_style_choices[style]  # choose_prior(head, *_validation(head, style))
         assert choice.preset == "hybrid" and choice.settings in lego.baselines.HYBRID_SETTINGS, (style, choice)
         assert set(choice.errors) == {"copy"} | {settings_label("hybrid", s) for s in lego.baselines.HYBRID_SETTINGS}
         assert choice.errors[choice.label] == min(choice.errors.values()) < choice.errors["copy"] < 0.3, choice
@@ -363,7 +394,7 @@ def test_validation_pairs_tell_the_priors_apart_and_choose_the_settings(head):
     assert one.errors["hybrid"] == pytest.approx(rms(single - second.target) / rms(second.target - second.source))
 
 
-def test_settings_chosen_on_validation_pairs_carry_to_unseen_faces(head):
+def test_settings_chosen_on_validation_pairs_carry_to_unseen_faces(head, named_style_choices):
     """What the choice is for: on 4 unseen faces the chosen settings leave less of the style than the
     field's defaults, averaged over the five styles (measured on these faces: 0.122 against 0.154; it is
     better on every style, by 0.005 on the alien and 0.07 on the goblin)."""
@@ -373,8 +404,8 @@ def test_settings_chosen_on_validation_pairs_carry_to_unseen_faces(head):
     rms = lambda d: d.square().sum(-1).mean(-1).sqrt()  # noqa: E731
     chosen, default = [], []
     for style in STYLES:
-        source, target, *validation = _validation(head, style)
-        choice = choose_prior(head, source, target, *validation)
+        source, target, *_ = _validation(head, style)
+        choice = named_style_choices[style]
         truth = apply_style(style, head, faces)
         shown = rms(truth - faces)
         hybrid = HybridTransfer(head, source, target)
@@ -400,8 +431,8 @@ def test_choose_prior_refuses_a_second_pair_that_cannot_decide(head, pair):
         choose_prior(head, source, target, torch.stack([other.source] * 2), other.target[None])
     with pytest.raises(ValueError, match="at least one setting"):
         choose_prior(head, source, target, other.source, other.target, settings=())
-    with pytest.raises(ValueError, match="a ridge and a width only, got \\['grid'\\]"):
-        choose_prior(head, source, target, other.source, other.target, settings=({"grid": 0.4},))
+    with pytest.raises(ValueError, match="a hybrid setting has only .*, got \\['smoothing'\\]"):
+        choose_prior(head, source, target, other.source, other.target, settings=({"smoothing": 2},))
     with pytest.raises(ValueError, match="width and ridge"):
         choose_prior(head, source, target, other.source, other.target, settings=({"ridge": -1.0},))
     hybrid = HybridTransfer(head, source, target)

@@ -114,19 +114,21 @@ def test_finetune_command_auto_preset_lets_a_second_pair_choose(tmp_path, capsys
     out = tmp_path / "dt_auto.pt"
     assert main(["finetune", "--style", "ogre", "--preset", "auto", "--steps", "2", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "--preset auto chose hybrid ridge=" in printed and "ground truth" in printed
+    assert "--preset auto chose hybrid grid=" in printed and "ground truth" in printed
     config = read_checkpoint(out)["extra"]["finetune_config"]
     head = load_tiny_head()
     # The field settings written are the ones the style's three validation pairs choose.
     from lego.baselines import choose_prior
     from lego.exemplar import validation_exemplars
+    from lego.finetune import FinetuneConfig
 
     validation = validation_exemplars(head, "ogre")
     first = make_exemplar(head, "ogre")
     choice = choose_prior(head, first.source, first.target, torch.stack([v.source for v in validation]),
                           torch.stack([v.target for v in validation]))
     assert config["init"] == "hybrid" and f"chose {choice.label}:" in printed
-    assert (config["field_ridge"], config["field_width"]) == (choice.settings["ridge"], choice.settings["width"])
+    defaults = FinetuneConfig().field_settings  # the settings a choice leaves out keep their defaults
+    assert {k: config[f"field_{k}"] for k in defaults} == {**defaults, **choice.settings}
     # auto's own warm start (AUTO_WARM_START): a pool of the model's faces; --steps still sets its length.
     assert (config["init_faces"], config["init_pool"], config["init_steps"]) == ("model", 3000, 2)
     faces = head.faces.numpy()

@@ -126,6 +126,14 @@ def test_bad_init_options_are_refused():
     for pool in (-1, 2.5):
         with pytest.raises(ValueError, match="init_pool must be an integer >= 0"):
             FinetuneConfig(init_pool=pool)
+    for points in (0, 4, True, 5.0):
+        with pytest.raises(ValueError, match="field_grid_points must be an odd integer"):
+            FinetuneConfig(field_grid_points=points)
+    with pytest.raises(ValueError, match="field_grid >= 0"):
+        FinetuneConfig(field_grid=-0.5)
+    # a checkpoint written before the grid settings existed loads with the old 3x3x3 field
+    old = {k: v for k, v in FinetuneConfig().to_dict().items() if k not in ("field_grid", "field_grid_points")}
+    assert FinetuneConfig.from_dict(old).field_settings == dict(ridge=1e-2, width=0.3, grid=0.5, grid_points=3)
 
 
 def _warm_start_spy(head, shipped_ds, config):

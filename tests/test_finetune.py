@@ -205,18 +205,15 @@ def test_shipped_hybrid_preset_d_t_beats_both_baselines(head, style):
 
 
 @pytest.fixture(scope="module")
-def shipped_auto_errors(head):
+def shipped_auto_errors(head, named_style_choices):
     """Per style, the shipped auto preset's D_T, its config, and the baselines on 4 unseen faces."""
-    from lego.baselines import DeformationTransferNetwork, choose_prior
-    from lego.exemplar import validation_exemplars
+    from lego.baselines import DeformationTransferNetwork
 
     ds, _ = load_network(data_dir() / "ds_tiny.pt")
     out = {}
     for style in sorted(STYLES):
         dt, payload = load_finetuned(finetuned_path(style, "auto"), ds)
-        ex, validation = load_exemplar(style), validation_exemplars(head, style)
-        choice = choose_prior(head, ex.source, ex.target, torch.stack([v.source for v in validation]),
-                              torch.stack([v.target for v in validation]))
+        ex, choice = load_exemplar(style), named_style_choices[style]
         out[style] = dict(
             config=FinetuneConfig.from_dict(payload["extra"]["finetune_config"]), choice=choice,
             ours=stylization_errors(dt, head, style, n=4),
@@ -230,22 +227,23 @@ def test_shipped_auto_preset_d_t_is_the_validated_hybrid_and_beats_both_baseline
     """The D_T ``lego stylize`` loads: fitted to the hybrid at the field settings its three validation
     pairs chose, with auto's longer warm start on the model's faces (``lego finetune --style NAME --preset
     auto``). On these 4 faces it is ahead of the copy and Deformation Transfer on every style, neutral and
-    with expressions (measured: by 0.007 / 0.013 on the alien, DT's best style, and 0.07-0.15 on the others)."""
+    with expressions (measured: by 0.006 / 0.012 on the alien, DT's best style, and 0.09-0.18 on the others)."""
     r = shipped_auto_errors[style]
     choice = r["choice"]
     assert choice.preset == "hybrid"
-    assert r["config"] == FinetuneConfig.preset("hybrid", **AUTO_WARM_START, field_ridge=choice.settings["ridge"],
-                                                field_width=choice.settings["width"])
+    assert r["config"] == FinetuneConfig.preset("hybrid", **AUTO_WARM_START,
+                                                **{f"field_{k}": v for k, v in choice.settings.items()})
     for key in ("neutral_frac", "expressive_frac"):
         assert r["ours"][key] < min(r["copy"][key], r["dt"][key]), (key, r["ours"][key], r["copy"][key], r["dt"][key])
     assert r["ours"]["expression_mm"] < 1.2 * r["copy"]["expression_mm"]
 
 
 def test_shipped_auto_preset_leaves_at_most_015_of_the_style_on_average(shipped_auto_errors):
-    """Issue 13's goal, neutral: the mean over the five styles is at most 0.15 of the style (measured on
-    these 4 faces: 0.129; 0.100-0.148 per style)."""
-    mean = np.mean([r["ours"]["neutral_frac"] for r in shipped_auto_errors.values()])
-    assert mean <= 0.15, mean
+    """Issue 13's goal: the mean over the five styles is at most 0.15 of the style, neutral and with
+    expressions (measured on these 4 faces: 0.117 / 0.133; per style 0.100-0.134 / 0.106-0.154)."""
+    for key in ("neutral_frac", "expressive_frac"):
+        mean = np.mean([r["ours"][key] for r in shipped_auto_errors.values()])
+        assert mean <= 0.15, (key, mean)
 
 
 def test_copy_preset_has_no_loss_steps_and_its_steps_option_sets_the_warm_start():
