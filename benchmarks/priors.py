@@ -35,12 +35,13 @@ held-out faces is set beside the copy's and the best single transfer's.
 
 Last, ``lego.baselines.choose_prior`` as ``lego finetune --preset auto`` runs it: on the three
 validation pairs of ``lego.exemplar.validation_exemplars`` it chooses the copy or the hybrid
-at one of ``HYBRID_SETTINGS`` (the field's ridge and width), for each style and warp; the
-chosen transfer's error on the held-out faces, neutral and with expressions.
+at one of ``HYBRID_SETTINGS`` (the field's ridge, width and grid of centres), for each style and
+warp; the chosen transfer's error on the held-out faces, neutral and with expressions.
 
     python benchmarks/priors.py [--warps 20] [--out FILE]
 
-About 2 minutes on one core (Deformation Transfer factorizes a sparse system per face).
+About 12 minutes on one core, measured with other jobs on the second (Deformation Transfer
+factorizes a sparse system per face, and ``choose_prior`` tries 5x5x5 fields for each style and warp).
 """
 
 from __future__ import annotations

@@ -506,7 +506,7 @@ class HybridTransfer:
         smoothing: rounds of neighbour averaging of the weight (>= 0).
         dt: a ``DeformationTransfer`` of this same pair to reuse (its factorizations are cached
             per face, so hybrids of one pair with different field settings share them).
-        **field_kwargs: ``LandmarkField``'s settings (``ridge``, ``width``, ``grid``).
+        **field_kwargs: ``LandmarkField``'s settings (``ridge``, ``width``, ``grid``, ``grid_points``).
 
     Attributes:
         field, dt: the two transfers.
@@ -618,9 +618,10 @@ def choose_prior(model: MorphableModel, source: np.ndarray | torch.Tensor, targe
     are the copy and ``HybridTransfer`` with each of ``settings``; the one with the lowest
     mean error over the validation pairs wins. Measured with ``benchmarks/priors.py`` on
     ``lego.exemplar.validation_exemplars``'s three identities, then on 10 held-out faces:
-    it chose the hybrid for all five named styles, at settings that leave 0.121 / 0.141 of the
-    style (neutral / with expressions) where the field's defaults leave 0.140 / 0.160, and the
-    copy for 19 of the 20 random warps (there the chosen transfer leaves 0.155, the copy 0.154).
+    it chose the hybrid for all five named styles (the 5x5x5 grid of centres for all but the
+    alien), at settings that leave 0.109 / 0.127 of the style (neutral / with expressions) where
+    the field's defaults leave 0.140 / 0.160, and the copy for 19 of the 20 random warps (there
+    the chosen transfer leaves 0.155, the copy 0.154).
 
     Args:
         model: the morphable model (the field's landmarks).
@@ -628,8 +629,9 @@ def choose_prior(model: MorphableModel, source: np.ndarray | torch.Tensor, targe
         second_source, second_target: ``(N, 3)`` the same style on another identity, or
             ``(K, N, 3)`` on K other identities.
         settings: the hybrid's ``LandmarkField`` settings to try (at least one), each a dict
-            of ``ridge`` and ``width`` (a missing one is the field's default); ``({},)`` tries
-            its defaults only.
+            of some of ``FIELD_SETTINGS`` (a missing one is the field's default); ``({},)`` tries
+            its defaults only. About 7.5 s on one core for ``HYBRID_SETTINGS`` and three pairs,
+            most of it the 5x5x5 grids (the 3x3x3 ones alone: 1.5 s).
 
     Raises:
         ValueError: shapes or topology, no settings, a validation identity equal to the

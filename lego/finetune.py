@@ -116,15 +116,17 @@ class FinetuneConfig:
 
     ``lego finetune --preset auto`` (beyond the paper, and beyond one shot) lets validation
     pairs, the same style on other identities, choose between the ``copy`` and the ``hybrid``
-    preset and the hybrid's field settings (``field_ridge``, ``field_width``;
-    ``lego.baselines.choose_prior``), then fits longer than either preset
+    preset and the hybrid's field settings (``field_ridge``, ``field_width``, ``field_grid``,
+    ``field_grid_points``; ``lego.baselines.choose_prior``), then fits longer than either preset
     (``AUTO_WARM_START``): 6,000 steps of 8 faces drawn from 3,000 of the morphable model's
     own faces, each transferred once (``init_pool``, ``init_faces="model"``), so that D_T
     learns the stylized true face and makes up for part of D_S's own error. About 6 minutes
-    a style on one core. Its D_T, ``dt_STYLE_auto.pt``, is what ``lego stylize`` loads: at
-    the settings three validation pairs of each shipped style chose, it leaves 0.133 / 0.156
-    of the style (the hybrid preset's recipe at the same settings: 0.142 / 0.172) and beats
-    the copy and Deformation Transfer on all five shipped styles (``benchmarks/table1.py``).
+    a style on one core with the 3x3x3 field; with the finer 5x5x5 field that four of the five
+    shipped styles chose, 11-13 minutes (two styles at a time on 2 cores, beside other work),
+    most of the extra in transferring the pool. Its D_T, ``dt_STYLE_auto.pt``, is what ``lego
+    stylize`` loads: at the settings three validation pairs of each shipped style chose, it
+    leaves 0.121 / 0.144 of the style and beats the copy and Deformation Transfer on all five
+    shipped styles (``benchmarks/table1.py``).
     """
 
     steps: int = 300
