@@ -425,11 +425,21 @@ class LandmarkField:
         total = float(np.square(tgt - src).sum(1).mean())
         self.explained = 1.0 - float(np.sqrt(np.square(self.residual).sum(1).mean() / total)) if total > 0 else 1.0
 
+    def _gaussians(self, p: np.ndarray, landmarks: np.ndarray, unit: float) -> np.ndarray:
+        """``(N, K)``: each centre's Gaussian at the points ``p``. The centres around a landmark form an
+        axis-aligned grid, so each Gaussian is a product of three 1-D ones: ``N x L x 3G`` exponentials
+        instead of ``N x L x G^3`` (``G = grid_points``; 5x fewer for the 5x5x5 grid, and no distances)."""
+        axis = np.linspace(-self.grid, self.grid, self.grid_points)
+        along = (p[:, None, :, None] - landmarks[None, :, :, None]) / unit - axis  # (N, L, 3, G), eye distances
+        e = np.exp(-0.5 * np.square(along) / self.width ** 2)
+        g = e[:, :, 0, :, None, None] * e[:, :, 1, None, :, None] * e[:, :, 2, None, None, :]  # (N, L, G, G, G)
+        return g.reshape(len(p), -1)  # landmark-major, then the offsets as _offsets orders them
+
     def _design(self, p: np.ndarray, landmarks: np.ndarray, unit: float) -> np.ndarray:
         """``(N, K * 4)``: each centre's Gaussian and its three affine terms at the points ``p``."""
         centres = (landmarks[:, None] + self._offsets[None] * unit).reshape(-1, 3)
         rel = (p[:, None] - centres[None]) / unit  # (N, K, 3)
-        g = np.exp(-0.5 * np.square(rel).sum(-1) / self.width ** 2)
+        g = self._gaussians(p, landmarks, unit)
         return np.concatenate([g, g * rel[..., 0], g * rel[..., 1], g * rel[..., 2]], 1)
 
     def _field(self, p: np.ndarray, landmarks: np.ndarray, unit: float) -> np.ndarray:
@@ -438,8 +448,7 @@ class LandmarkField:
         ``(N, K) @ (K, 12)`` product does (about 10x faster, which the ``field`` preset's warm start needs)."""
         centres = (landmarks[:, None] + self._offsets[None] * unit).reshape(-1, 3) / unit  # (K, 3)
         q = p / unit
-        sq = np.square(q).sum(1)[:, None] + np.square(centres).sum(1)[None] - 2.0 * q @ centres.T
-        g = np.exp(-0.5 * np.maximum(sq, 0.0) / self.width ** 2)  # (N, K)
+        g = self._gaussians(p, landmarks, unit)  # (N, K)
         k = len(centres)
         w0, wa = self.weights[:k], self.weights[k:].reshape(3, k, 3)  # wa[i]: the weights of coordinate i
         constant = w0 - np.einsum("ki,ikd->kd", centres, wa)

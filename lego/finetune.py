@@ -122,8 +122,7 @@ class FinetuneConfig:
     own faces, each transferred once (``init_pool``, ``init_faces="model"``), so that D_T
     learns the stylized true face and makes up for part of D_S's own error. About 6 minutes
     a style on one core with the 3x3x3 field; with the finer 5x5x5 field that four of the five
-    shipped styles chose, 11-13 minutes (two styles at a time on 2 cores, beside other work),
-    most of the extra in transferring the pool. Its D_T, ``dt_STYLE_auto.pt``, is what ``lego
+    shipped styles chose, 7.5 minutes (the ogre: 430 s on one core of a quiet machine). Its D_T, ``dt_STYLE_auto.pt``, is what ``lego
     stylize`` loads: at the settings three validation pairs of each shipped style chose, it
     leaves 0.121 / 0.144 of the style and beats the copy and Deformation Transfer on all five
     shipped styles (``benchmarks/table1.py``).
