@@ -40,7 +40,7 @@ warp; the chosen transfer's error on the held-out faces, neutral and with expres
 
     python benchmarks/priors.py [--warps 20] [--out FILE]
 
-About 12 minutes on one core, measured with other jobs on the second (Deformation Transfer
+About 10 minutes on one core, measured with the test suite on the second (Deformation Transfer
 factorizes a sparse system per face, and ``choose_prior`` tries 5x5x5 fields for each style and warp).
 """
 
