@@ -639,8 +639,8 @@ def choose_prior(model: MorphableModel, source: np.ndarray | torch.Tensor, targe
             ``(K, N, 3)`` on K other identities.
         settings: the hybrid's ``LandmarkField`` settings to try (at least one), each a dict
             of some of ``FIELD_SETTINGS`` (a missing one is the field's default); ``({},)`` tries
-            its defaults only. About 7.5 s on one core for ``HYBRID_SETTINGS`` and three pairs,
-            most of it the 5x5x5 grids (the 3x3x3 ones alone: 1.5 s).
+            its defaults only. About 7 s on one core for ``HYBRID_SETTINGS`` and three pairs,
+            most of it the 5x5x5 grids (the 3x3x3 ones alone: 1.4 s; ``benchmarks/field_speed.py``).
 
     Raises:
         ValueError: shapes or topology, no settings, a validation identity equal to the
