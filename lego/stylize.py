@@ -142,7 +142,9 @@ class Stylizer:
         if refine_steps < 0:
             raise ValueError(f"refine_steps must be >= 0, got {refine_steps}")
         if preset not in PRESETS + ("auto",):
-            raise ValueError(f"unknown preset {preset!r}: the shipped styles come as {', '.join(SHIPPED_PRESETS)}")
+            # Any fine-tuning preset: a user's own dt_STYLE_paper.pt (lego finetune --preset paper) loads too.
+            raise ValueError(f"unknown preset {preset!r}: choose from {', '.join(sorted(PRESETS + ('auto',)))} "
+                             f"(the shipped styles come as {', '.join(SHIPPED_PRESETS)})")
         self.model, self.ds, self.mage, self.preset = model, ds, mage, preset
         self.refine_steps = refine_steps
         self._styles: dict[str, SurfaceDeformationNetwork] = {}

@@ -187,5 +187,6 @@ def test_the_preset_option_loads_that_presets_shipped_dt(stylizer, faces, tmp_pa
     with pytest.raises(SystemExit):  # argparse: paper D_Ts are not shipped
         main(args + ["--preset", "paper", "--out", str(tmp_path / "paper.obj")])
     assert "invalid choice" in capsys.readouterr().err and not (tmp_path / "paper.obj").exists()
-    with pytest.raises(ValueError, match="unknown preset 'fields'.*auto, copy, field, hybrid, tiny"):
+    with pytest.raises(ValueError, match="unknown preset 'fields': choose from auto, copy, field, hybrid, paper, tiny "
+                                         "\\(the shipped styles come as auto, copy, field, hybrid, tiny\\)"):
         Stylizer(stylizer.model, stylizer.ds, stylizer.mage, preset="fields")
