@@ -24,12 +24,12 @@ import argparse
 import numpy as np
 import torch
 
-from lego.baselines import HybridTransfer
 from lego.checkpoints import load_network
 from lego.exemplar import load_exemplar
 from lego.finetune import FinetuneConfig, finetuned_path, load_finetuned, warm_start_pool_coefficients
 from lego.metrics import stylization_errors
 from lego.morphable import MorphableModel
+from lego.priors import HybridTransfer
 from lego.styles import STYLES
 from lego.synthetic import load_tiny_head
 from lego.utils import data_dir

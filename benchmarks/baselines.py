@@ -10,9 +10,9 @@ style(FLAME(beta, psi)) as a fraction of the style's own displacement RMS
 - Deformation Transfer: ``lego.baselines.DeformationTransferNetwork``, the
   exemplar's per-triangle deformation gradients transferred onto D_S(z)
   (Sumner & Popovic 2004; ``--area`` adds the area-weighted variant);
-- landmark field: ``lego.baselines.LandmarkFieldNetwork`` (beyond the paper), the
+- landmark field: ``lego.priors.LandmarkFieldNetwork`` (beyond the paper), the
   exemplar's displacement refitted as a field anchored to the face's landmarks;
-- field + DT hybrid: ``lego.baselines.HybridTransferNetwork`` (beyond the paper), the field
+- field + DT hybrid: ``lego.priors.HybridTransferNetwork`` (beyond the paper), the field
   where it fits the exemplar, Deformation Transfer where the field would only copy;
 - D_T tiny preset: ``data/synthetic/styles/dt_STYLE_tiny.pt`` (LeGO's losses at CPU size);
 - D_T copy preset: ``data/synthetic/styles/dt_STYLE_copy.pt`` (the copy as a network);
@@ -45,16 +45,17 @@ import json
 import time
 
 import torch
+from style_tables import print_mean_over_styles  # benchmarks/style_tables.py, beside this script
 
-from lego.baselines import DeformationTransferNetwork, ExemplarOffset, HybridTransferNetwork, LandmarkFieldNetwork
+from lego.baselines import DeformationTransferNetwork, ExemplarOffset
 from lego.checkpoints import load_network
 from lego.exemplar import load_exemplar
 from lego.finetune import finetuned_path, load_finetuned
 from lego.metrics import HELD_OUT_SEED, held_out_coefficients, random_warp_errors, stylization_errors
+from lego.priors import HybridTransferNetwork, LandmarkFieldNetwork
 from lego.styles import STYLES, Anchors, apply_style
 from lego.synthetic import load_tiny_head
 from lego.utils import data_dir
-from style_tables import print_mean_over_styles  # benchmarks/style_tables.py, beside this script
 
 
 def main() -> None:

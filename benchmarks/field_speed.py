@@ -25,8 +25,8 @@ import time
 
 import torch
 
-from lego.baselines import HYBRID_SETTINGS, HybridTransfer, LandmarkField, choose_prior
 from lego.exemplar import load_exemplar, validation_exemplars
+from lego.priors import HYBRID_SETTINGS, HybridTransfer, LandmarkField, choose_prior
 from lego.synthetic import load_tiny_head
 
 

@@ -7,9 +7,9 @@ Rows, each a stylizing method measured on the 10 held-out identities of
 - ``copy preset D_T``: ``data/synthetic/styles/dt_STYLE_copy.pt`` (beyond the paper: fitted to
   carry the exemplar's offset to every face, no image losses);
 - ``field preset D_T``: ``data/synthetic/styles/dt_STYLE_field.pt`` (beyond the paper: the same
-  fit to the landmark field's transfer, ``lego.baselines.LandmarkField``);
+  fit to the landmark field's transfer, ``lego.priors.LandmarkField``);
 - ``hybrid preset D_T``: ``data/synthetic/styles/dt_STYLE_hybrid.pt`` (beyond the paper: the same
-  fit to the field blended with Deformation Transfer, ``lego.baselines.HybridTransfer``);
+  fit to the field blended with Deformation Transfer, ``lego.priors.HybridTransfer``);
 - ``auto preset D_T``: ``data/synthetic/styles/dt_STYLE_auto.pt``, the D_T ``lego stylize`` loads
   (beyond the paper: the hybrid preset's transfer at the field settings three validation pairs of the
   style chose, fitted longer, on the model's own faces: ``lego.finetune.AUTO_WARM_START``;
@@ -23,9 +23,9 @@ Rows, each a stylizing method measured on the 10 held-out identities of
   that recipe without its extra (``init="ds"``);
 - ``Deformation Transfer`` (Sumner & Popovic 2004) and the ``copy M_T - M_S`` baselines
   of ``lego.baselines``, and ``D_S (no style)``;
-- ``landmark field``: ``lego.baselines.LandmarkFieldNetwork`` (beyond the paper), the
+- ``landmark field``: ``lego.priors.LandmarkFieldNetwork`` (beyond the paper), the
   exemplar's displacement refitted as a field anchored to the face's landmarks;
-- ``field + DT hybrid``: ``lego.baselines.HybridTransferNetwork`` (beyond the paper), the field
+- ``field + DT hybrid``: ``lego.priors.HybridTransferNetwork`` (beyond the paper), the field
   where its Gaussians fit the exemplar, Deformation Transfer where the field would only copy;
   ``validated hybrid``: the same at the auto preset's field settings (the transfer it is fitted to);
 - ``auto preset D_T via MAGE (KIND)``: what ``lego stylize`` does, the default preset's D_T on the
@@ -59,7 +59,7 @@ from pathlib import Path
 
 import torch
 
-from lego.baselines import HybridTransferNetwork, DeformationTransferNetwork, ExemplarOffset, LandmarkFieldNetwork
+from lego.baselines import DeformationTransferNetwork, ExemplarOffset
 from lego.checkpoints import load_network
 from lego.encoders import load_tiny_encoder
 from lego.exemplar import load_exemplar
@@ -73,6 +73,7 @@ from lego.finetune import (
 from lego.mage import DEFAULT_REFINE_STEPS, load_mage
 from lego.mage.quality import evaluation_inputs
 from lego.metrics import stylization_errors, stylization_scores
+from lego.priors import HybridTransferNetwork, LandmarkFieldNetwork
 from lego.render import HierarchicalRig
 from lego.styles import STYLES
 from lego.stylize import DEFAULT_STYLE_PRESET, Stylizer

@@ -111,8 +111,8 @@ def _run_export_rig(args: argparse.Namespace) -> None:
 
 
 def _run_finetune(args: argparse.Namespace) -> None:
-    from lego.baselines import settings_label
     from lego.finetune import FinetuneConfig, run_finetuning
+    from lego.priors import settings_label
 
     report = run_finetuning(args.style, args.exemplar, args.preset, args.steps, args.seed, args.out,
                             args.image_size, ds_path=args.ds, clip_model=args.clip_model,

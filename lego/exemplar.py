@@ -70,7 +70,7 @@ def second_exemplar(model: MorphableModel, style: str) -> Exemplar:
 
 def validation_exemplars(model: MorphableModel, style: str, n: int = VALIDATION_PAIRS) -> list[Exemplar]:
     """The same procedural style on ``n`` other identities: the validation pairs
-    ``lego.baselines.choose_prior`` decides with (``lego finetune --style NAME --preset auto``).
+    ``lego.priors.choose_prior`` decides with (``lego finetune --style NAME --preset auto``).
 
     Identity k is a neutral face drawn with seed ``SECOND_EXEMPLAR_SEED + k`` (the first is
     ``second_exemplar``'s), none of them the exemplar's or in an evaluation set.

@@ -57,9 +57,9 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
                   weights=LossWeights.official()),
     # Beyond the paper: the copied offset as a network, no image losses (measured in FinetuneConfig).
     "copy": dict(init="copy", init_steps=1500, init_lr=1e-4, samples_per_step=4, train="hyper", steps=0),
-    # Beyond the paper: the same fit to the landmark field's transfer (lego.baselines.LandmarkField).
+    # Beyond the paper: the same fit to the landmark field's transfer (lego.priors.LandmarkField).
     "field": dict(init="field", init_steps=1500, init_lr=1e-4, samples_per_step=4, train="hyper", steps=0),
-    # Beyond the paper: the same fit to the field blended with Deformation Transfer (lego.baselines.HybridTransfer).
+    # Beyond the paper: the same fit to the field blended with Deformation Transfer (lego.priors.HybridTransfer).
     "hybrid": dict(init="hybrid", init_steps=1500, init_lr=1e-4, samples_per_step=4, train="hyper", steps=0),
 }
 PRESETS = tuple(_PRESET_OVERRIDES)
@@ -103,11 +103,11 @@ class FinetuneConfig:
 
     The ``field`` preset (beyond the paper) is the same fit to another transfer: the
     exemplar's displacement as a field anchored to each face's landmarks
-    (``lego.baselines.LandmarkField``), a prior that beats the copy on the shipped styles
+    (``lego.priors.LandmarkField``), a prior that beats the copy on the shipped styles
     and loses to it on random surface-riding warps (``benchmarks/baselines.py --random-warps``).
 
     The ``hybrid`` preset (beyond the paper) fits D_T the same way to
-    ``lego.baselines.HybridTransfer``: the field where its Gaussians fit the exemplar's
+    ``lego.priors.HybridTransfer``: the field where its Gaussians fit the exemplar's
     displacement, Deformation Transfer where the field would only copy (the alien's
     cranium). Deformation Transfer solves a sparse system per sampled face, so its warm
     start takes about 150-190 s on one core. It leaves 0.16 / 0.19 of the style (neutral /
@@ -117,15 +117,15 @@ class FinetuneConfig:
     ``lego finetune --preset auto`` (beyond the paper, and beyond one shot) lets validation
     pairs, the same style on other identities, choose between the ``copy`` and the ``hybrid``
     preset and the hybrid's field settings (``field_ridge``, ``field_width``, ``field_grid``,
-    ``field_grid_points``; ``lego.baselines.choose_prior``), then fits longer than either preset
+    ``field_grid_points``; ``lego.priors.choose_prior``), then fits longer than either preset
     (``AUTO_WARM_START``): 6,000 steps of 8 faces drawn from 3,000 of the morphable model's
     own faces, each transferred once (``init_pool``, ``init_faces="model"``), so that D_T
     learns the stylized true face and makes up for part of D_S's own error. About 6 minutes
     a style on one core with the 3x3x3 field; with the finer 5x5x5 field that four of the five
-    shipped styles chose, 7.5 minutes (the ogre: 430 s on one core of a quiet machine). Its D_T, ``dt_STYLE_auto.pt``, is what ``lego
-    stylize`` loads: at the settings three validation pairs of each shipped style chose, it
-    leaves 0.121 / 0.144 of the style and beats the copy and Deformation Transfer on all five
-    shipped styles (``benchmarks/table1.py``).
+    shipped styles chose, 7.5 minutes (the ogre: 430 s on one core of a quiet machine). Its
+    D_T, ``dt_STYLE_auto.pt``, is what ``lego stylize`` loads: at the settings three validation
+    pairs of each shipped style chose, it leaves 0.121 / 0.144 of the style and beats the copy
+    and Deformation Transfer on all five shipped styles (``benchmarks/table1.py``).
     """
 
     steps: int = 300
@@ -143,12 +143,12 @@ class FinetuneConfig:
     # Beyond the paper: "copy" first fits D_T(z) to D_S(z) + (M_T - M_S) on sampled faces
     # (warm_start_from_offset), so the losses start from the exemplar's displacement on every
     # face instead of from no style at all; "field" fits it to the landmark field's transfer
-    # (lego.baselines.LandmarkField), "hybrid" to lego.baselines.HybridTransfer's. "ds" is the
+    # (lego.priors.LandmarkField), "hybrid" to lego.priors.HybridTransfer's. "ds" is the
     # paper's start, D_T = D_S.
     init: str = "ds"
     init_steps: int = 400
     init_lr: float = 1e-4
-    # The landmark field's settings (lego.baselines.LandmarkField: ridge, Gaussian width, how far
+    # The landmark field's settings (lego.priors.LandmarkField: ridge, Gaussian width, how far
     # and how finely its centres surround each landmark) for init="field" and "hybrid"; lego
     # finetune --preset auto sets them to what its validation pairs choose.
     field_ridge: float = 1e-2
@@ -189,7 +189,7 @@ class FinetuneConfig:
 
     @property
     def field_settings(self) -> dict[str, Any]:
-        """The keyword arguments of ``lego.baselines.LandmarkField`` (and ``HybridTransfer``) this config names."""
+        """The keyword arguments of ``lego.priors.LandmarkField`` (and ``HybridTransfer``) this config names."""
         return dict(ridge=self.field_ridge, width=self.field_width, grid=self.field_grid,
                     grid_points=self.field_grid_points)
 
@@ -320,7 +320,7 @@ def warm_start_from_transfer(dt: SurfaceDeformationNetwork, ds: SurfaceDeformati
     """Fit ``D_T(z)`` to ``F + displacement(F)`` on sampled faces F and ``D_T(z_ref)`` to M_T.
 
     ``displacement`` maps ``(B, N, 3)`` faces to the style's ``(B, N, 3)`` displacement, meters
-    (the copy's offset, or ``lego.baselines.LandmarkField.displacement``). F is ``D_S(z)`` or,
+    (the copy's offset, or ``lego.priors.LandmarkField.displacement``). F is ``D_S(z)`` or,
     with ``config.init_faces="model"``, the morphable model's face of the same coefficients.
     ``config.init_steps`` Adam steps at ``config.init_lr`` (cosine to zero), ``config.samples_per_step``
     faces per step, drawn with seeds apart from the main loop's: fresh each step, or with
@@ -435,13 +435,13 @@ def finetune(
             history["warm_start"] = warm_start_from_offset(dt, ds, model, source, target, z_ref, params, config,
                                                            progress=progress)
         elif config.init in ("field", "hybrid"):
-            from lego.baselines import HybridTransfer, LandmarkField
+            from lego.priors import HybridTransfer, LandmarkField
 
             kind, label = ((LandmarkField, "landmark field") if config.init == "field"
                            else (HybridTransfer, "field + DT hybrid"))
+            transfer = kind(model, source, target, **config.field_settings)
             history["warm_start"] = warm_start_from_transfer(dt, ds, model, target, z_ref, params, config,
-                                                             kind(model, source, target, **config.field_settings).displacement,
-                                                             progress=progress, label=label)
+                                                             transfer.displacement, progress=progress, label=label)
         # A fresh optimizer: never a pretraining optimizer's state or learning rate.
         optimizer = torch.optim.Adam(params, lr=config.lr)
         for step in tqdm(range(config.steps), desc=f"fine-tune D_T ({exemplar.style})", disable=not progress,
@@ -503,7 +503,7 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
     ``preset="auto"`` (beyond the paper) fits the ``copy`` preset, or the ``hybrid`` preset
     with the field settings, whichever validation pairs of the same style support, with the
     longer warm start of ``AUTO_WARM_START``
-    (``lego.baselines.choose_prior``): the user's ``second_exemplars``, each an
+    (``lego.priors.choose_prior``): the user's ``second_exemplars``, each an
     ``[IDENTITY.obj, STYLE.obj]`` pair, or for a procedural style that style on
     ``lego.exemplar.validation_exemplars``'s three identities. The D_T is written as
     ``dt_STYLE_auto.pt``, and the report has ``prior_choice``.
@@ -513,11 +513,11 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
     only (a user's pair has none, whatever its file is called). An existing ``out`` is
     replaced only with ``force``; every check runs before the first step.
     """
-    from lego.baselines import choose_prior
     from lego.encoders import load_tiny_encoder
     from lego.exemplar import load_exemplar, load_exemplar_pair, validation_exemplars
     from lego.metrics import stylization_errors
     from lego.morphable import load_model
+    from lego.priors import choose_prior
     from lego.render import HierarchicalRig
     from lego.styles import STYLES
 

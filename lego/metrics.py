@@ -176,8 +176,8 @@ def random_warp_errors(model: MorphableModel, n_warps: int = 20, n_faces: int = 
         ``{"copy M_T - M_S" | "Deformation Transfer" | "landmark field" | "field + DT hybrid": [n_warps
         floats]}``: per warp, the mean over faces of the RMS error as a fraction of that warp's own displacement.
     """
-    from lego.baselines import HybridTransfer
     from lego.exemplar import exemplar_coefficients
+    from lego.priors import HybridTransfer
 
     if n_warps < 1 or n_faces < 1:
         raise ValueError(f"n_warps and n_faces must be >= 1, got {n_warps} and {n_faces}")

@@ -121,7 +121,7 @@ class Stylizer:
         ds: the D_S the styles and MAGE belong to.
         mage: the encoder (bound to ``ds``).
         preset: the D_T files' preset (``dt_NAME_PRESET.pt``): ``auto`` by default
-            (``DEFAULT_STYLE_PRESET``: fitted to ``lego.baselines.HybridTransfer`` with the field
+            (``DEFAULT_STYLE_PRESET``: fitted to ``lego.priors.HybridTransfer`` with the field
             settings three validation pairs of the style chose, ahead of the copy and of
             Deformation Transfer on every shipped style), ``hybrid`` (the same at the field's
             default settings, one-shot), ``field`` (fitted to the landmark field alone), ``copy``

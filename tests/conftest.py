@@ -20,7 +20,6 @@ from lego.mesh import load_mesh, validate_mesh
 from lego.morphable import MorphableModel
 from lego.synthetic import load_tiny_head
 
-
 DATA_ATOL = 1e-6  # 1 micrometre: far below anything a test or a picture can see
 
 
@@ -68,8 +67,8 @@ def named_style_choices(head: MorphableModel) -> dict:
     ``lego finetune --style NAME --preset auto`` chooses), computed once: each call tries 25 settings."""
     import torch
 
-    from lego.baselines import choose_prior
     from lego.exemplar import load_exemplar, validation_exemplars
+    from lego.priors import choose_prior
     from lego.styles import STYLES
 
     out = {}

@@ -8,19 +8,18 @@ import torch
 
 import lego.baselines
 import lego.metrics
-from lego.baselines import (
+import lego.priors
+from lego.baselines import DeformationTransfer, DeformationTransferNetwork, ExemplarOffset
+from lego.exemplar import load_exemplar, second_exemplar, validation_exemplars
+from lego.metrics import random_warp
+from lego.priors import (
     HybridTransfer,
     HybridTransferNetwork,
-    DeformationTransfer,
-    DeformationTransferNetwork,
-    ExemplarOffset,
     LandmarkField,
     LandmarkFieldNetwork,
     choose_prior,
     settings_label,
 )
-from lego.exemplar import load_exemplar, second_exemplar, validation_exemplars
-from lego.metrics import random_warp
 from lego.styles import STYLES, Anchors, apply_style, gaussian_bumps, radial_scaling
 
 
@@ -204,17 +203,17 @@ def test_a_finer_landmark_field_is_the_same_ridge_regression_solved_on_the_verti
     fine = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=3e-3)
     assert fine.weights.shape == (9 * 125 * 4, 3)
     np.testing.assert_allclose(source + fine.displacement(source), target, rtol=0, atol=1e-9)
-    landmarks, unit = lego.baselines._landmarks(head, torch.as_tensor(source))
+    landmarks, unit = lego.priors._landmarks(head, torch.as_tensor(source))
     design = fine._design(source, landmarks, unit)
     normal = design.T @ design + 3e-3 * len(source) * np.eye(design.shape[1])
     primal = np.linalg.solve(normal, design.T @ ((target - source) / unit))
     scale = np.abs(primal).max()
     np.testing.assert_allclose(fine.weights, primal, rtol=0, atol=1e-6 * scale)
-    with lego.baselines._sharing_designs():  # as choose_prior builds them: the second reuses the first's design
+    with lego.priors._sharing_designs():  # as choose_prior builds them: the second reuses the first's design
         first = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=3e-3)
         cached = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=3e-3)
         other = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=1e-2)
-    assert lego.baselines._GRAM_CACHE is None  # nothing held once choose_prior is done
+    assert lego.priors._GRAM_CACHE is None  # nothing held once choose_prior is done
     np.testing.assert_allclose(first.weights, fine.weights, rtol=0, atol=1e-9 * scale)
     assert np.array_equal(cached.weights, first.weights)
     alone = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=1e-2)
@@ -379,8 +378,8 @@ def test_validation_pairs_tell_the_priors_apart_and_choose_the_settings(head, na
     vertices (the copy wins)."""
     for style in STYLES:
         choice = named_style_choices[style]  # choose_prior(head, *_validation(head, style))
-        assert choice.preset == "hybrid" and choice.settings in lego.baselines.HYBRID_SETTINGS, (style, choice)
-        assert set(choice.errors) == {"copy"} | {settings_label("hybrid", s) for s in lego.baselines.HYBRID_SETTINGS}
+        assert choice.preset == "hybrid" and choice.settings in lego.priors.HYBRID_SETTINGS, (style, choice)
+        assert set(choice.errors) == {"copy"} | {settings_label("hybrid", s) for s in lego.priors.HYBRID_SETTINGS}
         assert choice.errors[choice.label] == min(choice.errors.values()) < choice.errors["copy"] < 0.3, choice
     choice = choose_prior(head, *_validation(head, "goblin", warp=random_warp(head, 0)))
     assert choice.preset == "copy" and choice.settings == {} and choice.label == "copy", choice

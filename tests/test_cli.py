@@ -6,8 +6,8 @@ import json
 
 import pytest
 import torch
-
 from conftest import assert_same_data
+
 from lego.cli import main
 from lego.synthetic import tiny_head_path
 
@@ -118,9 +118,9 @@ def test_finetune_command_auto_preset_lets_a_second_pair_choose(tmp_path, capsys
     config = read_checkpoint(out)["extra"]["finetune_config"]
     head = load_tiny_head()
     # The field settings written are the ones the style's three validation pairs choose.
-    from lego.baselines import choose_prior
     from lego.exemplar import validation_exemplars
     from lego.finetune import FinetuneConfig
+    from lego.priors import choose_prior
 
     validation = validation_exemplars(head, "ogre")
     first = make_exemplar(head, "ogre")
@@ -174,9 +174,9 @@ def test_finetune_command(tmp_path, capsys):
 
 
 def test_finetune_command_on_a_user_pair_writes_into_the_working_folder(tmp_path, capsys, monkeypatch):
+    from lego.checkpoints import load_network
     from lego.exemplar import make_exemplar
     from lego.finetune import load_finetuned
-    from lego.checkpoints import load_network
     from lego.mesh import save_mesh
     from lego.synthetic import load_tiny_head
     from lego.utils import data_dir

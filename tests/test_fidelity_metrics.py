@@ -98,7 +98,7 @@ def test_warm_start_from_offset_approaches_the_copy(head, shipped_ds):
 
 
 def test_warm_start_from_the_landmark_field_approaches_it(head, shipped_ds):
-    from lego.baselines import LandmarkFieldNetwork
+    from lego.priors import LandmarkFieldNetwork
 
     ex = load_exemplar("goblin")
     config = FinetuneConfig(init="field", init_steps=40, init_lr=1e-4, steps=0, train="hyper", samples_per_step=2)

@@ -175,7 +175,7 @@ def test_shipped_field_preset_d_t_beats_the_copy(head, style):
     than 0.02 behind the copy. On these 4 faces it is 0.055-0.06 ahead of the copy on the goblin, the
     cartoon and the elf, and about 0.014 behind it on the alien, whose cranium term the field hardly
     explains (notebook 07 has the 10-face table)."""
-    from lego.baselines import LandmarkFieldNetwork
+    from lego.priors import LandmarkFieldNetwork
 
     ds, ours, copy = _shipped_preset_against_the_copy(head, style, "field")
     field = stylization_errors(LandmarkFieldNetwork(ds, head, load_exemplar(style)), head, style, n=4)
@@ -191,7 +191,8 @@ def test_shipped_hybrid_preset_d_t_beats_both_baselines(head, style):
     Deformation Transfer on the cartoon, goblin, ogre and elf. On the alien, DT's best style, it
     is 0.001 behind DT neutral (0.107 / 0.106) and ahead with expressions (0.111 / 0.118); on the
     10 faces of table1.json it is ahead of DT on both (notebook 07)."""
-    from lego.baselines import DeformationTransferNetwork, HybridTransferNetwork
+    from lego.baselines import DeformationTransferNetwork
+    from lego.priors import HybridTransferNetwork
 
     ds, ours, copy = _shipped_preset_against_the_copy(head, style, "hybrid")
     ex = load_exemplar(style)

@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 import torch
+from test_flame_pickle import N_DIRS, N_JOINTS, N_VERTS, ROOT_U32, _with_chumpy, chumpy_dumps
 
 from lego.cli import main
 from lego.mesh import save_mesh
 from lego.morphable import REQUIRED_REGIONS, MorphableModel, flame_regions, load_model
 from lego.remesh import crop, loop_subdivide
-from test_flame_pickle import N_DIRS, N_JOINTS, N_VERTS, ROOT_U32, _with_chumpy, chumpy_dumps
 
 
 def _smooth_dirs(v: np.ndarray, n: int, rng: np.random.Generator, amplitude: float) -> np.ndarray:
@@ -111,7 +111,7 @@ def test_a_flame_user_pretrains_and_finetunes_from_the_command_line(flame_pkl, t
 
 
 def test_a_flame_model_has_the_landmarks_of_the_named_styles_and_the_field(flame_pkl):
-    from lego.baselines import HybridTransfer, LandmarkField
+    from lego.priors import HybridTransfer, LandmarkField
     from lego.styles import Anchors
 
     flame = load_model(flame_pkl)
