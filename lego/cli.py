@@ -251,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "landmark field; hybrid: fitted to the field blended with Deformation Transfer; auto: "
                         "copy, or hybrid with the field settings, whichever validation pairs support "
                         "(--second-exemplar; for --style, the style on three other identities), fitted with a "
-                        "longer warm start on the model's own faces (about 6 minutes on one core), written as "
+                        "longer warm start on the model's own faces (6-7.5 minutes on one core), written as "
                         "dt_STYLE_auto.pt (what lego stylize loads by default)")
     p.add_argument("--second-exemplar", nargs=2, type=Path, default=None, action="append",
                    metavar=("IDENTITY2.obj", "STYLE2.obj"),

@@ -17,7 +17,6 @@ choosing between priors with validation pairs.
 
 from __future__ import annotations
 
-import hashlib
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Callable, Iterator
@@ -47,8 +46,8 @@ def _landmarks(model: MorphableModel, verts: torch.Tensor) -> tuple[np.ndarray, 
     return points, float(a.unit.reshape(-1)[0])
 
 
-#: Inside ``_sharing_designs()``, the last fine design and its Gram matrix; ``None`` outside.
-_GRAM_CACHE: dict[bytes, tuple[np.ndarray, np.ndarray]] | None = None
+#: Inside ``_sharing_designs()``, the last fine design and its Gram matrix by their key; ``None`` outside.
+_GRAM_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray]] | None = None
 
 
 @contextmanager
@@ -68,12 +67,11 @@ def _cached_design_gram(key: tuple, design: Callable[[], np.ndarray]) -> tuple[n
     if _GRAM_CACHE is None:
         d = design()
         return d, d @ d.T
-    digest = hashlib.sha256(repr(key).encode()).digest()
-    if digest not in _GRAM_CACHE:
+    if key not in _GRAM_CACHE:
         _GRAM_CACHE.clear()
         d = design()
-        _GRAM_CACHE[digest] = (d, d @ d.T)
-    return _GRAM_CACHE[digest]
+        _GRAM_CACHE[key] = (d, d @ d.T)
+    return _GRAM_CACHE[key]
 
 
 class LandmarkField:
@@ -124,8 +122,8 @@ class LandmarkField:
                              f"got {grid_points!r}")
         self.model, self.width, self.grid, self.ridge = model, float(width), float(grid), float(ridge)
         self.grid_points = grid_points
-        axis = np.linspace(-self.grid, self.grid, grid_points)
-        self._offsets = np.array([(x, y, z) for x in axis for y in axis for z in axis])  # (grid_points^3, 3)
+        self._axis = np.linspace(-self.grid, self.grid, grid_points)  # the offsets along each axis, eye distances
+        self._offsets = np.array([(x, y, z) for x in self._axis for y in self._axis for z in self._axis])  # (G^3, 3)
         landmarks, unit = _landmarks(model, torch.as_tensor(src))
         d = (tgt - src) / unit
         lam = self.ridge * len(src)
@@ -147,8 +145,7 @@ class LandmarkField:
         """``(N, K)``: each centre's Gaussian at the points ``p``. The centres around a landmark form an
         axis-aligned grid, so each Gaussian is a product of three 1-D ones: ``N x L x 3G`` exponentials
         instead of ``N x L x G^3`` (``G = grid_points``; 5x fewer for the 5x5x5 grid, and no distances)."""
-        axis = np.linspace(-self.grid, self.grid, self.grid_points)
-        along = (p[:, None, :, None] - landmarks[None, :, :, None]) / unit - axis  # (N, L, 3, G), eye distances
+        along = (p[:, None, :, None] - landmarks[None, :, :, None]) / unit - self._axis  # (N, L, 3, G), eye distances
         e = np.exp(-0.5 * np.square(along) / self.width ** 2)
         g = e[:, :, 0, :, None, None] * e[:, :, 1, None, :, None] * e[:, :, 2, None, None, :]  # (N, L, G, G, G)
         return g.reshape(len(p), -1)  # landmark-major, then the offsets as _offsets orders them

@@ -215,7 +215,7 @@ def test_a_finer_landmark_field_is_the_same_ridge_regression_solved_on_the_verti
         other = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=1e-2)
     assert lego.priors._GRAM_CACHE is None  # nothing held once choose_prior is done
     np.testing.assert_allclose(first.weights, fine.weights, rtol=0, atol=1e-9 * scale)
-    assert np.array_equal(cached.weights, first.weights)
+    assert np.array_equal(cached.weights, first.weights)  # exact by construction: the very same design and Gram
     alone = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=1e-2)
     np.testing.assert_allclose(other.weights, alone.weights, rtol=0, atol=1e-9 * scale)
     # the 3x3x3 default is the old field: linspace's three points are exactly -grid, 0, grid
