@@ -50,10 +50,13 @@ browser-test: $(STAMP)
 	fi
 	$(BIN)/python -m pytest -q -rs tests/browser
 
-# Unit tests and every notebook under nbval, in one pytest run.
+# Unit tests and every notebook under nbval, in one pytest run; then a check that the
+# run changed no tracked file (tests work on copies; a user's own edits are recorded first).
 test: $(STAMP)
+	$(BIN)/python tests/tracked_files.py snapshot $(VENV)/.tracked-before-test
 	$(BIN)/python -m pytest -q -rs tests notebooks --nbval-lax --nbval-current-env \
 		--nbval-sanitize-with tests/nbval_sanitize.cfg
+	$(BIN)/python tests/tracked_files.py check $(VENV)/.tracked-before-test
 
 unit: $(STAMP)
 	$(BIN)/python -m pytest -q tests

@@ -1,10 +1,15 @@
 """The style studio in a real browser: JupyterLab on a free localhost port, headless Chromium, notebook 06.
 
-Opens ``notebooks/06_applications.ipynb`` in JupyterLab, runs all cells from the
+Opens a copy of ``notebooks/06_applications.ipynb`` in JupyterLab, runs all cells from the
 Run menu, waits until every code cell has run, moves a style slider and an
 expression slider of the studio (typing into their readouts, as a user can),
 and checks that the studio's picture changed after each and that no cell shows
 an error.
+
+JupyterLab serves a copy of ``notebooks/`` in a temporary folder, with autosave
+off, so the run never rewrites a tracked notebook (its save would replace cell
+metadata and outputs with a headless run's). The package comes from the
+checkout's environment and finds its data as usual.
 
 Needs Debian's ``chromium`` and ``chromium-driver`` (``make browser-test``
 installs them with apt-get when it can), and jupyterlab and selenium (the
@@ -27,7 +32,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
-NOTEBOOK = "notebooks/06_applications.ipynb"
+NOTEBOOK = "06_applications.ipynb"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver") or (
     "/usr/bin/chromedriver" if os.path.exists("/usr/bin/chromedriver") else None)
@@ -58,13 +63,22 @@ def _free_port() -> int:
 def lab(tmp_path_factory):
     port, token = _free_port(), "lego-browser-test"
     runtime = tmp_path_factory.mktemp("jupyter-runtime")
-    env = {**os.environ, "JUPYTER_RUNTIME_DIR": str(runtime), "LEGO_THREADS": "1"}
+    root = tmp_path_factory.mktemp("lab-root") / "notebooks"
+    shutil.copytree(REPO / "notebooks", root)
+    settings = tmp_path_factory.mktemp("lab-settings")
+    # JupyterLab reads user settings from JUPYTERLAB_SETTINGS_DIR: autosave off, so even
+    # the copy is left as it was copied (a save mid-test would race the run).
+    docmanager = settings / "@jupyterlab" / "docmanager-extension"
+    docmanager.mkdir(parents=True)
+    (docmanager / "plugin.jupyterlab-settings").write_text('{"autosave": false}')
+    env = {**os.environ, "JUPYTER_RUNTIME_DIR": str(runtime), "JUPYTERLAB_SETTINGS_DIR": str(settings),
+           "JUPYTERLAB_WORKSPACES_DIR": str(tmp_path_factory.mktemp("lab-workspaces")), "LEGO_THREADS": "1"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "jupyterlab", "--no-browser", f"--port={port}", "--ServerApp.ip=127.0.0.1",
-         f"--IdentityProvider.token={token}", f"--ServerApp.root_dir={REPO}",
+         f"--IdentityProvider.token={token}", f"--ServerApp.root_dir={root}",
          "--LabApp.news_url=", "--LabApp.check_for_updates_class=jupyterlab.NeverCheckForUpdate",
          *(["--allow-root"] if hasattr(os, "geteuid") and os.geteuid() == 0 else [])],
-        cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        cwd=root, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     deadline = time.time() + 90
     while True:
@@ -76,7 +90,7 @@ def lab(tmp_path_factory):
                 proc.kill()
                 pytest.fail("JupyterLab did not start within 90 s")
             time.sleep(0.5)
-    yield base, token
+    yield base, token, root
     proc.terminate()
     try:
         proc.wait(timeout=20)
@@ -147,7 +161,8 @@ def _set_slider(driver, label: str, value: float) -> None:
 def test_studio_sliders_change_the_picture(lab, browser):
     from selenium.webdriver.common.by import By
 
-    base, token = lab
+    base, token, root = lab
+    before = (root / NOTEBOOK).read_bytes()
     browser.get(f"{base}/lab/tree/{NOTEBOOK}?token={token}")
     _wait(lambda: browser.find_elements(By.CSS_SELECTOR, ".jp-Notebook .jp-Cell"), 120, "the notebook to open")
     _wait(lambda: "Idle" in browser.find_element(By.CSS_SELECTOR, "body").text
@@ -167,3 +182,4 @@ def test_studio_sliders_change_the_picture(lab, browser):
     _set_slider(browser, "jaw open", 2.5)
     _wait(lambda: (s := _studio_image(browser)) != second and s, 60, "the picture to follow the expression slider")
     assert not browser.find_elements(By.CSS_SELECTOR, '[data-mime-type="application/vnd.jupyter.error"]')
+    assert (root / NOTEBOOK).read_bytes() == before, "JupyterLab saved the notebook although autosave is off"
