@@ -13,7 +13,7 @@ TORCH ?= torch==2.14.1 torchvision==0.29.1
 EXTRAS ?= test,clip,lab
 export PYTHONHASHSEED := 0
 
-.PHONY: setup demo test unit notebooks data clean lab browser-test
+.PHONY: setup demo test unit notebooks data clean lab browser-test lint
 
 setup: $(STAMP)
 
@@ -50,9 +50,14 @@ browser-test: $(STAMP)
 	fi
 	$(BIN)/python -m pytest -q -rs tests/browser
 
-# Unit tests and every notebook under nbval, in one pytest run; then a check that the
-# run changed no tracked file (tests work on copies; a user's own edits are recorded first).
+# pyflakes and import order (ruff, pinned in the test extra; settings in pyproject.toml).
+lint: $(STAMP)
+	$(BIN)/ruff check lego tests benchmarks
+
+# The linter, then unit tests and every notebook under nbval in one pytest run; then a check
+# that the run changed no tracked file (tests work on copies; a user's own edits are recorded first).
 test: $(STAMP)
+	$(BIN)/ruff check lego tests benchmarks
 	$(BIN)/python tests/tracked_files.py snapshot $(VENV)/.tracked-before-test
 	$(BIN)/python -m pytest -q -rs tests notebooks --nbval-lax --nbval-current-env \
 		--nbval-sanitize-with tests/nbval_sanitize.cfg

@@ -33,15 +33,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lego.assets import load_exemplar
 from lego.cli import main as lego_main
-from lego.exemplar import load_exemplar
+from lego.commands.stylize import run_stylize
 from lego.mage import DEFAULT_REFINE_STEPS, clear_operator_cache
 from lego.mage.quality import evaluation_inputs
 from lego.mesh import Mesh, save_mesh
 from lego.metrics import held_out_coefficients
 from lego.remesh import decimate, loop_subdivide
 from lego.styles import STYLES, apply_style
-from lego.stylize import Stylizer, run_stylize
+from lego.stylize import Stylizer
 from lego.widgets import StudioSession, render_studio
 
 
@@ -129,10 +130,10 @@ def bad_inputs(tmp: Path, face: np.ndarray, faces: np.ndarray) -> None:
     far = save_mesh(tmp / "far.obj", face + np.array([3.0, 0.0, 0.0]), faces)
     good = save_mesh(tmp / "good.obj", face, faces)
     other = tmp / "other_dt.pt"
+    from lego.assets import head_files
     from lego.checkpoints import load_network, save_checkpoint, weights_id
-    from lego.utils import data_dir
 
-    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    ds, _ = load_network(head_files("tiny").ds_path())
     with torch.no_grad():
         next(ds.parameters()).add_(1e-3)  # a D_S of its own: its D_T is another network's
     save_checkpoint(other, ds, kind="D_T", extra={"source_id": weights_id(ds)})

@@ -5,11 +5,11 @@ For each shipped style, on the 10 held-out faces of ``lego.metrics.stylization_e
 
 - ``transfer on true faces``: the ``auto`` settings' ``HybridTransfer`` applied to the
   morphable model's true faces, no D_S and no network: what a perfect fit of
-  ``AUTO_WARM_START``'s targets would leave;
+  the auto recipe's targets (``lego.recipes.RECIPES["auto"]``) would leave;
 - ``auto D_T``: the shipped ``dt_STYLE_auto.pt``.
 
 Then the network's error against its own target, ``|D_T(z) - transfer(M)|`` in mm, on the
-first faces of its warm-start pool (the faces it was fitted to) and on fresh faces. When the
+first faces of its pool (the faces it was fitted to) and on fresh faces. When the
 two are alike the fit does not overfit its pool, and what is left is the network's capacity.
 
     python benchmarks/auto_fit.py [--faces 50]
@@ -24,15 +24,13 @@ import argparse
 import numpy as np
 import torch
 
-from lego.checkpoints import load_network
-from lego.exemplar import load_exemplar
-from lego.finetune import FinetuneConfig, finetuned_path, load_finetuned, warm_start_pool_coefficients
+from lego.assets import dt_path, head_files, load_exemplar, load_model
+from lego.checkpoints import load_dt, load_network
+from lego.distill import DistillConfig, pool_coefficients
 from lego.metrics import stylization_errors
 from lego.morphable import MorphableModel
-from lego.priors import HybridTransfer
 from lego.styles import STYLES
-from lego.synthetic import load_tiny_head
-from lego.utils import data_dir
+from lego.transfers import HybridTransfer
 
 
 class TransferOfTrueFaces(torch.nn.Module):
@@ -55,19 +53,19 @@ def main() -> None:
     parser.add_argument("--faces", type=int, default=50, help="faces for the network-against-target check")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    model = load_tiny_head()
-    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    model = load_model("tiny")
+    ds, _ = load_network(head_files("tiny").ds_path())
     rms = lambda d: float(d.square().sum(-1).mean().sqrt()) * 1000  # noqa: E731  mm
     print(f"{'':8s} {'transfer on true faces':>24s} {'auto D_T':>16s}   D_T against its target, mm: pool / fresh")
     rows = []
     for style in STYLES:
-        dt, payload = load_finetuned(finetuned_path(style, "auto"), ds)
-        config = FinetuneConfig.from_dict(payload["extra"]["finetune_config"])
+        dt, payload = load_dt(dt_path(style, "auto"), ds)
+        config = DistillConfig.from_dict(payload["extra"]["distill_config"])
         exemplar = load_exemplar(style)
-        transfer = HybridTransfer(model, exemplar.source, exemplar.target, **config.field_settings)
+        transfer = HybridTransfer(model, exemplar.source, exemplar.target, **config.field.kwargs())
         ideal = stylization_errors(TransferOfTrueFaces(transfer), model, style)
         ours = stylization_errors(dt, model, style)
-        beta, psi = warm_start_pool_coefficients(model, config)  # the faces it was fitted to
+        beta, psi = pool_coefficients(model, config)  # the faces it was fitted to
         fresh = model.sample_coefficients(args.faces, generator=torch.Generator().manual_seed(99))
         gaps = []
         for b, p in ((beta[:args.faces], psi[:args.faces]), fresh):

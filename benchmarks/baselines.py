@@ -6,13 +6,13 @@ style(FLAME(beta, psi)) as a fraction of the style's own displacement RMS
 (1.0 is what doing nothing costs), for:
 
 - D_S (no style): the untouched D_S(z);
-- copy M_T - M_S: ``lego.baselines.ExemplarOffset``, D_S(z) + (M_T - M_S);
-- Deformation Transfer: ``lego.baselines.DeformationTransferNetwork``, the
+- copy M_T - M_S: ``TransferNetwork(ds, CopyTransfer.of(exemplar))``, D_S(z) + (M_T - M_S);
+- Deformation Transfer: ``TransferNetwork(ds, DeformationTransfer.of(...))``, the
   exemplar's per-triangle deformation gradients transferred onto D_S(z)
   (Sumner & Popovic 2004; ``--area`` adds the area-weighted variant);
-- landmark field: ``lego.priors.LandmarkFieldNetwork`` (beyond the paper), the
+- landmark field: ``TransferNetwork(ds, LandmarkField.of(...))`` (beyond the paper), the
   exemplar's displacement refitted as a field anchored to the face's landmarks;
-- field + DT hybrid: ``lego.priors.HybridTransferNetwork`` (beyond the paper), the field
+- field + DT hybrid: ``TransferNetwork(ds, HybridTransfer.of(...))`` (beyond the paper), the field
   where it fits the exemplar, Deformation Transfer where the field would only copy;
 - D_T tiny preset: ``data/synthetic/styles/dt_STYLE_tiny.pt`` (LeGO's losses at CPU size);
 - D_T copy preset: ``data/synthetic/styles/dt_STYLE_copy.pt`` (the copy as a network);
@@ -47,15 +47,11 @@ import time
 import torch
 from style_tables import print_mean_over_styles  # benchmarks/style_tables.py, beside this script
 
-from lego.baselines import DeformationTransferNetwork, ExemplarOffset
-from lego.checkpoints import load_network
-from lego.exemplar import load_exemplar
-from lego.finetune import finetuned_path, load_finetuned
+from lego.assets import dt_path, head_files, load_exemplar, load_model
+from lego.checkpoints import load_dt, load_network
 from lego.metrics import HELD_OUT_SEED, held_out_coefficients, random_warp_errors, stylization_errors
-from lego.priors import HybridTransferNetwork, LandmarkFieldNetwork
 from lego.styles import STYLES, Anchors, apply_style
-from lego.synthetic import load_tiny_head
-from lego.utils import data_dir
+from lego.transfers import CopyTransfer, DeformationTransfer, HybridTransfer, LandmarkField, TransferNetwork
 
 
 def main() -> None:
@@ -67,24 +63,24 @@ def main() -> None:
                         help="also compare the transfers on N random warps (true faces, about 1 s a warp)")
     parser.add_argument("--out", default=None, help="also write the table as JSON here")
     args = parser.parse_args()
-    model = load_tiny_head()
-    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    model = load_model("tiny")
+    ds, _ = load_network(head_files("tiny").ds_path())
     table: dict[str, dict[str, dict[str, float]]] = {}
     for style in args.styles.split(","):
         exemplar = load_exemplar(style)
         methods: dict[str, torch.nn.Module] = {
             "D_S (no style)": ds,
-            "copy M_T - M_S": ExemplarOffset(ds, exemplar),
-            "Deformation Transfer": DeformationTransferNetwork(ds, exemplar, model.faces),
-            "landmark field": LandmarkFieldNetwork(ds, model, exemplar),
-            "field + DT hybrid": HybridTransferNetwork(ds, model, exemplar),
+            "copy M_T - M_S": TransferNetwork(ds, CopyTransfer.of(exemplar)),
+            "Deformation Transfer": TransferNetwork(ds, DeformationTransfer.of(exemplar, model.faces)),
+            "landmark field": TransferNetwork(ds, LandmarkField.of(model, exemplar)),
+            "field + DT hybrid": TransferNetwork(ds, HybridTransfer.of(model, exemplar)),
         }
         if args.area:
-            methods["DT area-weighted"] = DeformationTransferNetwork(ds, exemplar, model.faces, weighting="area")
-        methods["D_T tiny preset"] = load_finetuned(finetuned_path(style, "tiny"), ds)[0]
-        methods["D_T copy preset"] = load_finetuned(finetuned_path(style, "copy"), ds)[0]
-        methods["D_T hybrid preset"] = load_finetuned(finetuned_path(style, "hybrid"), ds)[0]
-        methods["D_T auto preset"] = load_finetuned(finetuned_path(style, "auto"), ds)[0]
+            methods["DT area-weighted"] = TransferNetwork(ds, DeformationTransfer.of(exemplar, model.faces, weighting="area"))
+        methods["D_T tiny preset"] = load_dt(dt_path(style, "tiny"), ds)[0]
+        methods["D_T copy preset"] = load_dt(dt_path(style, "copy"), ds)[0]
+        methods["D_T hybrid preset"] = load_dt(dt_path(style, "hybrid"), ds)[0]
+        methods["D_T auto preset"] = load_dt(dt_path(style, "auto"), ds)[0]
         rows = {}
         for name, net in methods.items():
             start = time.perf_counter()

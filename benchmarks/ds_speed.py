@@ -13,11 +13,11 @@ from __future__ import annotations
 import time
 
 import torch
+from timing import best_of  # benchmarks/timing.py, beside this script
 
+from lego.assets import load_model
 from lego.nets import SurfaceDeformationNetwork
 from lego.pretrain import PretrainConfig, pretrain
-from lego.synthetic import load_tiny_head
-from timing import best_of  # benchmarks/timing.py, beside this script
 
 
 def mlp_flops(net: SurfaceDeformationNetwork, n_points: int, n_codes: int) -> tuple[float, float]:
@@ -31,7 +31,7 @@ def mlp_flops(net: SurfaceDeformationNetwork, n_points: int, n_codes: int) -> tu
 
 
 def main() -> None:
-    model = load_tiny_head()
+    model = load_model("tiny")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, template {model.n_verts} vertices")
     a = torch.randn(2048, 2048)
     t = best_of(lambda: a @ a)

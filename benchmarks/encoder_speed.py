@@ -18,11 +18,11 @@ from __future__ import annotations
 import argparse
 
 import torch
+from timing import best_of  # benchmarks/timing.py, beside this script
 from torch import nn
 
-from lego.encoders import TinyImageEncoder, tiny_encoder_path
-from timing import best_of  # benchmarks/timing.py, beside this script
-
+from lego.assets import head_files
+from lego.encoders import TinyImageEncoder
 
 REPEATS = 7
 
@@ -65,9 +65,9 @@ def main() -> None:
     roof = 2 * 2048**3 / t / 1e9
     print(f"dense 2048^2 matmul: {roof:.1f} GFLOP/s (the roof)")
 
-    if tiny_encoder_path().is_file():
-        enc = TinyImageEncoder.load(tiny_encoder_path()).freeze()
-        label = f"shipped {tiny_encoder_path().name}"
+    if head_files("tiny").encoder_path.is_file():
+        enc = TinyImageEncoder.load(head_files("tiny").encoder_path).freeze()
+        label = f"shipped {head_files('tiny').encoder_path.name}"
     else:
         enc = TinyImageEncoder().freeze()
         label = "untrained (no shipped file)"

@@ -25,9 +25,9 @@ import time
 
 import torch
 
-from lego.exemplar import load_exemplar, validation_exemplars
-from lego.priors import HYBRID_SETTINGS, HybridTransfer, LandmarkField, choose_prior
-from lego.synthetic import load_tiny_head
+from lego.assets import load_exemplar, load_model
+from lego.exemplar import validation_exemplars
+from lego.transfers import HYBRID_SETTINGS, HybridTransfer, LandmarkField, choose_prior
 
 
 def main() -> None:
@@ -35,7 +35,7 @@ def main() -> None:
     parser.add_argument("--faces", type=int, default=20, help="faces to transfer for the per-face times")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    model = load_tiny_head()
+    model = load_model("tiny")
     pair = load_exemplar("ogre")
     beta, psi = model.sample_coefficients(args.faces, generator=torch.Generator().manual_seed(1))
     faces = model(beta, psi).detach().double().numpy()

@@ -24,18 +24,17 @@ import argparse
 import json
 import time
 
+from style_tables import print_mean_over_styles  # benchmarks/style_tables.py, beside this script
+
 from lego import seed_everything
+from lego.assets import head_files, load_encoder, load_exemplar, load_model
 from lego.checkpoints import load_network
-from lego.encoders import load_tiny_encoder
-from lego.exemplar import load_exemplar
 from lego.finetune import ABLATIONS, FinetuneConfig, finetune
 from lego.losses import LossWeights
-from lego.metrics import ExemplarOffset, stylization_errors
+from lego.metrics import stylization_errors
 from lego.render import HierarchicalRig
 from lego.styles import STYLES
-from lego.synthetic import load_tiny_head
-from lego.utils import data_dir
-from style_tables import print_mean_over_styles  # benchmarks/style_tables.py, beside this script
+from lego.transfers import CopyTransfer, TransferNetwork
 
 
 def row(errors: dict[str, float], seconds: float | None = None) -> dict[str, float]:
@@ -57,16 +56,16 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="also write the table as JSON here")
     args = parser.parse_args()
-    model = load_tiny_head()
-    ds, _ = load_network(data_dir() / "ds_tiny.pt")
-    encoder = load_tiny_encoder()
+    model = load_model("tiny")
+    ds, _ = load_network(head_files("tiny").ds_path())
+    encoder = load_encoder()
     rig = HierarchicalRig.default(model, image_size=args.image_size)
     variants = {"LeGO": {}, **(ABLATIONS if args.ablations else {})}
     table: dict[str, dict[str, dict[str, float]]] = {}
     for style in args.styles.split(","):
         exemplar = load_exemplar(style)
         rows = {"D_S (no style)": row(stylization_errors(ds, model, style)),
-                "copy M_T - M_S": row(stylization_errors(ExemplarOffset(ds, exemplar), model, style))}
+                "copy M_T - M_S": row(stylization_errors(TransferNetwork(ds, CopyTransfer.of(exemplar)), model, style))}
         for name, switches in variants.items():
             seed_everything(args.seed)
             overrides = {"seed": args.seed, "weights": getattr(LossWeights, args.weights)(), **switches,

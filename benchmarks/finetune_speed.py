@@ -16,16 +16,13 @@ import argparse
 import copy
 
 import torch
-
-from lego.checkpoints import load_network
-from lego.encoders import load_tiny_encoder
-from lego.exemplar import load_exemplar
-from lego.finetune import trainable_parameters
-from lego.losses import LossWeights, compute_losses
-from lego.render import HierarchicalRig
-from lego.synthetic import load_tiny_head
-from lego.utils import data_dir
 from timing import best_of  # benchmarks/timing.py, beside this script
+
+from lego.assets import head_files, load_encoder, load_exemplar, load_model
+from lego.checkpoints import load_network
+from lego.finetune import compute_losses, trainable_parameters
+from lego.losses import LossWeights
+from lego.render import HierarchicalRig
 
 
 def main() -> None:
@@ -35,11 +32,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--train", default="hyper_bias")
     args = parser.parse_args()
-    model = load_tiny_head()
-    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    model = load_model("tiny")
+    ds, _ = load_network(head_files("tiny").ds_path())
     for p in ds.parameters():
         p.requires_grad_(False)
-    encoder = load_tiny_encoder()
+    encoder = load_encoder()
     rig = HierarchicalRig.default(model, image_size=args.image_size)
     ex = load_exemplar("goblin")
     dt = copy.deepcopy(ds)

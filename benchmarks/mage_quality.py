@@ -27,13 +27,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lego.assets import head_files, load_mage, load_model
 from lego.checkpoints import load_network
-from lego.mage import DEFAULT_REFINE_STEPS, load_mage
+from lego.mage import DEFAULT_REFINE_STEPS
+from lego.mage import load_mage as load_mage_file
 from lego.mage.quality import evaluation_inputs, mage_errors
 from lego.metrics import held_out_coefficients
 from lego.pretrain import fit_latent
-from lego.synthetic import load_tiny_head
-from lego.utils import atomic_path, data_dir
+from lego.utils import atomic_path
 
 GOAL_FACTOR = {"template": 1.5, "loop2": 1.5, "simplified": 1.5, "midpoint": 1.5, "crop": 2.0, "cloud": 2.0}
 
@@ -53,7 +54,8 @@ def l_enc_figures(ds, model, shipped) -> dict:
     """Held-out L_enc (held-out faces in held-out topologies, as ``lego train-mage`` reports it)."""
     from dataclasses import replace
 
-    from lego.mage import MAGE, MAGEConfig, MAGETrainConfig, evaluate_mage, topology_pool, warm_start_projection
+    from lego.mage import MAGE, MAGEConfig, MAGETrainConfig, evaluate_mage, topology_pool
+    from lego.mage.train import warm_start_projection
 
     cfg = MAGETrainConfig.tiny(seed=0)
     held_out = topology_pool(model, replace(cfg, seed=1000))
@@ -78,9 +80,9 @@ def main() -> None:
                              "shipped MAGE (about 2 more minutes)")
     args = parser.parse_args()
 
-    model = load_tiny_head()
-    ds, _ = load_network(data_dir() / "ds_tiny.pt")
-    mage = load_mage(args.mage, ds=ds)
+    model = load_model("tiny")
+    ds, _ = load_network(head_files("tiny").ds_path())
+    mage = load_mage(ds=ds) if args.mage is None else load_mage_file(args.mage, ds=ds)
     inputs = evaluation_inputs(model)
     report: dict = {"faces": args.faces, "refine_steps": args.refine_steps, "conditions": {}}
     start = time.perf_counter()
@@ -106,7 +108,7 @@ def main() -> None:
     report["seconds"] = round(time.perf_counter() - start, 1)
     print(f"\n{report['seconds']} s in all (torch threads: {torch.get_num_threads()})")
     if not args.no_write:
-        out = data_dir() / "mage_quality.json"
+        out = head_files("tiny").folder() / "mage_quality.json"
         with atomic_path(out) as tmp:
             Path(tmp).write_text(json.dumps(report, indent=1, sort_keys=True) + "\n")
         print(f"wrote {out}")

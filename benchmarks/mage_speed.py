@@ -29,26 +29,20 @@ import time
 
 import numpy as np
 import torch
-
-from lego.mage import (
-    DiffusionNet,
-    DiffusionNetConfig,
-    clear_operator_cache,
-    load_mage,
-    surface_operators,
-    xyz_features,
-)
-from lego.mage import operators as O
-from lego.remesh import decimate, loop_subdivide
-from lego.synthetic import load_tiny_head
 from timing import best_of  # benchmarks/timing.py, beside this script
+
+from lego.assets import load_mage, load_model
+from lego.mage import DiffusionNet, DiffusionNetConfig, clear_operator_cache, surface_operators
+from lego.mage import operators as O
+from lego.mage.layers import xyz_features
+from lego.remesh import decimate, loop_subdivide
 
 BUDGET_S = 1.0  # MAGE's goal for one 5k-vertex mesh, operators included
 
 
 def head_meshes(max_verts: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """The head at about 1k, 2.3k, 5k, 9k, 20k and 36k vertices (up to ``max_verts``)."""
-    head = load_tiny_head()
+    head = load_model("tiny")
     v, f = head.v_template.numpy().astype(np.float64), head.faces.numpy().astype(np.int64)
     v1, f1 = loop_subdivide(v, f, 1)
     meshes = [decimate(v, f, vertex_count=1000), (v, f), decimate(v1, f1, vertex_count=5000), (v1, f1)]

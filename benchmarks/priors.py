@@ -13,12 +13,12 @@ against the procedural truth, as a fraction of the style's displacement:
 The transfers:
 
 - ``copy``: M_T - M_S added vertex by vertex;
-- ``DT``: ``lego.baselines.DeformationTransfer``;
-- ``field``: ``lego.priors.LandmarkField`` as shipped (width 0.3, grid 0.5, ridge 1e-2),
+- ``DT``: ``lego.transfers.DeformationTransfer``;
+- ``field``: ``lego.transfers.LandmarkField`` as shipped (width 0.3, grid 0.5, ridge 1e-2),
   and with one of its settings changed (``field ridge=...`` and so on);
 - ``field, DT residual``: the field, with what it leaves on the exemplar carried by
   Deformation Transfer instead of the copy;
-- ``field + DT hybrid``: ``lego.priors.HybridTransfer``, the field where its Gaussians
+- ``field + DT hybrid``: ``lego.transfers.HybridTransfer``, the field where its Gaussians
   fit the exemplar's displacement, Deformation Transfer where the field would only copy
   (the ``hybrid`` preset's prior);
 - ``mean of P + Q``: the average of the transfers named (an equal-weight average of
@@ -33,7 +33,7 @@ identity (``lego.exemplar.second_exemplar``'s, in no other face set) is a valida
 pair, and for each style and warp the transfer with the lowest error on it is chosen. Its error on the
 held-out faces is set beside the copy's and the best single transfer's.
 
-Last, ``lego.priors.choose_prior`` as ``lego finetune --preset auto`` runs it: on the three
+Last, ``lego.transfers.choose_prior`` as ``lego finetune --preset auto`` runs it: on the three
 validation pairs of ``lego.exemplar.validation_exemplars`` it chooses the copy or the hybrid
 at one of ``HYBRID_SETTINGS`` (the field's ridge, width and grid of centres), for each style and
 warp; the chosen transfer's error on the held-out faces, neutral and with expressions.
@@ -53,13 +53,12 @@ from typing import Callable
 import numpy as np
 import torch
 
-from lego.baselines import DeformationTransfer
+from lego.assets import load_model
 from lego.exemplar import exemplar_coefficients, make_exemplar, second_exemplar_coefficients, validation_exemplars
 from lego.metrics import HELD_OUT_SEED, held_out_coefficients, random_warp
 from lego.morphable import MorphableModel
-from lego.priors import HybridTransfer, LandmarkField, choose_prior
 from lego.styles import STYLES, apply_style
-from lego.synthetic import load_tiny_head
+from lego.transfers import DeformationTransfer, HybridTransfer, LandmarkField, choose_prior
 
 Transfer = Callable[[np.ndarray], np.ndarray]  # (N, 3) face -> (N, 3) stylized face, meters
 
@@ -100,7 +99,7 @@ def main() -> None:
     parser.add_argument("--out", default=None, help="also write the per-face fractions as JSON here")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    model = load_tiny_head()
+    model = load_model("tiny")
     f64 = lambda t: t.detach().double().numpy()  # noqa: E731
     second = model(*second_exemplar_coefficients(model)).detach()  # (1, N, 3): the validation identity
     held_out = {column: model(*held_out_coefficients(model, 10, seed=HELD_OUT_SEED + 1, expression_std=std)).detach()
@@ -183,7 +182,7 @@ def validated_choices(model: MorphableModel, held_out: dict[str, torch.Tensor], 
                else HybridTransfer(model, source, target, **choice.settings).transfer(faces))
         return float(np.mean(rms(out - truths) / rms(truths - faces)))
 
-    print("\nChosen by lego.priors.choose_prior on three validation pairs (the copy, or the hybrid at one of "
+    print("\nChosen by lego.transfers.choose_prior on three validation pairs (the copy, or the hybrid at one of "
           "HYBRID_SETTINGS), then on the held-out faces (neutral / expressive):")
     out: dict = {"styles": {}, "warps": []}
     for style in STYLES:

@@ -34,8 +34,8 @@ import numpy as np
 import torch
 
 import lego  # noqa: F401  (selects EGL for pyrender on headless machines)
+from lego.assets import load_model
 from lego.render import Cameras, HierarchicalRig, MeshTopology, render
-from lego.synthetic import load_tiny_head
 
 
 def timeit(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
@@ -108,7 +108,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
 
-    head = load_tiny_head()
+    head = load_model("tiny")
     faces = head.faces
     g = torch.Generator().manual_seed(0)
     beta, psi = head.sample_coefficients(4, generator=g)

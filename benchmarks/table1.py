@@ -6,26 +6,22 @@ Rows, each a stylizing method measured on the 10 held-out identities of
 - ``LeGO (tiny preset)``: ``data/synthetic/styles/dt_STYLE_tiny.pt``, the paper's losses at CPU size;
 - ``copy preset D_T``: ``data/synthetic/styles/dt_STYLE_copy.pt`` (beyond the paper: fitted to
   carry the exemplar's offset to every face, no image losses);
-- ``field preset D_T``: ``data/synthetic/styles/dt_STYLE_field.pt`` (beyond the paper: the same
-  fit to the landmark field's transfer, ``lego.priors.LandmarkField``);
 - ``hybrid preset D_T``: ``data/synthetic/styles/dt_STYLE_hybrid.pt`` (beyond the paper: the same
-  fit to the field blended with Deformation Transfer, ``lego.priors.HybridTransfer``);
+  fit to the field blended with Deformation Transfer, ``lego.transfers.HybridTransfer``);
 - ``auto preset D_T``: ``data/synthetic/styles/dt_STYLE_auto.pt``, the D_T ``lego stylize`` loads
   (beyond the paper: the hybrid preset's transfer at the field settings three validation pairs of the
-  style chose, fitted longer, on the model's own faces: ``lego.finetune.AUTO_WARM_START``;
+  style chose, fitted longer, on the model's own faces: ``lego.recipes.RECIPES["auto"]``;
   ``lego finetune --style STYLE --preset auto``);
 - the paper's three ablations, fine-tuned here with the tiny file's own recipe
   (its stored ``finetune_config``) and one switch changed: ``w/o L_style``,
   ``direct L_style``, ``w/o hierarchical``;
 - with ``--paper``, the paper's recipe (``FinetuneConfig.preset("paper")``: the whole
   hypernetwork, the official weights), cut to ``--paper-steps`` steps on a CPU;
-- when the tiny file's recipe goes beyond the paper, ``LeGO, paper start (D_T = D_S)``:
-  that recipe without its extra (``init="ds"``);
 - ``Deformation Transfer`` (Sumner & Popovic 2004) and the ``copy M_T - M_S`` baselines
-  of ``lego.baselines``, and ``D_S (no style)``;
-- ``landmark field``: ``lego.priors.LandmarkFieldNetwork`` (beyond the paper), the
+  of ``lego.transfers``, and ``D_S (no style)``;
+- ``landmark field``: ``TransferNetwork(ds, LandmarkField.of(...))`` (beyond the paper), the
   exemplar's displacement refitted as a field anchored to the face's landmarks;
-- ``field + DT hybrid``: ``lego.priors.HybridTransferNetwork`` (beyond the paper), the field
+- ``field + DT hybrid``: ``TransferNetwork(ds, HybridTransfer.of(...))`` (beyond the paper), the field
   where its Gaussians fit the exemplar, Deformation Transfer where the field would only copy;
   ``validated hybrid``: the same at the auto preset's field settings (the transfer it is fitted to);
 - ``auto preset D_T via MAGE (KIND)``: what ``lego stylize`` does, the default preset's D_T on the
@@ -59,26 +55,19 @@ from pathlib import Path
 
 import torch
 
-from lego.baselines import DeformationTransferNetwork, ExemplarOffset
-from lego.checkpoints import load_network
-from lego.encoders import load_tiny_encoder
-from lego.exemplar import load_exemplar
-from lego.finetune import (
-    ABLATIONS,
-    FinetuneConfig,
-    finetune,
-    finetuned_path,
-    load_finetuned,
-)
-from lego.mage import DEFAULT_REFINE_STEPS, load_mage
+from lego.assets import DEFAULT_STYLE_PRESET, dt_path, head_files, load_encoder, load_exemplar, load_mage, load_model
+from lego.checkpoints import load_dt, load_network
+from lego.distill import DistillConfig
+from lego.finetune import ABLATIONS, FinetuneConfig, finetune
+from lego.mage import DEFAULT_REFINE_STEPS
 from lego.mage.quality import evaluation_inputs
-from lego.metrics import stylization_errors, stylization_scores
-from lego.priors import HybridTransferNetwork, LandmarkFieldNetwork
+from lego.metrics import stylization_errors
 from lego.render import HierarchicalRig
+from lego.scores import stylization_scores
 from lego.styles import STYLES
-from lego.stylize import DEFAULT_STYLE_PRESET, Stylizer
-from lego.synthetic import load_tiny_head
-from lego.utils import data_dir, seed_everything
+from lego.stylize import Stylizer
+from lego.transfers import CopyTransfer, DeformationTransfer, HybridTransfer, LandmarkField, TransferNetwork
+from lego.utils import seed_everything
 
 MAGE_KINDS = ("simplified", "cloud")
 
@@ -133,7 +122,7 @@ def main() -> None:
     parser.add_argument("--paper", action="store_true", help="add the paper's recipe (fine-tuned here)")
     parser.add_argument("--paper-steps", type=int, default=300, help="steps of the --paper row (preset: 2000)")
     parser.add_argument("--no-mage", action="store_true", help="skip the rows through MAGE")
-    parser.add_argument("--out", type=Path, default=data_dir() / "table1.json")
+    parser.add_argument("--out", type=Path, default=head_files("tiny").folder() / "table1.json")
     parser.add_argument("--no-write", action="store_true", help="print only")
     parser.add_argument("--resume", action="store_true",
                         help="keep the styles already measured in OUT.partial.json (written after each style)")
@@ -144,9 +133,9 @@ def main() -> None:
         parser.error(f"--only updates rows of an existing table, and {args.out} does not exist")
     partial = args.out.with_suffix(".partial.json")
     seed_everything(0)
-    model = load_tiny_head()
-    ds, _ = load_network(data_dir() / "ds_tiny.pt")
-    encoder = load_tiny_encoder()
+    model = load_model("tiny")
+    ds, _ = load_network(head_files("tiny").ds_path())
+    encoder = load_encoder()
     mage = None if args.no_mage else load_mage(ds=ds)
     table: dict[str, dict[str, dict[str, float]]] = {}
     recipes: dict[str, dict] = {}
@@ -163,26 +152,21 @@ def main() -> None:
         if style in table:
             continue
         exemplar = load_exemplar(style)
-        dt, payload = load_finetuned(finetuned_path(style, "tiny"), ds)
+        dt, payload = load_dt(dt_path(style, "tiny"), ds)
         shipped = FinetuneConfig.from_dict(payload["extra"]["finetune_config"])
-        dt_copy, payload_copy = load_finetuned(finetuned_path(style, "copy"), ds)
+        dt_copy, payload_copy = load_dt(dt_path(style, "copy"), ds)
         rig = HierarchicalRig.default(model, image_size=64)
         eval_rig = HierarchicalRig.default(model, image_size=64, jitter=None)
-        dt_field, payload_field = load_finetuned(finetuned_path(style, "field"), ds)
-        dt_hybrid, payload_hybrid = load_finetuned(finetuned_path(style, "hybrid"), ds)
-        dt_auto, payload_auto = load_finetuned(finetuned_path(style, "auto"), ds)
-        auto = FinetuneConfig.from_dict(payload_auto["extra"]["finetune_config"])
-        recipes[style] = {"tiny": shipped.to_dict(), "copy": payload_copy["extra"]["finetune_config"],
-                          "field": payload_field["extra"]["finetune_config"],
-                          "hybrid": payload_hybrid["extra"]["finetune_config"], "auto": auto.to_dict()}
+        dt_hybrid, payload_hybrid = load_dt(dt_path(style, "hybrid"), ds)
+        dt_auto, payload_auto = load_dt(dt_path(style, "auto"), ds)
+        auto = DistillConfig.from_dict(payload_auto["extra"]["distill_config"])
+        recipes[style] = {"tiny": shipped.to_dict(), "copy": payload_copy["extra"]["distill_config"],
+                          "hybrid": payload_hybrid["extra"]["distill_config"], "auto": auto.to_dict()}
         methods: dict[str, torch.nn.Module] = {"LeGO (tiny preset)": dt, "copy preset D_T": dt_copy,
-                                               "field preset D_T": dt_field, "hybrid preset D_T": dt_hybrid,
-                                               "auto preset D_T": dt_auto}
+                                               "hybrid preset D_T": dt_hybrid, "auto preset D_T": dt_auto}
         runs: dict[str, FinetuneConfig] = {}
         if not args.no_ablations:  # (the names are filtered by --only below)
             runs.update({name: dataclasses.replace(shipped, **change) for name, change in ABLATIONS.items()})
-            if shipped.init != "ds":
-                runs["LeGO, paper start (D_T = D_S)"] = dataclasses.replace(shipped, init="ds")
         if args.paper:
             runs[f"paper recipe ({args.paper_steps} steps)"] = FinetuneConfig.preset("paper", steps=args.paper_steps,
                                                                                      seed=shipped.seed)
@@ -193,15 +177,15 @@ def main() -> None:
             start = time.perf_counter()
             methods[name] = finetune(ds, exemplar, rig, encoder, config, model=model, progress=False)[0]
             fit_seconds[name] = round(time.perf_counter() - start, 1)
-        methods["Deformation Transfer"] = DeformationTransferNetwork(ds, exemplar, model.faces)
-        methods["copy M_T - M_S"] = ExemplarOffset(ds, exemplar)
-        methods["landmark field"] = LandmarkFieldNetwork(ds, model, exemplar)
-        methods["field + DT hybrid"] = HybridTransferNetwork(ds, model, exemplar)
+        methods["Deformation Transfer"] = TransferNetwork(ds, DeformationTransfer.of(exemplar, model.faces))
+        methods["copy M_T - M_S"] = TransferNetwork(ds, CopyTransfer.of(exemplar))
+        methods["landmark field"] = TransferNetwork(ds, LandmarkField.of(model, exemplar))
+        methods["field + DT hybrid"] = TransferNetwork(ds, HybridTransfer.of(model, exemplar))
         # The transfer the auto D_T was fitted to: the hybrid at its settings, or the copy if that was chosen
         # (every style needs every row for the mean).
         methods["validated hybrid (no network)"] = (
-            HybridTransferNetwork(ds, model, exemplar, **auto.field_settings)
-            if auto.init == "hybrid" else ExemplarOffset(ds, exemplar))
+            TransferNetwork(ds, HybridTransfer.of(model, exemplar, **auto.field.kwargs()))
+            if auto.transfer == "hybrid" else TransferNetwork(ds, CopyTransfer.of(exemplar)))
         methods["D_S (no style)"] = ds
         if mage is not None:
             for kind in MAGE_KINDS:

@@ -20,11 +20,16 @@ import time
 import torch
 
 from lego import seed_everything
-from lego.metrics import (TABLE2_TOPOLOGIES, displacement_rms_mm, held_out_coefficients, reconstruction_errors,
-                          template_topologies)
+from lego.assets import load_model
+from lego.metrics import (
+    TABLE2_TOPOLOGIES,
+    displacement_rms_mm,
+    held_out_coefficients,
+    reconstruction_errors,
+    template_topologies,
+)
 from lego.nets import SurfaceDeformationNetwork
 from lego.pretrain import PretrainConfig, pretrain
-from lego.synthetic import load_tiny_head
 
 PAPER = {"sims": (1.790, 1.635, 1.612, 1.591), "hybrid": (2.300, 2.019, 2.138, 2.118),
          "vertex": (1.955, 5.866, 3.258, 2.959)}
@@ -37,7 +42,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="also write the table as JSON here")
     args = parser.parse_args()
-    model = load_tiny_head()
+    model = load_model("tiny")
     topologies = template_topologies(model)
     beta, psi = held_out_coefficients(model)
     print(f"held-out faces: {len(beta)}, {displacement_rms_mm(model, beta, psi):.2f} mm RMS from the template")

@@ -20,13 +20,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["Clip", "CLIPS", "make_clip", "animate", "open_jaw", "JAW_JOINT", "write_video", "run_animation"]
+from lego.utils import atomic_path
+from lego.viz import save_gif
+
+__all__ = ["Clip", "CLIPS", "make_clip", "animate", "open_jaw", "JAW_JOINT", "write_video", "require_mp4_writer"]
 
 #: Named clips of :func:`make_clip`.
 CLIPS = ("talk", "smile", "surprise", "jaw")
@@ -135,7 +139,7 @@ def animate(stylizer: Any, face: Any, style: Any, clip: Clip | str, *, z: Tensor
         return open_jaw(model, rest, clip.jaw)
 
 
-def _require_mp4_writer() -> None:
+def require_mp4_writer() -> None:
     try:
         import imageio.v2  # noqa: F401
         import imageio_ffmpeg  # noqa: F401  (the writer imageio needs for mp4)
@@ -151,18 +155,13 @@ def write_video(path: str | Any, frames: list[np.ndarray], fps: float = 12) -> A
         ValueError: another suffix.
         ImportError: ``.mp4`` without ``imageio-ffmpeg`` (says how to install it; GIF always works).
     """
-    from pathlib import Path
-
-    from lego.utils import atomic_path
-    from lego.viz import save_gif
-
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".gif":
         return save_gif(path, frames, fps=fps)
     if suffix != ".mp4":
         raise ValueError(f"{path}: an animation must end in .gif or .mp4")
-    _require_mp4_writer()
+    require_mp4_writer()
     import imageio.v2 as imageio
 
     with atomic_path(path) as tmp:
@@ -170,48 +169,3 @@ def write_video(path: str | Any, frames: list[np.ndarray], fps: float = 12) -> A
             for frame in frames:
                 writer.append_data(np.asarray(frame))
     return path
-
-
-def run_animation(input_path: Any, out: Any, *, style: str, clip: str, frames: int = 24, size: int = 256,
-                  fps: float = 12, meshes_dir: Any = None, force: bool = False,
-                  preset: str | None = None) -> dict[str, Any]:
-    """``lego animate``: a face file in any topology, stylized and driven by a clip, to a GIF or MP4.
-
-    ``clip`` is a name of :data:`CLIPS` or a ``.npy`` file of a ``(T, E)`` or
-    ``(T, E + 1)`` array (see :func:`make_clip`). ``meshes_dir`` also writes each
-    frame as an OBJ. A style name loads ``preset``'s shipped D_T (default
-    ``lego.stylize.DEFAULT_STYLE_PRESET``). Inputs and outputs are checked before any work.
-    """
-    import time
-    from pathlib import Path
-
-    from lego.mesh import load_mesh, save_mesh
-    from lego.stylize import Stylizer
-    from lego.utils import atomic_dir, check_new_output, check_output_dir
-    from lego.viz import render_mesh
-
-    start = time.perf_counter()
-    out = check_new_output(Path(out), force=force, what="animation")
-    if out.suffix.lower() not in (".gif", ".mp4"):
-        raise ValueError(f"{out}: an animation must end in .gif or .mp4")
-    if out.suffix.lower() == ".mp4":
-        _require_mp4_writer()
-    if meshes_dir is not None:
-        check_output_dir(Path(meshes_dir), owner="lego animate")
-    face = load_mesh(input_path)
-    stylizer = Stylizer.default(preset=preset)
-    if clip in CLIPS:
-        the_clip = make_clip(clip, stylizer.model, frames=frames)
-    elif Path(clip).suffix == ".npy" and Path(clip).is_file():
-        the_clip = make_clip(np.load(clip, allow_pickle=False), stylizer.model)
-    else:
-        raise ValueError(f"--clip must be one of {', '.join(CLIPS)} or a .npy file of (T, E) psi; got {clip!r}")
-    verts = animate(stylizer, face, style, the_clip)
-    faces = stylizer.model.faces.numpy()
-    pictures = [render_mesh(v, faces, size=size, azimuth=25) for v in verts]
-    write_video(out, pictures, fps=fps)
-    if meshes_dir is not None:
-        with atomic_dir(Path(meshes_dir), owner="lego animate") as stage:
-            for t, v in enumerate(verts):
-                save_mesh(stage / f"frame_{t:04d}.obj", v, faces)
-    return {"path": str(out), "frames": len(the_clip), "seconds": round(time.perf_counter() - start, 2)}

@@ -46,7 +46,13 @@ import torch
 from torch import nn
 
 from lego.nets import NetConfig, SurfaceDeformationNetwork, _siren_shapes
-from lego.utils import atomic_path, read_format_file
+from lego.utils import atomic_path, data_dir, read_format_file
+
+__all__ = [
+    "FORMAT", "MAX_PARAMETERS", "KINDS", "describe_kind", "weights_id", "save_module", "read_module",
+    "check_state", "load_state", "save_checkpoint", "read_checkpoint", "load_network", "load_dt", "save_dt",
+    "expected_shapes", "write_npz_deterministic",
+]
 
 FORMAT = "lego-checkpoint-v1"
 
@@ -58,7 +64,7 @@ MAX_PARAMETERS = 500_000_000
 #: wrong loader). A new network kind (the MAGE encoder) adds its entry here.
 KINDS: dict[str, tuple[str, str]] = {
     "D_S": ("a D_S surface deformation network", "lego.checkpoints.load_network"),
-    "D_T": ("a fine-tuned D_T", "lego.finetune.load_finetuned with its D_S"),
+    "D_T": ("a fine-tuned D_T", "lego.checkpoints.load_dt with its D_S"),
     "tiny_encoder": ("a tiny image encoder", "lego.encoders.TinyImageEncoder.load"),
     "MAGE": ("a MAGE mesh encoder", "lego.mage.load_mage"),
 }
@@ -313,6 +319,30 @@ def load_network(path: str | PathLike, *, expect_config: NetConfig | None = None
     net = SurfaceDeformationNetwork(cfg, torch.tensor(centre), scale)
     load_state(path, net, payload, base=base)
     return net, payload
+
+
+def save_dt(path: str | PathLike, dt: SurfaceDeformationNetwork, ds: SurfaceDeformationNetwork, *,
+            method: str, recipe: str | None, config: Mapping[str, Any], style: str,
+            history: Mapping[str, list[float]], z_ref: torch.Tensor) -> Path:
+    """Save a D_T as its difference from ``ds``, with ``ds``'s id (so :func:`load_dt` refuses another D_S),
+    the ``method`` that made it (``"finetune"`` or ``"distill"``) and its config as ``METHOD_config``."""
+    return save_checkpoint(path, dt, kind="D_T", base=ds, extra={
+        "source_id": weights_id(ds), "method": method, "recipe": recipe or "custom", f"{method}_config": dict(config),
+        "style": style, "history": dict(history), "z_ref": z_ref.detach().cpu()})
+
+
+def load_dt(path: str | PathLike, ds: SurfaceDeformationNetwork) -> tuple[SurfaceDeformationNetwork, dict[str, Any]]:
+    """Load a fine-tuned D_T checked against the D_S it must have come from, on that D_S's device.
+
+    Raises:
+        ValueError: not a D_T (says what loads the file instead), or a D_T of another D_S.
+    """
+    kind = read_checkpoint(path)["kind"]
+    if kind != "D_T":
+        raise ValueError(f"{path} holds a {kind}, not a fine-tuned D_T: load a D_S with "
+                         "lego.checkpoints.load_network, or make a D_T with lego finetune")
+    dt, payload = load_network(path, expect_config=ds.cfg, expect_source_id=weights_id(ds), base=ds)
+    return dt.to(ds.centre.device), payload
 # -- checks ---------------------------------------------------------------------------------------
 
 
@@ -354,16 +384,14 @@ def _stored_frame(path: str | PathLike, payload: dict[str, Any]) -> tuple[list[f
 
 
 def _shipped_ds_hint(base_id: str) -> str:
-    """`` (the shipped D_S ...)`` when ``base_id`` is the shipped D_S, else nothing: tells the user
-    which file they need. Best effort: any trouble reading the shipped file gives no hint."""
-    from lego.utils import data_dir
-
-    shipped = data_dir() / "ds_tiny.pt"
-    try:
-        if read_format_file(shipped, FORMAT, "a lego checkpoint").get("id") == base_id:
-            return f" (that is the shipped D_S, {shipped})"
-    except (OSError, ValueError):
-        pass
+    """`` (the shipped D_S ...)`` when ``base_id`` is a shipped D_S, else nothing: tells the user
+    which file they need. Best effort: any trouble reading a shipped file gives no hint."""
+    for shipped in sorted(data_dir().glob("ds_*.pt")):
+        try:
+            if read_format_file(shipped, FORMAT, "a lego checkpoint").get("id") == base_id:
+                return f" (that is the shipped D_S, {shipped})"
+        except (OSError, ValueError):
+            continue
     return ""
 
 
@@ -374,7 +402,7 @@ def _check_base(path: str | PathLike, payload: dict[str, Any], cfg: NetConfig,
     if kind == "D_T":
         what = (f"{path} is a fine-tuned D_T stored as its difference from the D_S with id {base_id!r}"
                 f"{_shipped_ds_hint(base_id)}")
-        how = ("load it together with that D_S: lego.finetune.load_finetuned(path, ds), or "
+        how = ("load it together with that D_S: lego.checkpoints.load_dt(path, ds), or "
                "lego.checkpoints.load_network(path, base=ds); it cannot stand in for a D_S "
                "(for example as `lego finetune --ds`)")
     else:

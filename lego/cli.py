@@ -25,127 +25,23 @@ only when it succeeds, so a failure or a kill leaves nothing half-written.
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from pathlib import Path
 
+from lego.assets import SHIPPED_PRESETS
+from lego.finetune import TRAINABLE
+from lego.recipes import RECIPES
+from lego.utils import TrainingInterrupted
 
-def _run_build_data(args: argparse.Namespace) -> None:
-    from lego.synthetic import build_data
-
-    for path in build_data(args.out, force=args.force):
-        print(f"wrote {path}")
-
-
-def _run_demo(args: argparse.Namespace) -> None:
-    from lego.demo import write_demo
-
-    summary = write_demo(args.out, seed=args.seed, size=args.size)
-    print(f"wrote {len(summary['files'])} files, summary.json and index.html to {args.out} in "
-          f"{summary['seconds']['total']} s (renderer {summary['renderer']}); stylized faces leave "
-          f"{summary['mean_fraction_of_style']:.0%} of the style's displacement against the ground truth")
-
-
-def _run_pretrain(args: argparse.Namespace) -> None:
-    from lego.pretrain import run_pretraining
-
-    report = run_pretraining(args.out, args.preset, args.sampler, args.steps, args.seed, args.resume,
-                         args.conditioning, force=args.force, checkpoint_every=args.checkpoint_every,
-                         model_spec=args.model, eval_faces=args.eval_faces)
-    print(f"wrote {report['checkpoint']} ({report['model']}) in {report['seconds']} s")
-    print(f"held-out faces move {report['held_out_displacement_rms_mm']:.2f} mm RMS from the template")
-    for name, e in report["held_out"].items():
-        print(f"  {name:10s} {e['vertices']:6d} v  MSE {e['mse'] * 1e5:.3f}e-5 m^2  RMSE {e['rmse_mm']:.3f} mm")
-
-
-def _run_train_encoder(args: argparse.Namespace) -> None:
-    from lego.encoders.train import run_encoder_training
-
-    report = run_encoder_training(args.out, args.steps, args.seed, force=args.force)
-    print(f"wrote {report['path']} in {report['seconds']} s")
-
-
-def _run_train_mage(args: argparse.Namespace) -> None:
-    from lego.mage.train import run_mage_training
-
-    report = run_mage_training(args.out, args.steps, args.seed, force=args.force, ds_path=args.ds,
-                               warm_start=args.warm_start)
-    print(f"wrote {report['path']} in {report['seconds']} s; held-out L_enc {report['held_out_l_enc']:.4f} "
-          f"(ridge warm start alone {report['warm_start_l_enc']:.4f} on its own faces)")
-
-
-def _run_stylize(args: argparse.Namespace) -> None:
-    from lego.stylize import run_stylize
-
-    if args.command == "blend":
-        styles = [s for s in args.styles.split(",") if s]
-        if len(styles) < 2:
-            raise ValueError("--styles needs at least two styles, comma-separated (e.g. goblin,elf)")
-        weights = args.weights
-    else:
-        if (args.style is None) == (args.dt is None):
-            raise ValueError("give exactly one of --style NAME or --dt FILE")
-        styles, weights = [args.style or str(args.dt)], None
-    report = run_stylize(args.input, args.out, styles=styles, weights=weights, topology=args.topology,
-                         expression=args.expression, align=args.align, force=args.force,
-                         refine_steps=args.refine_steps, preset=args.preset)
-    secs = ", ".join(f"{k} {v:.2f} s" for k, v in report["seconds"].items())
-    print(f"wrote {report['path']} ({report['vertices']} vertices, {report['topology']} topology; {secs})")
-
-
-def _run_animate(args: argparse.Namespace) -> None:
-    from lego.animate import run_animation
-
-    report = run_animation(args.input, args.out, style=args.style, clip=args.clip, frames=args.frames,
-                           size=args.size, fps=args.fps, meshes_dir=args.meshes, force=args.force,
-                           preset=args.preset)
-    print(f"wrote {report['path']} ({report['frames']} frames) in {report['seconds']} s")
-
-
-def _run_export_rig(args: argparse.Namespace) -> None:
-    from lego.export import run_export_rig
-
-    report = run_export_rig(args.input, args.out, style=args.style, amplitude=args.amplitude,
-                            jaw_angle=args.jaw, preset=args.preset)
-    print(f"wrote {len(report['files'])} files to {args.out}: neutral.obj, {len(report['targets'])} targets "
-          "as OBJ, and rig.glb with them as morph targets")
-
-
-def _run_finetune(args: argparse.Namespace) -> None:
-    from lego.finetune import FinetuneConfig, run_finetuning
-    from lego.priors import settings_label
-
-    report = run_finetuning(args.style, args.exemplar, args.preset, args.steps, args.seed, args.out,
-                            args.image_size, ds_path=args.ds, clip_model=args.clip_model,
-                            clip_weights=args.clip_weights, clip_config=args.clip_config, device=args.device,
-                            force=args.force, train=args.train, model_spec=args.model, fit_steps=args.fit_steps,
-                            second_exemplars=args.second_exemplar)
-    if "prior_choice" in report:
-        choice = report["prior_choice"]
-        errors = choice["errors"]
-        defaults = FinetuneConfig()  # the hybrid preset's field settings
-        default = errors.get(settings_label("hybrid", {"ridge": defaults.field_ridge, "width": defaults.field_width}))
-        print(f"--preset auto chose {choice['label']}: carried onto the validation identities, it leaves "
-              f"{errors[choice['label']]:.1%} of the style, the copy {errors['copy']:.1%}"
-              + ("" if default is None else f", the hybrid at the field's defaults {default:.1%}"))
-    print(f"wrote {report['checkpoint']} in {report['seconds']} s")
-    if "ground_truth" in report:
-        gt, floor = report["ground_truth"], report["ground_truth_ds"]
-        print(f"ground truth on 10 unseen identities: D_T {gt['neutral_mm']:.2f} mm neutral "
-              f"({gt['neutral_frac']:.0%} of the style's {gt['style_rms_mm']:.2f} mm), "
-              f"{gt['expressive_mm']:.2f} mm with expressions; untouched D_S {floor['neutral_mm']:.2f} mm; "
-              f"expression displacement error {gt['expression_mm']:.2f} mm of {gt['expression_rms_mm']:.2f} mm")
+__all__ = ["build_parser", "main"]
 
 
 def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -> None:
     """The commands of the main job: stylize, blend, animate, export-rig."""
-    from lego.finetune import SHIPPED_PRESETS
-
     preset_option = dict(choices=SHIPPED_PRESETS, default=None,
-                         help="which shipped D_T a style name loads: auto (the default: fitted longer to the "
-                              "landmark field blended with Deformation Transfer, at the field settings three validation "
-                              "pairs of the style chose; the most accurate on the shipped styles), hybrid (the same "
-                              "one-shot fit at the field's defaults), field (the landmark field alone), copy (the exemplar's "
-                              "offset on every face) or tiny (the paper's losses at CPU size)")
+                         help="which shipped D_T a style name loads (default auto): "
+                              + "; ".join(f"{r.name}: {r.summary}" for r in RECIPES.values() if r.shipped))
     for name in ("stylize", "blend"):
         p = sub.add_parser(name, help="stylize a face in any topology (OBJ/PLY/GLB, mesh or point cloud)"
                            if name == "stylize" else "stylize a face with a blend of styles")
@@ -166,7 +62,7 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
                             "0: MAGE alone, faster and about 5x less accurate)")
         p.add_argument("--preset", **preset_option)
         p.add_argument("--force", action="store_true", help=force_help)
-        p.set_defaults(func=_run_stylize)
+        p.set_defaults(command_module="stylize")
     p = sub.add_parser("animate", help="a stylized face driven by an expression clip, as a GIF or MP4")
     p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
     p.add_argument("--style", required=True, help="a shipped style or a D_T file")
@@ -178,7 +74,7 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
     p.add_argument("--meshes", type=Path, default=None, help="also write every frame as OBJ into this folder")
     p.add_argument("--preset", **preset_option)
     p.add_argument("--force", action="store_true", help=force_help)
-    p.set_defaults(func=_run_animate)
+    p.set_defaults(command_module="animate")
     p = sub.add_parser("export-rig", help="a stylized blend-shape rig: OBJ targets and a GLB with morph targets")
     p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
     p.add_argument("--style", required=True, help="a shipped style or a D_T file")
@@ -186,27 +82,25 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
     p.add_argument("--amplitude", type=float, default=2.0, help="each expression target's coefficient (std units)")
     p.add_argument("--jaw", type=float, default=0.3, help="the jaw target's opening, radians")
     p.add_argument("--preset", **preset_option)
-    p.set_defaults(func=_run_export_rig)
+    p.set_defaults(command_module="export_rig")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``lego`` argument parser; each command's ``func`` is one library call."""
-    from lego.finetune import PRESETS, TRAINABLE
-
+    """The ``lego`` argument parser; each command's ``command_module`` (in :mod:`lego.commands`) runs it."""
     parser = argparse.ArgumentParser(prog="lego", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     force_help = "replace an existing output (never done without it)"
     p = sub.add_parser("build-data", help="regenerate data/synthetic/ (equal to the shipped files to 1e-6 m)")
     p.add_argument("--out", type=Path, default=None, help="folder to write into (default: data/synthetic)")
     p.add_argument("--force", action="store_true", help=force_help)
-    p.set_defaults(func=_run_build_data)
+    p.set_defaults(command_module="build_data")
     p = sub.add_parser("demo", help="the main job on the shipped models: unseen faces in three topologies, five styles, "
                        "a blend, a talking GIF, index.html")
     p.add_argument("--out", type=Path, default=Path("demo_out"),
                    help="output folder: new, empty, or an earlier demo's (replaced atomically)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", type=int, default=256, help="picture size in pixels")
-    p.set_defaults(func=_run_demo)
+    p.set_defaults(command_module="demo")
     model_help = "the morphable model: tiny (the shipped synthetic head) or path/to/generic_model.pkl (FLAME)"
     p = sub.add_parser("pretrain", help="train the surface deformation network D_S on a morphable model")
     p.add_argument("--model", default="tiny", help=model_help)
@@ -223,13 +117,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="held-out faces for the reconstruction report after training (default 32)")
     p.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
                    help="save a resumable checkpoint every N steps (default: the preset's); Ctrl-C also saves")
-    p.set_defaults(func=_run_pretrain)
+    p.set_defaults(command_module="pretrain")
     p = sub.add_parser("train-encoder", help="train the tiny image encoder on renders of the synthetic model")
     p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None, help="weights path (default data/synthetic/tiny_encoder.pt)")
     p.add_argument("--force", action="store_true", help=force_help)
-    p.set_defaults(func=_run_train_encoder)
+    p.set_defaults(command_module="train_encoder")
     p = sub.add_parser("train-mage", help="train MAGE, the encoder from a face in any topology to D_S's latent")
     p.add_argument("--steps", type=int, default=None, help="override the tiny preset's number of steps")
     p.add_argument("--seed", type=int, default=0)
@@ -238,26 +132,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="faces for the ridge warm start of the projection head (default: the preset's 512)")
     p.add_argument("--ds", type=Path, default=None, help="the D_S checkpoint (default data/synthetic/ds_tiny.pt)")
     p.add_argument("--force", action="store_true", help=force_help)
-    p.set_defaults(func=_run_train_mage)
+    p.set_defaults(command_module="train_mage")
     _add_application_parsers(sub, force_help)
     p = sub.add_parser("finetune", help="one-shot fine-tuning of D_S into a style (D_T)")
     p.add_argument("--model", default="tiny", help=model_help + "; with a FLAME model give --ds and --exemplar")
     p.add_argument("--style", default=None, help="a procedural style: cartoon, goblin, ogre, alien, elf")
     p.add_argument("--exemplar", nargs=2, type=Path, default=None, metavar=("IDENTITY.obj", "STYLE.obj"),
                    help="your own pair, both in template topology")
-    p.add_argument("--preset", choices=PRESETS + ("auto",), default="tiny",
-                   help="tiny: the paper's losses at CPU size; paper: the official recipe (CLIP, GPU); "
-                        "copy: the exemplar's offset carried to every face, no image losses; field: fitted to the "
-                        "landmark field; hybrid: fitted to the field blended with Deformation Transfer; auto: "
-                        "copy, or hybrid with the field settings, whichever validation pairs support "
-                        "(--second-exemplar; for --style, the style on three other identities), fitted with a "
-                        "longer warm start on the model's own faces (6-7.5 minutes on one core), written as "
-                        "dt_STYLE_auto.pt (what lego stylize loads by default)")
+    p.add_argument("--preset", choices=tuple(RECIPES), default="tiny",
+                   help="the recipe (lego.recipes): " + "; ".join(f"{r.name}: {r.summary}" for r in RECIPES.values())
+                   + ". auto reads --second-exemplar (for --style, the style on three other identities)")
     p.add_argument("--second-exemplar", nargs=2, type=Path, default=None, action="append",
                    metavar=("IDENTITY2.obj", "STYLE2.obj"),
                    help="for --preset auto: the same style made on another identity, both in template topology; "
                         "repeat it for more validation pairs")
-    p.add_argument("--steps", type=int, default=None, help="override the preset's steps (copy: its warm start's)")
+    p.add_argument("--steps", type=int, default=None, help="override the recipe's steps (a fit to a transfer: its fitting steps)")
     p.add_argument("--fit-steps", type=int, default=None, metavar="N",
                    help="steps fitting z_ref to your --exemplar identity through D_S (default 300)")
     p.add_argument("--train", choices=TRAINABLE, default=None, help="which part of D_T trains (default: the preset's)")
@@ -271,17 +160,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clip-weights", type=Path, default=None, help="local CLIP checkpoint file (never downloaded)")
     p.add_argument("--clip-config", type=Path, default=None, help="open_clip model config JSON for --clip-model")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
-    p.set_defaults(func=_run_finetune)
+    p.set_defaults(command_module="finetune")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run one ``lego`` command; 0 on success, 2 for bad input, 130 when interrupted."""
-    from lego.utils import TrainingInterrupted
-
     args = build_parser().parse_args(argv)
     try:
-        args.func(args)
+        # Lazy on purpose: a command imports only its own stack (the renderer, GL, trimesh).
+        importlib.import_module(f"lego.commands.{args.command_module}").main(args)
     except TrainingInterrupted as stop:
         saved = f"; saved {stop.checkpoint}: continue with --resume" if stop.checkpoint else ""
         print(f"lego {args.command}: interrupted after step {stop.step}{saved}", file=sys.stderr)

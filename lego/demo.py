@@ -29,8 +29,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lego.animate import animate, make_clip
+from lego.mage.quality import evaluation_inputs
 from lego.mesh import Mesh, save_mesh
+from lego.metrics import held_out_coefficients
+from lego.remesh import remesh_template
+from lego.styles import STYLES, apply_style
+from lego.stylize import Stylizer, blend
 from lego.utils import atomic_dir, check_output_dir, seed_everything
+from lego.viz import gl_available, image_grid, render_mesh, render_points, save_gif, save_png
 
 __all__ = ["DEMO_OWNER", "write_demo", "DEMO_TOPOLOGIES"]
 
@@ -50,8 +57,6 @@ class _Writer:
         self.stage, self.summary, self.captions = stage, summary, []
 
     def png(self, name: str, image: np.ndarray, caption: str | None = None) -> None:
-        from lego.viz import save_png
-
         save_png(self.stage / name, image)
         self._add(name, caption)
 
@@ -67,10 +72,6 @@ class _Writer:
 
 def _stylize_faces(stylizer, out: _Writer, styles: list[str], seed: int, size: int) -> list:
     """The five styles on three unseen faces in three input topologies; returns their latents."""
-    from lego.mage.quality import evaluation_inputs
-    from lego.metrics import held_out_coefficients
-    from lego.styles import apply_style
-    from lego.viz import image_grid, render_mesh, render_points
 
     model = stylizer.model
     tf = model.faces.numpy()
@@ -114,8 +115,6 @@ def _stylize_faces(stylizer, out: _Writer, styles: list[str], seed: int, size: i
 
 
 def _blend_strip(stylizer, out: _Writer, z: torch.Tensor, pair: tuple[str, str], size: int) -> None:
-    from lego.stylize import blend
-    from lego.viz import image_grid, render_mesh
 
     a, b = pair
     weights = np.linspace(0.0, 1.0, 5)
@@ -127,8 +126,6 @@ def _blend_strip(stylizer, out: _Writer, z: torch.Tensor, pair: tuple[str, str],
 
 
 def _talk_gif(stylizer, out: _Writer, z: torch.Tensor, style: str, frames: int, size: int) -> None:
-    from lego.animate import animate, make_clip
-    from lego.viz import render_mesh, save_gif
 
     tf = stylizer.model.faces.numpy()
     verts = animate(stylizer, None, style, make_clip("talk", stylizer.model, frames=frames), z=z)
@@ -138,8 +135,6 @@ def _talk_gif(stylizer, out: _Writer, z: torch.Tensor, style: str, frames: int, 
 
 
 def _topologies(model, out: _Writer, size: int) -> None:
-    from lego.remesh import remesh_template
-    from lego.viz import image_grid, render_mesh
 
     tiles, labels, remeshed = [], [], {}
     for kind in ("original", "loop1", "loop2", "simplified"):
@@ -160,9 +155,6 @@ def write_demo(out: Path, *, seed: int = 0, size: int = 256, blend_pair: tuple[s
     ``out`` must be new, empty, or an earlier demo's folder (checked before any work);
     anything else of the user's is left alone.
     """
-    from lego.styles import STYLES
-    from lego.stylize import Stylizer
-    from lego.viz import gl_available
 
     out = Path(out)
     check_output_dir(out, owner=DEMO_OWNER)

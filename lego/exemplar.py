@@ -21,7 +21,13 @@ from torch import Tensor
 from lego.mesh import load_mesh, save_mesh
 from lego.morphable import MorphableModel, write_npz_deterministic
 from lego.styles import STYLES, apply_style
-from lego.utils import atomic_path, data_dir
+from lego.utils import atomic_path
+
+__all__ = [
+    "SECOND_EXEMPLAR_SEED", "VALIDATION_PAIRS", "Exemplar", "exemplar_coefficients", "make_exemplar",
+    "second_exemplar", "validation_exemplars", "second_exemplar_coefficients", "write_exemplars",
+    "check_style_name", "read_exemplar", "load_exemplar_pair", "check_exemplar_scale",
+]
 
 #: The exemplar identity: beta drawn with this seed, scaled toward the mean.
 EXEMPLAR_SEED, EXEMPLAR_SCALE = 7, 0.8
@@ -70,7 +76,7 @@ def second_exemplar(model: MorphableModel, style: str) -> Exemplar:
 
 def validation_exemplars(model: MorphableModel, style: str, n: int = VALIDATION_PAIRS) -> list[Exemplar]:
     """The same procedural style on ``n`` other identities: the validation pairs
-    ``lego.priors.choose_prior`` decides with (``lego finetune --style NAME --preset auto``).
+    ``lego.transfers.choose_prior`` decides with (``lego finetune --style NAME --preset auto``).
 
     Identity k is a neutral face drawn with seed ``SECOND_EXEMPLAR_SEED + k`` (the first is
     ``second_exemplar``'s), none of them the exemplar's or in an evaluation set.
@@ -96,13 +102,9 @@ def _procedural_pair(model: MorphableModel, style: str, beta: Tensor, psi: Tenso
     return Exemplar(source, apply_style(style, model, source), beta, psi, style)
 
 
-def exemplar_dir() -> Path:
-    return data_dir() / "exemplars"
-
-
-def write_exemplars(model: MorphableModel, out: str | PathLike | None = None) -> list[Path]:
-    """Write ``identity.obj``, ``STYLE.obj`` and ``STYLE.npz`` for every style (deterministic bytes)."""
-    out = Path(out) if out is not None else exemplar_dir()
+def write_exemplars(model: MorphableModel, out: str | PathLike) -> list[Path]:
+    """Write ``identity.obj``, ``STYLE.obj`` and ``STYLE.npz`` for every style into ``out`` (deterministic bytes)."""
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     faces = model.faces.numpy()
     written = []
@@ -120,17 +122,19 @@ def write_exemplars(model: MorphableModel, out: str | PathLike | None = None) ->
     return written
 
 
-def load_exemplar(style: str, folder: str | PathLike | None = None) -> Exemplar:
-    """A shipped procedural pair by style name (one of ``STYLES``; any plain name with ``folder``)."""
+def check_style_name(style: str) -> None:
+    """Refuse a style name that is not a plain name (a path, say), pointing to ``--exemplar`` for one's own pair."""
     if not isinstance(style, str) or not re.fullmatch(r"[A-Za-z0-9_-]+", style):
         raise ValueError(f"style must be a plain name such as {sorted(STYLES)[0]!r}, got {style!r}; "
                          "for your own pair of meshes use --exemplar IDENTITY.obj STYLE.obj")
-    if folder is None and style not in STYLES:
-        raise ValueError(f"unknown style {style!r}; shipped styles: {sorted(STYLES)}")
-    folder = Path(folder) if folder is not None else exemplar_dir()
-    path = folder / f"{style}.npz"
+
+
+def read_exemplar(path: str | PathLike, *, hint: str = "") -> Exemplar:
+    """A procedural pair written by :func:`write_exemplars` (``STYLE.npz``; shipped ones load through
+    ``lego.assets.load_exemplar``). ``hint`` says how to make a missing file."""
+    path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path} is missing; styles: {sorted(STYLES)}; run `lego build-data` to regenerate")
+        raise FileNotFoundError(f"{path} is missing" + (f"; {hint}" if hint else ""))
     with np.load(path, allow_pickle=False) as d:
         return Exemplar(torch.as_tensor(d["source"]), torch.as_tensor(d["target"]), torch.as_tensor(d["shape"]),
                         torch.as_tensor(d["expression"]), d["style"].tobytes().decode())

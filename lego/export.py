@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from lego.animate import open_jaw
 from lego.mesh import save_mesh
 from lego.utils import atomic_dir, check_output_dir
 
@@ -104,8 +105,6 @@ def export_blendshapes(stylizer: Any, face: Any, style: Any, out: str | Path, *,
 
     The folder is new, empty or an earlier rig's; it appears only when complete.
     """
-    from lego.animate import open_jaw
-
     out = Path(out)
     check_output_dir(out, owner=RIG_OWNER)
     if not (np.isfinite(amplitude) and np.isfinite(jaw_angle)):
@@ -136,16 +135,3 @@ def export_blendshapes(stylizer: Any, face: Any, style: Any, out: str | Path, *,
         summary["files"] += ["rig.glb", "rig.json"]
         (stage / "rig.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
-
-
-def run_export_rig(input_path: Any, out: Any, *, style: str, amplitude: float = 2.0,
-                   jaw_angle: float = 0.3, preset: str | None = None) -> dict[str, Any]:
-    """``lego export-rig``: read a face in any topology and write its stylized rig folder
-    (a style name loads ``preset``'s shipped D_T)."""
-    from lego.mesh import load_mesh
-    from lego.stylize import Stylizer
-
-    check_output_dir(Path(out), owner=RIG_OWNER)
-    face = load_mesh(input_path)
-    stylizer = Stylizer.default(preset=preset)
-    return export_blendshapes(stylizer, face, style, out, amplitude=amplitude, jaw_angle=jaw_angle)

@@ -42,6 +42,11 @@ from torch import Tensor
 
 from lego.mesh import face_normals
 
+__all__ = [
+    "STYLE_MODES", "FLAME_FACES", "LossWeights", "vert_loss", "clip_loss", "within_loss", "across_loss",
+    "style_loss", "image_losses", "weigh",
+]
+
 STYLE_MODES = ("reference", "direct", "none")
 
 #: FLAME's face count: the official L_style is a sum over these faces, ours a mean.
@@ -145,13 +150,3 @@ def weigh(raw: dict[str, Tensor], weights: LossWeights) -> dict[str, Tensor]:
     out["total"] = sum(out.values())
     out.update({f"raw_{name}": value for name, value in raw.items()})
     return out
-
-
-def __getattr__(name: str):
-    # compute_losses renders and encodes, so it lives with the fine-tuning step; this
-    # keeps `from lego.losses import compute_losses` working without an import cycle.
-    if name == "compute_losses":
-        from lego.finetune import compute_losses
-
-        return compute_losses
-    raise AttributeError(f"module 'lego.losses' has no attribute {name!r}")

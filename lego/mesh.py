@@ -34,24 +34,6 @@ from lego.utils import atomic_path
 __all__ = ["Mesh", "face_areas", "face_normals", "vertex_normals", "validate_mesh", "load_mesh", "save_mesh",
            "MESH_SUFFIXES"]
 
-# Names that moved to lego.remesh / lego.sampling, still importable from here.
-_MOVED = {
-    **{name: "lego.remesh" for name in (
-        "loop_subdivide", "decimate", "crop", "crop_sphere", "closest_point", "project_to_surface",
-        "vertex_face_barycentrics", "remesh_template", "REMESH_KINDS", "MAX_SUBDIVIDED_VERTS",
-        "MAX_CLOSEST_POINT_PAIRS")},
-    "sample_point_cloud": "lego.sampling",
-}
-
-
-def __getattr__(name: str):
-    # PEP 562: resolved on first use, so lego.remesh can import this module without a cycle.
-    if name in _MOVED:
-        import importlib
-
-        return getattr(importlib.import_module(_MOVED[name]), name)
-    raise AttributeError(f"module 'lego.mesh' has no attribute {name!r}")
-
 #: Small enough not to bias real faces, large enough to keep 1/x finite in float32.
 _EPS = 1e-12
 

@@ -26,7 +26,11 @@ from torch import Tensor, nn
 # write_npz_deterministic lives with the other writers in lego.checkpoints; imported here for
 # save() and so that `from lego.morphable import write_npz_deterministic` keeps working.
 from lego.checkpoints import write_npz_deterministic
+from lego.flame_layout import flame_arrays
+from lego.flame_pickle import read_flame_pickle
 from lego.utils import atomic_path
+
+__all__ = ["FLAME_JOINTS", "STAGE_REGIONS", "REQUIRED_REGIONS", "batch_rodrigues", "MorphableModel", "flame_regions"]
 
 #: Joint order of FLAME's kinematic tree.
 FLAME_JOINTS = ("global", "neck", "jaw", "left_eye", "right_eye")
@@ -366,34 +370,12 @@ class MorphableModel(nn.Module):
             regions: optional name -> vertex indices; by default they are found
                 geometrically around the nose tip (see ``flame_regions``).
         """
-        from lego.flame_pickle import flame_arrays, read_flame_pickle
-
         arrays = flame_arrays(read_flame_pickle(path), n_shape=n_shape, n_expr=n_expr)
         if regions is None:
             regions = flame_regions(arrays["v_template"])
         return cls(arrays["v_template"], arrays["faces"], arrays["shapedirs"], n_shape,
                    arrays["posedirs"], arrays["J_regressor"], arrays["weights"], arrays["kintree_table"],
                    regions, name=f"FLAME:{Path(path).name}")
-
-
-def load_model(spec: str | PathLike = "tiny", *, n_shape: int = 300, n_expr: int = 100) -> "MorphableModel":
-    """The model a command runs on: ``"tiny"`` (the shipped synthetic head), a FLAME
-    ``generic_model.pkl``, or a lego ``.npz`` written by :meth:`MorphableModel.save`.
-
-    ``n_shape`` / ``n_expr`` apply to a FLAME pickle (FLAME 2020/2023 carry 300 / 100).
-    """
-    if str(spec) == "tiny":
-        from lego.synthetic import load_tiny_head
-
-        return load_tiny_head()
-    path = Path(spec)
-    if not path.is_file():
-        raise FileNotFoundError(f"--model {spec}: no such file (use 'tiny' or a FLAME generic_model.pkl)")
-    if path.suffix == ".npz":
-        return MorphableModel.load(path)
-    if path.suffix != ".pkl":
-        raise ValueError(f"--model {spec}: expected 'tiny', a FLAME .pkl or a lego .npz")
-    return MorphableModel.from_flame(path, n_shape=n_shape, n_expr=n_expr)
 
 
 def flame_regions(v_template: np.ndarray) -> dict[str, np.ndarray]:

@@ -23,6 +23,11 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+__all__ = [
+    "MAX_SIZE", "MAX_LAYERS", "NetConfig", "MappingNetwork", "HyperSiren", "FilmSiren",
+    "SurfaceDeformationNetwork", "count_parameters",
+]
+
 #: Upper bounds of one NetConfig size (a width, a code size) and of one layer count: far above
 #: anything useful (the paper's widest layer is 512), low enough that shapes stay in int64.
 MAX_SIZE = 1 << 20

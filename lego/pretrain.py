@@ -14,8 +14,6 @@ same number of points for every sampler so that only coverage differs.
 from __future__ import annotations
 
 import math
-import sys
-import time
 from dataclasses import asdict, dataclass
 from os import PathLike
 from pathlib import Path
@@ -30,16 +28,15 @@ from lego.nets import SurfaceDeformationNetwork
 from lego.sampling import make_sampler
 from lego.utils import (
     TrainingInterrupted,
-    check_new_output,
     check_writable,
-    data_dir,
     deferred_interrupts,
     frozen,
     on_device,
-    seed_everything,
-    step_generator,  # step_generator: re-exported, it lived here
+    step_generator,
     warmup_cosine_lr,
 )
+
+__all__ = ["PretrainConfig", "pretrain", "LatentFit", "fit_latent"]
 
 
 @dataclass(frozen=True)
@@ -264,49 +261,3 @@ def fit_latent(
             rmse = float((net.deform_template(model, z)[0] - verts).square().sum(-1).mean().sqrt()) * 1000
     return LatentFit(z.detach(), beta.detach() if through == "mapping" else None,
                      psi.detach() if through == "mapping" else None, rmse, history)
-
-
-def run_pretraining(out: Path | None, preset: str, sampler: str, steps: int | None, seed: int,
-                resume: bool, conditioning: str, *, force: bool = False, checkpoint_every: int | None = None,
-                model_spec: str = "tiny", eval_faces: int = 32) -> dict:
-    """Train D_S on the shipped model; print and return its held-out reconstruction errors.
-
-    An existing ``out`` is continued with ``resume`` or replaced with ``force``, never
-    silently. Checkpoints every ``checkpoint_every`` steps (default: the preset's) and
-    on Ctrl-C / SIGTERM.
-    """
-    from lego.metrics import (
-        displacement_rms_mm,
-        held_out_coefficients,
-        reconstruction_errors,
-        template_topologies,
-    )
-    from lego.morphable import load_model
-
-    seed_everything(seed)
-    model = load_model(model_spec)
-    overrides = {"sampler": sampler, "seed": seed}
-    if steps is not None:
-        overrides["steps"] = steps
-    if checkpoint_every is not None:
-        if checkpoint_every < 1:
-            raise ValueError(f"--checkpoint-every must be >= 1, got {checkpoint_every}")
-        overrides["checkpoint_every"] = checkpoint_every
-    config = PretrainConfig.preset(preset, **overrides)
-    if eval_faces < 1:
-        raise ValueError(f"--eval-faces must be >= 1, got {eval_faces}")
-    # The shipped D_S is the tiny head's; a D_S of another model goes into the working folder.
-    default = data_dir() / f"ds_{preset}.pt" if model_spec == "tiny" else Path(f"ds_{preset}_{Path(model_spec).stem}.pt")
-    out = check_new_output(out or default, force=force or resume, what="checkpoint",
-                            resume_hint=True, shipped_note="every shipped D_T is bound to its weights by id "
-                            "and would refuse to load after a retraining")
-    if resume and not out.exists():
-        print(f"lego pretrain: no checkpoint at {out} to resume: starting from step 0", file=sys.stderr)
-    net = SurfaceDeformationNetwork.for_model(model, preset=preset, seed=seed, conditioning=conditioning)
-    start = time.perf_counter()
-    history = pretrain(model, net, config, checkpoint_path=out, resume=resume)
-    beta, psi = held_out_coefficients(model, n=eval_faces)
-    errors = reconstruction_errors(net, model, template_topologies(model), beta, psi)
-    return {"checkpoint": str(out), "model": model.name, "seconds": round(time.perf_counter() - start, 1),
-            "final_train_rmse_mm": history["rmse_mm"][-1], "held_out": errors,
-            "held_out_displacement_rms_mm": displacement_rms_mm(model, beta, psi)}

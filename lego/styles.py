@@ -14,7 +14,7 @@ image encoder is trained to notice (``lego.encoders.train``).
 
 Both are built from one Gaussian-falloff toolkit (``gaussian_falloff``,
 ``radial_scaling``, ``gaussian_bumps``), with gains small enough that no warp
-folds the surface. (``lego.synthetic`` has its own NumPy float64 falloff: it
+folds the surface. (``lego.heads.tiny`` has its own NumPy float64 falloff: it
 generates the shipped head, whose numbers must not move.)
 """
 
@@ -27,7 +27,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from lego.mesh import vertex_normals
 from lego.morphable import MorphableModel
+
+__all__ = [
+    "gaussian_falloff", "radial_scaling", "gaussian_bumps", "ANCHOR_REGIONS", "Anchors", "big_eyed_cartoon",
+    "long_nosed_goblin", "broad_ogre", "tall_alien", "sharp_chinned_elf", "Style", "STYLES", "apply_style",
+    "linear_fit_residual", "WarpConfig", "random_style_warp",
+]
 
 # -- the Gaussian-falloff toolkit ------------------------------------------------------------------
 
@@ -282,8 +289,6 @@ def random_style_warp(model: MorphableModel, verts: Tensor, generator: torch.Gen
     Returns:
         ``(B, N, 3)`` warped vertices (each mesh gets its own random warp).
     """
-    from lego.mesh import vertex_normals  # lazy: lego.mesh imports trimesh
-
     if verts.ndim != 3 or verts.shape[1:] != model.v_template.shape:
         raise ValueError(f"verts must be (B, {model.n_verts}, 3), got {tuple(verts.shape)}")
     b, dev = verts.shape[0], verts.device

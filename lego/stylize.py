@@ -31,20 +31,19 @@ import copy
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from os import PathLike
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from lego.assets import DEFAULT_STYLE_PRESET, SHIPPED_PRESETS, STYLE_PRESETS, load_ds, load_mage, load_model, load_style
 from lego.mage.fit import DEFAULT_REFINE_STEPS, refine_latent
+from lego.mage.model import MAGE
 from lego.mesh import Mesh, load_mesh
+from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 from lego.remesh import closest_point
-
-#: The preset of the shipped D_T files a style name loads (``lego.finetune.SHIPPED_PRESETS``).
-DEFAULT_STYLE_PRESET = "auto"
 
 __all__ = ["Stylized", "Stylizer", "blend", "TOPOLOGIES", "locate_points", "displace_points"]
 
@@ -120,71 +119,46 @@ class Stylizer:
         model: the morphable model (its template defines the head's frame).
         ds: the D_S the styles and MAGE belong to.
         mage: the encoder (bound to ``ds``).
-        preset: the D_T files' preset (``dt_NAME_PRESET.pt``): ``auto`` by default
-            (``DEFAULT_STYLE_PRESET``: fitted to ``lego.priors.HybridTransfer`` with the field
-            settings three validation pairs of the style chose, ahead of the copy and of
-            Deformation Transfer on every shipped style), ``hybrid`` (the same at the field's
-            default settings, one-shot), ``field`` (fitted to the landmark field alone), ``copy``
-            (as accurate as copying the exemplar's displacement, the prior for styles that ride
-            on the surface), ``tiny`` for the paper's losses at CPU size.
+        preset: the recipe of the D_T files a style name loads (``dt_NAME_PRESET.pt``, ``lego.recipes``):
+            ``auto`` by default (``DEFAULT_STYLE_PRESET``), or any of ``SHIPPED_PRESETS``.
         refine_steps: steps of :func:`lego.mage.refine_latent` after MAGE (0: MAGE
-            alone). Measured in ``benchmarks/mage_quality.py``: the refinement takes
-            a 2,289-vertex face from about 1.7 mm to 0.21 mm in about 2.8 s.
+            alone; ``benchmarks/mage_quality.py`` measures what they buy).
+        head: the shipped head (``lego.assets.HEADS``) whose style files a name loads.
 
     Raises:
         ValueError: a negative ``refine_steps`` or an unknown ``preset``.
     """
 
-    def __init__(self, model: Any, ds: SurfaceDeformationNetwork, mage: Any, preset: str = DEFAULT_STYLE_PRESET,
-                 refine_steps: int = DEFAULT_REFINE_STEPS) -> None:
-        from lego.finetune import PRESETS, SHIPPED_PRESETS
-
+    def __init__(self, model: MorphableModel, ds: SurfaceDeformationNetwork, mage: MAGE,
+                 preset: str = DEFAULT_STYLE_PRESET, refine_steps: int = DEFAULT_REFINE_STEPS,
+                 head: str = "tiny") -> None:
         if refine_steps < 0:
             raise ValueError(f"refine_steps must be >= 0, got {refine_steps}")
-        if preset not in PRESETS + ("auto",):
+        if preset not in STYLE_PRESETS:
             # Any fine-tuning preset: a user's own dt_STYLE_paper.pt (lego finetune --preset paper) loads too.
-            raise ValueError(f"unknown preset {preset!r}: choose from {', '.join(sorted(PRESETS + ('auto',)))} "
+            raise ValueError(f"unknown preset {preset!r}: choose from {', '.join(sorted(STYLE_PRESETS))} "
                              f"(the shipped styles come as {', '.join(SHIPPED_PRESETS)})")
-        self.model, self.ds, self.mage, self.preset = model, ds, mage, preset
+        self.model, self.ds, self.mage, self.preset, self.head = model, ds, mage, preset, head
         self.refine_steps = refine_steps
         self._styles: dict[str, SurfaceDeformationNetwork] = {}
 
     @classmethod
-    def default(cls, refine_steps: int = DEFAULT_REFINE_STEPS, preset: str | None = None) -> Stylizer:
-        """The shipped tiny head, ``ds_tiny.pt`` and ``mage_tiny.pt``; style names load ``preset``'s D_T
+    def default(cls, refine_steps: int = DEFAULT_REFINE_STEPS, preset: str | None = None,
+                head: str = "tiny") -> Stylizer:
+        """A shipped head's model, D_S and MAGE (``lego.assets``); style names load ``preset``'s D_T
         (None: ``DEFAULT_STYLE_PRESET``)."""
-        from lego.checkpoints import load_network
-        from lego.mage import load_mage
-        from lego.synthetic import load_tiny_head
-        from lego.utils import data_dir
-
-        model = load_tiny_head()  # first: a missing data folder is reported with how to rebuild it
-        path = data_dir() / "ds_tiny.pt"
-        if not path.is_file():
-            raise FileNotFoundError(f"the shipped D_S is missing ({path}); restore it from git or retrain it "
-                                    "with `lego pretrain --preset tiny --force`")
-        ds, _ = load_network(path)
-        return cls(model, ds.eval(), load_mage(ds=ds), preset=preset or DEFAULT_STYLE_PRESET,
-                   refine_steps=refine_steps)
+        model = load_model(head)  # first: a missing data folder is reported with how to rebuild it
+        ds = load_ds(head)
+        return cls(model, ds.eval(), load_mage(head, ds=ds), preset=preset or DEFAULT_STYLE_PRESET,
+                   refine_steps=refine_steps, head=head)
 
     def style(self, name_or_path: str | PathLike | SurfaceDeformationNetwork) -> SurfaceDeformationNetwork:
         """A D_T: a shipped style's name, a D_T file (checked against this D_S), or a network as is."""
-        from lego.finetune import finetuned_path, load_finetuned
-        from lego.styles import STYLES
-
         if isinstance(name_or_path, SurfaceDeformationNetwork):
             return name_or_path
         key = str(name_or_path)
         if key not in self._styles:
-            if key in STYLES:
-                path = finetuned_path(key, self.preset)
-            elif Path(key).suffix == ".pt":
-                path = Path(key)
-            else:
-                raise ValueError(f"unknown style {key!r}: give one of {', '.join(STYLES)} or a D_T file (.pt)")
-            if not path.is_file():
-                raise FileNotFoundError(f"no D_T at {path}; make it with `lego finetune`")
-            self._styles[key] = load_finetuned(path, self.ds)[0].eval()
+            self._styles[key] = load_style(key, self.ds, preset=self.preset, head_name=self.head)
         return self._styles[key]
 
     def expression_latent(self, expression: Any) -> Tensor:
@@ -272,74 +246,3 @@ def displace_points(points: Any, located: tuple[np.ndarray, np.ndarray], offsets
     fid, bary = located
     offset = (np.asarray(offsets, dtype=np.float64)[faces[fid]] * bary[:, :, None]).sum(1)
     return (np.asarray(points, dtype=np.float64) + offset).astype(np.float32)
-
-
-def _parse_floats(text: str | None, what: str) -> list[float] | None:
-    if text is None:
-        return None
-    try:
-        values = [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise ValueError(f"{what} must be comma-separated numbers, got {text!r}") from None
-    if not values or not all(np.isfinite(values)):
-        raise ValueError(f"{what} must be finite numbers, got {text!r}")
-    return values
-
-
-def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequence[str],
-                weights: Sequence[float] | str | None = None, topology: str = "template",
-                expression: str | None = None, align: bool = False, force: bool = False,
-                refine_steps: int | None = None, preset: str | None = None) -> dict[str, Any]:
-    """``lego stylize`` / ``lego blend``: read a face, stylize it, write the result (OBJ, PLY or GLB).
-
-    ``preset`` picks which shipped D_T a style name loads (``lego.finetune.SHIPPED_PRESETS``;
-    default ``DEFAULT_STYLE_PRESET``).
-
-    Every input is read and checked, and the output checked writable and new
-    (or ``force``), before any work; the output file appears only when complete.
-
-    Returns:
-        A report: the output path, its vertex count, the topology, seconds per stage.
-    """
-    import time
-
-    from lego.mesh import save_mesh
-    from lego.utils import check_new_output
-
-    start = time.perf_counter()
-    out = check_new_output(Path(out), force=force, what="output mesh")
-    if out.suffix.lower() not in (".obj", ".ply", ".glb"):
-        raise ValueError(f"{out}: the output must end in .obj, .ply or .glb")
-    face = load_mesh(input_path)
-    target: str | Mesh = topology
-    if topology not in TOPOLOGIES:
-        if not Path(topology).is_file():
-            raise ValueError(f"--topology must be template, input or a mesh file on the template surface; "
-                             f"{topology!r} is none of these")
-        target = load_mesh(topology)
-        if target.faces is None:
-            raise ValueError(f"{topology}: a desired topology must be a mesh with faces, not a point cloud")
-    psi = _parse_floats(expression, "--expression")
-    stylizer = Stylizer.default(DEFAULT_REFINE_STEPS if refine_steps is None else refine_steps, preset=preset)
-    if len(styles) > 1:
-        w = _parse_floats(weights, "--weights") if isinstance(weights, str) or weights is None else list(weights)
-        if w is None:
-            w = [1.0 / len(styles)] * len(styles)
-        style: Any = blend([stylizer.style(s) for s in styles], w)
-    else:
-        style = stylizer.style(styles[0])
-    load_time = time.perf_counter() - start
-    if align:
-        from lego.mage import align_to_template
-
-        fit = align_to_template(face.verts, stylizer.model)
-        if not fit.converged:
-            raise ValueError(f"{input_path}: could not align the input to the template ({fit.rms * 1000:.1f} mm "
-                             "RMS after ICP); is it a head?")
-        face = Mesh(fit.verts, face.faces)
-    result = stylizer.stylize(face, style, topology=target, expression=psi)
-    t0 = time.perf_counter()
-    save_mesh(out, result.verts, result.faces)
-    timings = {"load": load_time, **result.timings, "write": time.perf_counter() - t0}
-    return {"path": str(out), "vertices": int(len(result.verts)), "topology": result.topology,
-            "seconds": {k: round(v, 3) for k, v in timings.items()}}

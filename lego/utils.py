@@ -3,16 +3,28 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import random
 import shutil
 import tempfile
+import typing
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, TypeVar
 
 import numpy as np
 import torch
+
+__all__ = [
+    "T", "seed_everything", "warmup_cosine_lr", "step_generator", "apply_thread_setting", "resolve_device",
+    "TrainingInterrupted", "deferred_interrupts", "frozen", "on_device", "default_device", "data_dir",
+    "clean_stale_temporaries", "check_writable", "atomic_path", "SHIPPED_NOTE", "check_new_output",
+    "OUTPUT_MARKER", "check_output_dir", "atomic_dir", "read_format_file", "config_to_dict", "config_from_dict",
+]
+
+T = TypeVar("T")
 
 
 def seed_everything(seed: int = 0) -> torch.Generator:
@@ -377,3 +389,27 @@ def read_format_file(path: str | os.PathLike, file_format: str, what: str) -> di
     if not isinstance(payload, dict) or payload.get("format") != file_format:
         raise ValueError(f"{path} is not {what} (format {file_format!r} expected)")
     return payload
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """A config dataclass as plain data (nested configs as dicts): what a checkpoint stores."""
+    return dataclasses.asdict(config)
+
+
+def config_from_dict(cls: type[T], data: Mapping[str, Any]) -> T:
+    """Rebuild a config dataclass from :func:`config_to_dict`'s output; nested config fields are rebuilt
+    from their dicts, missing fields take their defaults, and an unknown field is a clear error."""
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no field {', '.join(map(repr, unknown))}")
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for name, value in data.items():
+        kind = hints.get(name)
+        if dataclasses.is_dataclass(kind) and isinstance(value, Mapping):
+            value = config_from_dict(kind, value)
+        elif isinstance(value, list) and typing.get_origin(kind) is tuple:
+            value = tuple(value)
+        values[name] = value
+    return cls(**values)

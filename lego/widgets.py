@@ -11,7 +11,13 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from lego.animate import open_jaw
+from lego.mesh import Mesh, load_mesh, save_mesh
 from lego.morphable import MorphableModel
+from lego.stylize import Stylizer, blend, displace_points, locate_points
+from lego.viz import render_mesh, render_points
+
+__all__ = ["morphable_face", "render_morphable", "morphable_panel", "StudioSession", "render_studio", "style_studio"]
 
 
 def morphable_face(
@@ -41,8 +47,6 @@ def morphable_face(
 def render_morphable(model: MorphableModel, shape: Sequence[float] = (), expression: Sequence[float] = (),
                      jaw: float = 0.0, neck_yaw: float = 0.0, *, azimuth: float = 20.0, size: int = 256) -> np.ndarray:
     """The picture a morphable-model panel shows: ``(size, size, 3)`` uint8."""
-    from lego.viz import render_mesh
-
     verts = morphable_face(model, shape, expression, jaw, neck_yaw)
     return render_mesh(verts, model.faces.numpy(), size=size, azimuth=azimuth)
 
@@ -114,8 +118,6 @@ class StudioSession:
 
     def random_face(self, seed: int) -> None:
         """A random identity with a neutral expression (seeded), in the template topology."""
-        from lego.mesh import Mesh
-
         model = self.stylizer.model
         beta, _ = model.sample_coefficients(1, generator=torch.Generator().manual_seed(int(seed)))
         with torch.no_grad():
@@ -123,8 +125,6 @@ class StudioSession:
 
     def style_for(self, weights: Sequence[float]):
         """The D_T of these weights over ``styles`` (normalized to sum 1; a single style as is)."""
-        from lego.stylize import blend
-
         w = np.clip(np.asarray(weights, dtype=np.float64), 0.0, None)
         if len(w) != len(self.styles) or not w.sum() > 0:
             raise ValueError(f"give {len(self.styles)} non-negative weights, not all zero; got {list(weights)}")
@@ -142,9 +142,6 @@ class StudioSession:
         ``expression``: the first psi coefficients (the rest zero; none given: neutral);
         ``jaw``: radians; ``topology``: ``"template"`` or ``"input"`` (the face's own vertices).
         """
-        from lego.animate import open_jaw
-        from lego.stylize import displace_points, locate_points
-
         if self.face is None:
             raise ValueError("no face yet: call random_face(seed) or set_face(mesh) first")
         if topology not in ("template", "input"):
@@ -168,8 +165,6 @@ def render_studio(session: StudioSession, weights: Sequence[float], expression: 
                   jaw: float = 0.0, topology: str = "template", *, azimuth: float = 25.0,
                   size: int = 256) -> np.ndarray:
     """The picture the studio shows: ``(size, size, 3)`` uint8 (a cloud is drawn as points)."""
-    from lego.viz import render_mesh, render_points
-
     verts, faces = session.update(weights, expression, jaw, topology)
     if faces is None:
         return render_points(verts, size=size, azimuth=azimuth, point_size=2)
@@ -190,8 +185,6 @@ def style_studio(stylizer=None, styles: Sequence[str] = ("goblin", "elf", "carto
 
     import ipywidgets as w
     from PIL import Image
-
-    from lego.stylize import Stylizer
 
     stylizer = stylizer or Stylizer.default()
     session = StudioSession(stylizer, styles)
@@ -229,8 +222,6 @@ def style_studio(stylizer=None, styles: Sequence[str] = ("goblin", "elf", "carto
         update()
 
     def on_load(_):
-        from lego.mesh import load_mesh
-
         try:
             session.set_face(load_mesh(path_box.value))
             status.value = f"loaded {path_box.value}"
@@ -240,8 +231,6 @@ def style_studio(stylizer=None, styles: Sequence[str] = ("goblin", "elf", "carto
         update()
 
     def on_export(_):
-        from lego.mesh import save_mesh
-
         verts, faces = session.update(*values())
         status.value = f"wrote {save_mesh(out_box.value, verts, faces)}"
 

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 import torch
 
+from lego.assets import load_model
 from lego.mesh import load_mesh, validate_mesh
 from lego.morphable import MorphableModel
-from lego.synthetic import load_tiny_head
 
 DATA_ATOL = 1e-6  # 1 micrometre: far below anything a test or a picture can see
 
@@ -58,7 +58,7 @@ def assert_same_data(regenerated: Path, shipped: Path, atol: float = DATA_ATOL) 
 @pytest.fixture(scope="session")
 def head() -> MorphableModel:
     """The embedded default model from ``data/synthetic/tiny_head.npz``."""
-    return load_tiny_head()
+    return load_model("tiny")
 
 
 @pytest.fixture(scope="session")
@@ -67,9 +67,10 @@ def named_style_choices(head: MorphableModel) -> dict:
     ``lego finetune --style NAME --preset auto`` chooses), computed once: each call tries 25 settings."""
     import torch
 
-    from lego.exemplar import load_exemplar, validation_exemplars
-    from lego.priors import choose_prior
+    from lego.assets import load_exemplar
+    from lego.exemplar import validation_exemplars
     from lego.styles import STYLES
+    from lego.transfers import choose_prior
 
     out = {}
     for style in sorted(STYLES):
@@ -82,10 +83,10 @@ def named_style_choices(head: MorphableModel) -> dict:
 @pytest.fixture(scope="session")
 def shipped_ds():
     """The shipped D_S (``data/synthetic/ds_tiny.pt``); tests that change weights load their own copy."""
+    from lego.assets import head_files
     from lego.checkpoints import load_network
-    from lego.utils import data_dir
 
-    return load_network(data_dir() / "ds_tiny.pt")[0]
+    return load_network(head_files("tiny").ds_path())[0]
 
 
 @pytest.fixture(scope="session")

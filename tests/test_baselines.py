@@ -6,21 +6,21 @@ import numpy as np
 import pytest
 import torch
 
-import lego.baselines
 import lego.metrics
-import lego.priors
-from lego.baselines import DeformationTransfer, DeformationTransferNetwork, ExemplarOffset
-from lego.exemplar import load_exemplar, second_exemplar, validation_exemplars
+import lego.transfers
+from lego.assets import load_exemplar
+from lego.exemplar import second_exemplar, validation_exemplars
 from lego.metrics import random_warp
-from lego.priors import (
+from lego.styles import STYLES, Anchors, apply_style, gaussian_bumps, radial_scaling
+from lego.transfers import (
+    CopyTransfer,
+    DeformationTransfer,
     HybridTransfer,
-    HybridTransferNetwork,
     LandmarkField,
-    LandmarkFieldNetwork,
+    TransferNetwork,
     choose_prior,
     settings_label,
 )
-from lego.styles import STYLES, Anchors, apply_style, gaussian_bumps, radial_scaling
 
 
 def rotation(axis_angle: np.ndarray) -> np.ndarray:
@@ -163,10 +163,9 @@ def test_bad_input_is_refused(head, pair):
 def test_network_baselines(head, shipped_ds, ds_faces):
     ds, (z, base) = shipped_ds, ds_faces
     ex = load_exemplar("elf")
-    assert lego.metrics.ExemplarOffset is lego.baselines.ExemplarOffset  # the old import still works
     with torch.no_grad():
-        copy = ExemplarOffset(ds, ex).deform_template(head, z)
-        dt = DeformationTransferNetwork(ds, ex, head.faces).deform_template(head, z)
+        copy = TransferNetwork(ds, CopyTransfer.of(ex)).deform_template(head, z)
+        dt = TransferNetwork(ds, DeformationTransfer.of(ex, head.faces)).deform_template(head, z)
     assert torch.allclose(copy, base + ex.target - ex.source)
     assert dt.shape == base.shape and dt.dtype == base.dtype and torch.isfinite(dt).all()
     expected = DeformationTransfer(ex.source, ex.target, head.faces).transfer(base)
@@ -178,11 +177,11 @@ def test_copy_refuses_a_pair_of_two_topologies(shipped_ds):
 
     ex = load_exemplar("elf")
     with pytest.raises(ValueError, match="one topology"):
-        ExemplarOffset(shipped_ds, SimpleNamespace(source=ex.source, target=ex.target[:-1]))
+        TransferNetwork(shipped_ds, CopyTransfer.of(SimpleNamespace(source=ex.source, target=ex.target[:-1])))
     bad = ex.target.clone()
     bad[3, 0] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
-        ExemplarOffset(shipped_ds, SimpleNamespace(source=ex.source, target=bad))
+        TransferNetwork(shipped_ds, CopyTransfer.of(SimpleNamespace(source=ex.source, target=bad)))
 
 
 # -- the landmark field ----------------------------------------------------------------------------
@@ -203,17 +202,17 @@ def test_a_finer_landmark_field_is_the_same_ridge_regression_solved_on_the_verti
     fine = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=3e-3)
     assert fine.weights.shape == (9 * 125 * 4, 3)
     np.testing.assert_allclose(source + fine.displacement(source), target, rtol=0, atol=1e-9)
-    landmarks, unit = lego.priors._landmarks(head, torch.as_tensor(source))
+    landmarks, unit = lego.transfers.field._landmarks(head, torch.as_tensor(source))
     design = fine._design(source, landmarks, unit)
     normal = design.T @ design + 3e-3 * len(source) * np.eye(design.shape[1])
     primal = np.linalg.solve(normal, design.T @ ((target - source) / unit))
     scale = np.abs(primal).max()
     np.testing.assert_allclose(fine.weights, primal, rtol=0, atol=1e-6 * scale)
-    with lego.priors._sharing_designs():  # as choose_prior builds them: the second reuses the first's design
+    with lego.transfers.field.sharing_designs():  # as choose_prior builds them: the second reuses the first's design
         first = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=3e-3)
         cached = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=3e-3)
         other = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=1e-2)
-    assert lego.priors._GRAM_CACHE is None  # nothing held once choose_prior is done
+    assert lego.transfers.field._GRAM_CACHE is None  # nothing held once choose_prior is done
     np.testing.assert_allclose(first.weights, fine.weights, rtol=0, atol=1e-9 * scale)
     assert np.array_equal(cached.weights, first.weights)  # exact by construction: the very same design and Gram
     alone = LandmarkField(head, source, target, grid=0.75, grid_points=5, ridge=1e-2)
@@ -273,7 +272,7 @@ def test_landmark_field_network_and_bad_input(head, pair, shipped_ds, ds_faces):
     ex = load_exemplar("goblin")
     z, base = ds_faces
     with torch.no_grad():
-        out = LandmarkFieldNetwork(shipped_ds, head, ex).deform_template(head, z)
+        out = TransferNetwork(shipped_ds, LandmarkField.of(head, ex)).deform_template(head, z)
     expected = base + LandmarkField(head, ex.source, ex.target).displacement(base)
     assert out.dtype == base.dtype and torch.allclose(out, expected)
     with pytest.raises(ValueError, match="template topology"):
@@ -338,7 +337,7 @@ def test_hybrid_network_and_bad_input(head, pair, shipped_ds, ds_faces):
     ex = load_exemplar("goblin")
     z, base = ds_faces
     with torch.no_grad():
-        out = HybridTransferNetwork(shipped_ds, head, ex).deform_template(head, z)
+        out = TransferNetwork(shipped_ds, HybridTransfer.of(head, ex)).deform_template(head, z)
     expected = HybridTransfer(head, ex.source, ex.target).transfer(base)
     assert out.dtype == base.dtype and torch.allclose(out, expected)
     assert torch.allclose(HybridTransfer(head, ex.source, ex.target).displacement(base), expected - base)
@@ -378,8 +377,8 @@ def test_validation_pairs_tell_the_priors_apart_and_choose_the_settings(head, na
     vertices (the copy wins)."""
     for style in STYLES:
         choice = named_style_choices[style]  # choose_prior(head, *_validation(head, style))
-        assert choice.preset == "hybrid" and choice.settings in lego.priors.HYBRID_SETTINGS, (style, choice)
-        assert set(choice.errors) == {"copy"} | {settings_label("hybrid", s) for s in lego.priors.HYBRID_SETTINGS}
+        assert choice.preset == "hybrid" and choice.settings in lego.transfers.HYBRID_SETTINGS, (style, choice)
+        assert set(choice.errors) == {"copy"} | {settings_label("hybrid", s) for s in lego.transfers.HYBRID_SETTINGS}
         assert choice.errors[choice.label] == min(choice.errors.values()) < choice.errors["copy"] < 0.3, choice
     choice = choose_prior(head, *_validation(head, "goblin", warp=random_warp(head, 0)))
     assert choice.preset == "copy" and choice.settings == {} and choice.label == "copy", choice

@@ -24,15 +24,23 @@ import pytest
 import torch
 
 import lego.checkpoints as checkpoints
-from lego.checkpoints import (check_state, expected_shapes, load_network, load_state, read_checkpoint, read_module,
-                              save_module, weights_id)
-from lego.encoders import OpenCLIPEncoder, TinyImageEncoder, load_tiny_encoder, tiny_encoder_path
-from lego.finetune import load_finetuned
+from lego.assets import head_files
+from lego.checkpoints import (
+    check_state,
+    expected_shapes,
+    load_dt,
+    load_network,
+    load_state,
+    read_checkpoint,
+    read_module,
+    save_module,
+    weights_id,
+)
+from lego.encoders import OpenCLIPEncoder, TinyImageEncoder, load_tiny_encoder
 from lego.nets import MAX_SIZE, NetConfig, SurfaceDeformationNetwork, count_parameters
-from lego.utils import data_dir
 
-DS = data_dir() / "ds_tiny.pt"
-DT = data_dir() / "styles" / "dt_ogre_tiny.pt"
+DS = head_files("tiny").ds_path()
+DT = head_files("tiny").dt_path("ogre", "tiny")
 
 
 @pytest.fixture(scope="module")
@@ -125,9 +133,9 @@ def test_delta_tensor_of_the_wrong_shape_is_refused(dt_payload, ds, tmp_path):
         p["state_dict"]["deform.hyper.0.2.bias"] = torch.zeros(7)
 
     path = crafted(tmp_path, dt_payload, edit)
-    refused(lambda: load_finetuned(path, ds), path, r"'deform\.hyper\.0\.2\.bias' has shape \(7,\).*implies \(256,\)")
+    refused(lambda: load_dt(path, ds), path, r"'deform\.hyper\.0\.2\.bias' has shape \(7,\).*implies \(256,\)")
     path = crafted(tmp_path, dt_payload, lambda p: p["state_dict"].update(extra_layer=torch.zeros(3)))
-    refused(lambda: load_finetuned(path, ds), path, "'extra_layer' is not part of the network")
+    refused(lambda: load_dt(path, ds), path, "'extra_layer' is not part of the network")
 
 
 # -- 2: missing and malformed fields ------------------------------------------------------------
@@ -284,13 +292,13 @@ def test_garbage_is_not_a_lego_checkpoint(tmp_path, content):
 
 def test_delta_d_t_without_its_d_s_says_how_to_load_it(ds, tmp_path):
     message = refused(lambda: load_network(DT), DT, "is a fine-tuned D_T stored as its difference from the D_S")
-    assert read_checkpoint(DT)["base_id"] in message and "load_finetuned" in message
+    assert read_checkpoint(DT)["base_id"] in message and "load_dt" in message
     assert "shipped D_S" in message  # the shipped D_T names the shipped D_S file it needs
     other = SurfaceDeformationNetwork(ds.cfg, ds.centre, float(ds.scale), seed=5)
     refused(lambda: load_network(DT, base=other), DT, "but the network given with it has id")
-    refused(lambda: load_finetuned(DT, other), DT, r"was fine-tuned from the D_S with id '\w+' \(that is the "
+    refused(lambda: load_dt(DT, other), DT, r"was fine-tuned from the D_S with id '\w+' \(that is the "
             r"shipped D_S.*not from the given D_S")
-    dt, _ = load_finetuned(DT, ds)  # and the right way still works
+    dt, _ = load_dt(DT, ds)  # and the right way still works
     assert dt.cfg == ds.cfg
 
 
@@ -357,7 +365,7 @@ def test_clip_good_weights_load_without_a_random_init_warning(tiny_clip, caplog)
 
 @pytest.fixture(scope="module")
 def enc_payload() -> dict[str, Any]:
-    return TinyImageEncoder.read(tiny_encoder_path())
+    return TinyImageEncoder.read(head_files("tiny").encoder_path)
 
 
 def _no_encoder(monkeypatch) -> None:
@@ -413,7 +421,7 @@ def test_malformed_tiny_encoder_file_gives_a_value_error_naming_file_and_field(e
 
 
 def test_networks_files_do_not_load_as_each_other(tmp_path):
-    enc = tiny_encoder_path()
+    enc = head_files("tiny").encoder_path
     refused(lambda: load_network(enc), enc, r"is a tiny image encoder \(load it with "
             r"lego\.encoders\.TinyImageEncoder\.load\), not a lego checkpoint")
     refused(lambda: read_checkpoint(enc), enc, "is a tiny image encoder")

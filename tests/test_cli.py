@@ -8,16 +8,17 @@ import pytest
 import torch
 from conftest import assert_same_data
 
+from lego.assets import head_files, load_ds
 from lego.cli import main
-from lego.synthetic import tiny_head_path
+from lego.mage import load_mage
 
 
 def test_build_data_reproduces_the_shipped_file(tmp_path, capsys):
     # To DATA_ATOL, not bit for bit: another CPU rounds the last bits differently.
     assert main(["build-data", "--out", str(tmp_path)]) == 0
-    assert_same_data(tmp_path / "tiny_head.npz", tiny_head_path())
+    assert_same_data(tmp_path / "tiny_head.npz", head_files("tiny").model_path)
     assert "tiny_head.npz" in capsys.readouterr().out
-    shipped = tiny_head_path().parent / "exemplars"
+    shipped = head_files("tiny").model_path.parent / "exemplars"
     names = sorted(p.name for p in (tmp_path / "exemplars").iterdir())
     assert names == sorted(p.name for p in shipped.iterdir()) and "identity.obj" in names and len(names) == 11
     for name in names:
@@ -83,54 +84,47 @@ def test_pretrain_command_writes_a_loadable_checkpoint(tmp_path, capsys):
     assert "steps" in capsys.readouterr().err and not (tmp_path / "bad.pt").exists()
 
 
-def test_finetune_command_copy_preset_takes_steps_as_its_warm_start(tmp_path, capsys):
-    from lego.checkpoints import read_checkpoint
-
-    out = tmp_path / "dt_copy.pt"
-    assert main(["finetune", "--style", "goblin", "--preset", "copy", "--steps", "5", "--out", str(out)]) == 0
-    assert "ground truth" in capsys.readouterr().out
-    extra = read_checkpoint(out)["extra"]
-    assert extra["finetune_config"]["init_steps"] == 5 and extra["finetune_config"]["steps"] == 0
-    assert len(extra["history"]["warm_start"]) == 5
-
-
-@pytest.mark.parametrize("preset", ["field", "hybrid"])
-def test_finetune_command_field_and_hybrid_presets(tmp_path, capsys, preset):
+@pytest.mark.parametrize("preset", ["copy", "hybrid"])
+def test_finetune_command_fits_to_a_transfer_for_steps(tmp_path, capsys, preset):
     from lego.checkpoints import read_checkpoint
 
     out = tmp_path / f"dt_{preset}.pt"
     assert main(["finetune", "--style", "elf", "--preset", preset, "--steps", "3", "--out", str(out)]) == 0
     assert "ground truth" in capsys.readouterr().out
     extra = read_checkpoint(out)["extra"]
-    assert extra["finetune_config"]["init"] == preset and len(extra["history"]["warm_start"]) == 3
+    assert (extra["method"], extra["recipe"]) == ("distill", preset)
+    assert extra["distill_config"]["transfer"] == preset and extra["distill_config"]["steps"] == 3
+    assert len(extra["history"]["loss"]) == 3
+    with pytest.raises(SystemExit):  # argparse: the field preset was dropped (the hybrid and auto beat it)
+        main(["finetune", "--style", "elf", "--preset", "field", "--out", str(tmp_path / "f.pt")])
+    assert "invalid choice: 'field'" in capsys.readouterr().err
 
 
 def test_finetune_command_auto_preset_lets_a_second_pair_choose(tmp_path, capsys):
+    from lego.assets import load_model
     from lego.checkpoints import read_checkpoint
     from lego.exemplar import make_exemplar, second_exemplar
     from lego.mesh import save_mesh
-    from lego.synthetic import load_tiny_head
 
     out = tmp_path / "dt_auto.pt"
     assert main(["finetune", "--style", "ogre", "--preset", "auto", "--steps", "2", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "--preset auto chose hybrid grid=" in printed and "ground truth" in printed
-    config = read_checkpoint(out)["extra"]["finetune_config"]
-    head = load_tiny_head()
+    config = read_checkpoint(out)["extra"]["distill_config"]
+    head = load_model("tiny")
     # The field settings written are the ones the style's three validation pairs choose.
     from lego.exemplar import validation_exemplars
-    from lego.finetune import FinetuneConfig
-    from lego.priors import choose_prior
+    from lego.transfers import FieldSettings, choose_prior
 
     validation = validation_exemplars(head, "ogre")
     first = make_exemplar(head, "ogre")
     choice = choose_prior(head, first.source, first.target, torch.stack([v.source for v in validation]),
                           torch.stack([v.target for v in validation]))
-    assert config["init"] == "hybrid" and f"chose {choice.label}:" in printed
-    defaults = FinetuneConfig().field_settings  # the settings a choice leaves out keep their defaults
-    assert {k: config[f"field_{k}"] for k in defaults} == {**defaults, **choice.settings}
-    # auto's own warm start (AUTO_WARM_START): a pool of the model's faces; --steps still sets its length.
-    assert (config["init_faces"], config["init_pool"], config["init_steps"]) == ("model", 3000, 2)
+    assert config["transfer"] == "hybrid" and f"chose {choice.label}:" in printed
+    # the settings a choice leaves out keep their defaults
+    assert config["field"] == {**FieldSettings().kwargs(), **choice.settings}
+    # auto's own fit: a pool of the model's faces; --steps still sets its length.
+    assert (config["faces"], config["pool"], config["steps"]) == ("model", 3000, 2)
     faces = head.faces.numpy()
     for name, ex in (("me", make_exemplar(head, "ogre")), ("other", second_exemplar(head, "ogre"))):
         save_mesh(tmp_path / f"{name}.obj", ex.source.numpy(), faces)
@@ -153,15 +147,15 @@ def test_finetune_command_auto_preset_lets_a_second_pair_choose(tmp_path, capsys
 
 
 def test_finetune_command(tmp_path, capsys):
+    from lego.assets import load_model
     from lego.exemplar import make_exemplar
     from lego.mesh import save_mesh
-    from lego.synthetic import load_tiny_head
 
     out = tmp_path / "dt.pt"
     assert main(["finetune", "--style", "ogre", "--steps", "2", "--image-size", "48", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert out.exists() and "ground truth" in printed and "untouched D_S" in printed
-    head = load_tiny_head()
+    head = load_model("tiny")
     ex = make_exemplar(head, "elf")
     save_mesh(tmp_path / "a.obj", ex.source.numpy(), head.faces.numpy())
     save_mesh(tmp_path / "b.obj", ex.target.numpy()[:100], None)
@@ -174,14 +168,12 @@ def test_finetune_command(tmp_path, capsys):
 
 
 def test_finetune_command_on_a_user_pair_writes_into_the_working_folder(tmp_path, capsys, monkeypatch):
-    from lego.checkpoints import load_network
+    from lego.assets import head_files, load_model
+    from lego.checkpoints import load_dt, load_network
     from lego.exemplar import make_exemplar
-    from lego.finetune import load_finetuned
     from lego.mesh import save_mesh
-    from lego.synthetic import load_tiny_head
-    from lego.utils import data_dir
 
-    head = load_tiny_head()
+    head = load_model("tiny")
     ex = make_exemplar(head, "ogre")
     save_mesh(tmp_path / "me.obj", ex.source.numpy(), head.faces.numpy())
     save_mesh(tmp_path / "me_ogre.obj", ex.target.numpy(), head.faces.numpy())
@@ -190,7 +182,7 @@ def test_finetune_command_on_a_user_pair_writes_into_the_working_folder(tmp_path
     printed = capsys.readouterr().out
     # No procedural ground truth for a user's pair: only where the checkpoint went.
     assert "dt_me_ogre_tiny.pt" in printed and "ground truth" not in printed
-    _, payload = load_finetuned(tmp_path / "dt_me_ogre_tiny.pt", load_network(data_dir() / "ds_tiny.pt")[0])
+    _, payload = load_dt(tmp_path / "dt_me_ogre_tiny.pt", load_network(head_files("tiny").ds_path())[0])
     assert payload["extra"]["style"] == "me_ogre" and payload["extra"]["z_ref"].shape[0] == 1
 
 
@@ -213,9 +205,7 @@ def test_train_mage_command_writes_a_loadable_mage(tmp_path, capsys):
     out = tmp_path / "mage.pt"
     assert main(["train-mage", "--steps", "2", "--warm-start", "40", "--out", str(out)]) == 0
     assert "held-out L_enc" in capsys.readouterr().out
-    from lego.mage import load_mage
-
-    mage = load_mage(out)
+    mage = load_mage(out, ds=load_ds())
     assert mage.extra["train_config"]["steps"] == 2 and len(mage.extra["history"]["loss"]) == 2
     # An existing output is kept unless --force; a bad count is refused before any work.
     assert main(["train-mage", "--steps", "2", "--out", str(out)]) == 2

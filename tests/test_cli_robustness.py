@@ -18,11 +18,12 @@ from pathlib import Path
 import pytest
 import torch
 
+from lego.assets import head_files
 from lego.cli import main
 from lego.demo import DEMO_OWNER
 from lego.exemplar import make_exemplar
 from lego.mesh import save_mesh
-from lego.utils import OUTPUT_MARKER, atomic_dir, atomic_path, check_output_dir, data_dir
+from lego.utils import OUTPUT_MARKER, atomic_dir, atomic_path, check_output_dir
 
 
 def _digest(path: Path) -> str:
@@ -124,7 +125,7 @@ def test_concurrent_commits_into_one_folder_both_succeed_and_leave_nothing(tmp_p
 
 
 def test_pretrain_without_out_keeps_the_shipped_ds(capsys):
-    shipped = data_dir() / "ds_tiny.pt"
+    shipped = head_files("tiny").ds_path()
     before = _digest(shipped)
     assert main(["pretrain", "--steps", "2"]) == 2
     err = capsys.readouterr().err
@@ -298,7 +299,7 @@ def test_resume_refuses_a_file_without_pretraining_state(tmp_path, capsys):
     import shutil
 
     copy = tmp_path / "dt.pt"
-    shutil.copy(data_dir() / "styles" / "dt_elf_tiny.pt", copy)
+    shutil.copy(head_files("tiny").dt_path("elf", "tiny"), copy)
     before = _digest(copy)
     assert main(["pretrain", "--steps", "2", "--resume", "--out", str(copy)]) == 2
     assert "no pretraining state" in capsys.readouterr().err and _digest(copy) == before

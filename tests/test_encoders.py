@@ -12,6 +12,7 @@ import pytest
 import torch
 from conftest import TINY_CLIP  # the tiny open_clip config the fixtures register
 
+from lego.assets import head_files, load_encoder
 from lego.encoders import (
     EncoderModule,
     ImageEncoder,
@@ -19,17 +20,16 @@ from lego.encoders import (
     TinyEncoderArch,
     TinyEncoderConfig,
     TinyImageEncoder,
-    WarpConfig,
     check_images,
     load_tiny_encoder,
-    random_style_warp,
     resize_images,
     sample_meshes,
-    separation_report,
-    tiny_encoder_path,
     train_tiny_encoder,
     view_info_nce,
 )
+from lego.encoders.train import BankConfig
+from lego.scores import separation_report
+from lego.styles import WarpConfig, random_style_warp
 
 SMALL = TinyEncoderArch(channels=(8, 16, 16), groups=4, dim=16, image_size=32)
 
@@ -260,15 +260,15 @@ def test_train_config_round_trip_and_validation() -> None:
     cfg = TinyEncoderConfig.preset("tiny")
     assert cfg == TinyEncoderConfig()
     assert TinyEncoderConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
-    assert WarpConfig.from_dict(cfg.warp.to_dict()) == cfg.warp
+    assert WarpConfig.from_dict(cfg.bank.warp.to_dict()) == cfg.bank.warp
     with pytest.raises(ValueError):
-        TinyEncoderConfig(batch_identities=1, warps=0)
+        TinyEncoderConfig(batch_identities=1, bank=BankConfig(warps=0))
     with pytest.raises(ValueError, match="gain"):
         WarpConfig(gain=(-1.5, 0.5))
     with pytest.raises(ValueError, match="radius"):
         WarpConfig(radius=(0.0, 0.01))
-    with pytest.raises(ValueError, match="bank_jitters"):
-        TinyEncoderConfig(bank_jitters=1)
+    with pytest.raises(ValueError, match="jitters"):
+        BankConfig(jitters=1)
     with pytest.raises(ValueError, match="unknown preset"):
         TinyEncoderConfig.preset("huge")
 
@@ -280,9 +280,9 @@ def test_train_config_round_trip_and_validation() -> None:
 def shipped_report(head) -> dict[str, float]:
     from lego.render import HierarchicalRig
 
-    if not tiny_encoder_path().is_file():
-        pytest.fail(f"{tiny_encoder_path()} is missing: run `lego train-encoder` (it ships with the repo)")
-    enc = load_tiny_encoder()
+    if not head_files("tiny").encoder_path.is_file():
+        pytest.fail(f"{head_files('tiny').encoder_path} is missing: run `lego train-encoder` (it ships with the repo)")
+    enc = load_encoder()
     rig = HierarchicalRig.default(head, image_size=enc.arch.image_size)
     # Faces, warps and jitters drawn from seeds the training never used.
     return separation_report(enc, head, rig, identities=6, seed=2024,
@@ -290,9 +290,9 @@ def shipped_report(head) -> dict[str, float]:
 
 
 def test_shipped_encoder_loads_small_and_frozen() -> None:
-    enc = load_tiny_encoder()
+    enc = load_encoder()
     assert enc.frozen and not enc.training and enc.dim == 128
-    assert tiny_encoder_path().stat().st_size < 5 * 2**20
+    assert head_files("tiny").encoder_path.stat().st_size < 5 * 2**20
     assert enc.encode(_images(2, 128, 128)).shape == (2, 128)
     assert enc.extra["train_config"] == TinyEncoderConfig.preset("tiny").to_dict()
 
@@ -300,7 +300,7 @@ def test_shipped_encoder_loads_small_and_frozen() -> None:
 def test_shipped_encoder_backpropagates_through_the_rig_into_vertices(head) -> None:
     from lego.render import HierarchicalRig
 
-    enc = load_tiny_encoder()
+    enc = load_encoder()
     rig = HierarchicalRig.default(head, image_size=enc.arch.image_size)
     verts = head.v_template[None].clone().requires_grad_()
     images = rig.render(verts, head.faces, generator=torch.Generator().manual_seed(0))  # (1, V, H, W, 3)

@@ -18,9 +18,10 @@ import scipy.sparse as sp
 import torch
 from test_flame_pickle import N_DIRS, N_JOINTS, N_VERTS, ROOT_U32, _with_chumpy, chumpy_dumps
 
+from lego.assets import load_model
 from lego.cli import main
 from lego.mesh import save_mesh
-from lego.morphable import REQUIRED_REGIONS, MorphableModel, flame_regions, load_model
+from lego.morphable import REQUIRED_REGIONS, MorphableModel, flame_regions
 from lego.remesh import crop, loop_subdivide
 
 
@@ -96,23 +97,23 @@ def test_a_flame_user_pretrains_and_finetunes_from_the_command_line(flame_pkl, t
     assert main(args + ["--ds", str(ds_path)]) == 0
     out = capsys.readouterr().out
     assert "dt_me_nose_paper.pt" in out and "ground truth" not in out
-    from lego.finetune import load_finetuned
+    from lego.checkpoints import load_dt
 
-    dt, payload = load_finetuned(tmp_path / "dt_me_nose_paper.pt", ds)
+    dt, payload = load_dt(tmp_path / "dt_me_nose_paper.pt", ds)
     assert payload["extra"]["finetune_config"]["train"] == "hyper"
     with torch.no_grad():
         assert dt.deform_template(flame, payload["extra"]["z_ref"]).shape == (1, N_VERTS, 3)
     assert main(["finetune", "--model", str(flame_pkl), "--style", "elf", "--ds", str(ds_path)]) == 2
     assert "--exemplar" in capsys.readouterr().err
-    # The field preset measures the landmarks of lego.styles.Anchors (it raised KeyError 'nose_tip' on FLAME).
-    assert main(["finetune", "--model", str(flame_pkl), "--exemplar", "me.obj", "me_nose.obj", "--preset", "field",
+    # The hybrid's field measures the landmarks of lego.styles.Anchors (it raised KeyError 'nose_tip' on FLAME).
+    assert main(["finetune", "--model", str(flame_pkl), "--exemplar", "me.obj", "me_nose.obj", "--preset", "hybrid",
                  "--steps", "2", "--ds", str(ds_path)]) == 0
-    assert "dt_me_nose_field.pt" in capsys.readouterr().out and (tmp_path / "dt_me_nose_field.pt").is_file()
+    assert "dt_me_nose_hybrid.pt" in capsys.readouterr().out and (tmp_path / "dt_me_nose_hybrid.pt").is_file()
 
 
 def test_a_flame_model_has_the_landmarks_of_the_named_styles_and_the_field(flame_pkl):
-    from lego.priors import HybridTransfer, LandmarkField
     from lego.styles import Anchors
+    from lego.transfers import HybridTransfer, LandmarkField
 
     flame = load_model(flame_pkl)
     v = flame.v_template.numpy()

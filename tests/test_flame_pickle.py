@@ -28,15 +28,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from lego.flame_pickle import (
-    REQUIRED_KEYS,
-    ChumpyStandIn,
-    RefusedClassError,
-    RestrictedUnpickler,
-    check_flame_layout,
-    flame_arrays,
-    read_flame_pickle,
-)
+from lego.flame_layout import REQUIRED_KEYS, check_flame_layout, flame_arrays
+from lego.flame_pickle import ChumpyStandIn, RefusedClassError, RestrictedUnpickler, read_flame_pickle
 
 N_VERTS, N_FACES, N_JOINTS, N_DIRS = 5023, 9976, 5, 400
 ROOT_U32 = 4294967295

@@ -7,19 +7,20 @@ import copy
 import pytest
 import torch
 
+from lego.assets import head_files
 from lego.checkpoints import load_network
 from lego.encoders import TinyImageEncoder
 from lego.exemplar import make_exemplar
-from lego.losses import LossWeights, compute_losses, style_loss
+from lego.finetune import compute_losses
+from lego.losses import LossWeights, style_loss
 from lego.render import HierarchicalRig
-from lego.utils import data_dir
 
 NAMES = ("vert", "clip", "within", "across", "style")
 
 
 @pytest.fixture(scope="module")
 def setup(head):
-    ds, _ = load_network(data_dir() / "ds_tiny.pt")
+    ds, _ = load_network(head_files("tiny").ds_path())
     rig = HierarchicalRig.default(head, image_size=48, jitter=None)
     encoder = TinyImageEncoder(seed=0).eval()
     ex = make_exemplar(head, "goblin")

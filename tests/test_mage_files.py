@@ -8,14 +8,9 @@ import torch
 from scipy.spatial.transform import Rotation
 
 import lego.checkpoints
-import lego.utils
-from lego.mage import (
-    DiffusionNetConfig,
-    align_to_template,
-    load_mage,
-    refine_latent,
-    save_mage,
-)
+from lego.assets import head_files
+from lego.assets import load_mage as load_shipped_mage
+from lego.mage import DiffusionNetConfig, align_to_template, load_mage, refine_latent, save_mage
 from lego.mage.model import MAGE, MAGEConfig
 from lego.mage.quality import INPUT_KINDS, evaluation_inputs
 from lego.mage.train import MAGETrainConfig, topology_pool, warm_start_projection
@@ -57,7 +52,7 @@ def test_shipped_mage_loads_and_encodes(setup):
     from lego.metrics import held_out_coefficients
 
     model, ds = setup
-    mage = load_mage()
+    mage = load_shipped_mage()
     shape, expression = held_out_coefficients(model, 4, expression_std=0.5)
     ratios = []
     for b in range(4):
@@ -77,15 +72,15 @@ def test_load_refuses_another_ds_and_other_files(setup, tmp_path):
     model, ds = setup
     mage = MAGE.for_network(ds, model, SMALL)
     path = save_mage(tmp_path / "m.pt", mage, ds)
-    other = lego.checkpoints.load_network(lego.utils.data_dir() / "ds_tiny.pt")[0]
+    other = lego.checkpoints.load_network(head_files("tiny").ds_path())[0]
     with torch.no_grad():
         next(other.parameters()).add_(1e-3)
     with pytest.raises(ValueError, match="encodes for the D_S"):
         load_mage(path, ds=other)
     with pytest.raises(ValueError, match="not a MAGE file"):
-        load_mage(lego.utils.data_dir() / "ds_tiny.pt")
+        load_mage(head_files("tiny").ds_path(), ds=other)
     with pytest.raises(FileNotFoundError, match="train-mage"):
-        load_mage(tmp_path / "missing.pt")
+        load_mage(tmp_path / "missing.pt", ds=other)
 
 
 def test_load_refuses_forged_config_before_allocating(setup, tmp_path):
@@ -178,7 +173,7 @@ def test_refine_latent_rejects_bad_input(setup, face):
 
 def test_warm_start_beats_the_mean(setup):
     model, ds = setup
-    cfg = MAGETrainConfig.tiny(kinds=("original", "decimated"), pool_per_kind=1, warm_start=80, ridge=1e-2)
+    cfg = MAGETrainConfig.tiny(pool=dict(kinds=("original", "decimated"), per_kind=1), warm_start=80, ridge=1e-2)
     mage = MAGE.for_network(ds, model, SMALL)
     pool = topology_pool(model, cfg)
     fit = warm_start_projection(mage, ds, model, pool, cfg)

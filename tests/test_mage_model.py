@@ -82,8 +82,8 @@ def test_short_training_lowers_l_enc(setup):
     model, ds = setup
     torch.manual_seed(0)
     # Small decimations only, so that a few steps take seconds.
-    cfg = MAGETrainConfig.tiny(steps=10, batch=1, lr=3e-3, kinds=("decimated",), pool_per_kind=2,
-                               decimate_range=(0.08, 0.1), bank_faces=2, warm_start=60, ridge=1e-2)
+    cfg = MAGETrainConfig.tiny(steps=10, batch=1, lr=3e-3, pool=dict(kinds=("decimated",), per_kind=2,
+                               decimate_range=(0.08, 0.1)), bank_faces=2, warm_start=60, ridge=1e-2)
     pool = topology_pool(model, cfg)
     assert {t.kind for t in pool} == {"decimated"}
     mage = MAGE.for_network(ds, model, SMALL)
@@ -98,8 +98,8 @@ def test_short_training_lowers_l_enc(setup):
 
 def test_gradient_steps_move_the_branches(setup):
     model, ds = setup
-    cfg = MAGETrainConfig.tiny(steps=3, batch=1, kinds=("decimated",), pool_per_kind=1,
-                               decimate_range=(0.08, 0.1), bank_faces=1, warm_start=0)
+    cfg = MAGETrainConfig.tiny(steps=3, batch=1, pool=dict(kinds=("decimated",), per_kind=1,
+                               decimate_range=(0.08, 0.1)), bank_faces=1, warm_start=0)
     mage = MAGE.for_network(ds, model, SMALL)
     torch.nn.init.normal_(mage.mapper[-1].weight, std=0.1)  # let gradients reach the DiffusionNets
     before = {k: v.clone() for k, v in mage.id_net.state_dict().items()}

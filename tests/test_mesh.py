@@ -8,8 +8,9 @@ import torch
 import trimesh
 
 from lego import mesh as M
+from lego import remesh as R
+from lego import sampling as S
 from lego.sampling import SurfaceSamples
-
 
 # -- real meshes ------------------------------------------------------------
 
@@ -271,10 +272,10 @@ def test_loop_counts_closed(sphere):
     v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
     for _ in range(2):
         n_edges = len(_tm(v, f).edges_unique)
-        v2, f2 = M.loop_subdivide(v, f, levels=1)
+        v2, f2 = R.loop_subdivide(v, f, levels=1)
         assert len(v2) == len(v) + n_edges and len(f2) == 4 * len(f)
         v, f = v2, f2
-    v3, f3 = M.loop_subdivide(sphere.vertices, sphere.faces, levels=2)
+    v3, f3 = R.loop_subdivide(sphere.vertices, sphere.faces, levels=2)
     assert v3.shape == v.shape and len(f3) == 16 * len(sphere.faces)
     assert _tm(v3, f3).is_watertight
 
@@ -283,16 +284,16 @@ def test_loop_counts_open(surface):
     v, f = surface
     assert not _tm(v, f).is_watertight  # the boundary case is what we want to exercise
     n_edges = len(_tm(v, f).edges_unique)
-    v1, f1 = M.loop_subdivide(v, f, levels=1)
+    v1, f1 = R.loop_subdivide(v, f, levels=1)
     assert len(v1) == len(v) + n_edges and len(f1) == 4 * len(f)
-    assert M.loop_subdivide(v, f, levels=0)[0].shape == v.shape
+    assert R.loop_subdivide(v, f, levels=0)[0].shape == v.shape
 
 
 def test_decimate_face_count(sphere, surface):
     big = trimesh.creation.icosphere(subdivisions=4)
     for v, f in [(big.vertices, big.faces), surface]:
         target = len(f) // 5
-        v2, f2 = M.decimate(v, f, face_count=target)
+        v2, f2 = R.decimate(v, f, face_count=target)
         assert abs(len(f2) - target) <= 0.1 * target
         M.validate_mesh(v2, f2, require_faces=True)
         assert len(np.unique(f2)) == len(v2)  # no unreferenced vertices
@@ -302,7 +303,7 @@ def test_decimate_vertex_count(surface):
     big = trimesh.creation.icosphere(subdivisions=4)
     for v, f in [(big.vertices, big.faces), surface]:
         for target in (len(v) // 4, len(v) // 10):
-            v2, _ = M.decimate(v, f, vertex_count=target)
+            v2, _ = R.decimate(v, f, vertex_count=target)
             assert abs(len(v2) - target) <= 0.1 * target, (len(v), target, len(v2))
 
 
@@ -311,13 +312,13 @@ def test_decimate_bad_targets(sphere):
     for kwargs in ({"face_count": len(f)}, {"face_count": 3}, {"vertex_count": len(v)}, {"vertex_count": 2}, {},
                    {"face_count": 10, "vertex_count": 10}):
         with pytest.raises(ValueError, match="decimate"):
-            M.decimate(v, f, **kwargs)
+            R.decimate(v, f, **kwargs)
 
 
 def test_crop(sphere):
     v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
     mask = v[:, 2] > 0.2
-    v2, f2, kept = M.crop(v, f, mask)
+    v2, f2, kept = R.crop(v, f, mask)
     assert np.array_equal(v2, v[kept]) and mask[kept].all()
     assert np.array_equal(kept, np.sort(kept))  # relative order kept
     M.validate_mesh(v2, f2, require_faces=True)
@@ -326,20 +327,20 @@ def test_crop(sphere):
     original = {tuple(t) for t in f[mask[f].all(axis=1)]}
     assert {tuple(t) for t in kept[f2]} == original
     # An index array means the same as the mask.
-    assert np.array_equal(M.crop(v, f, np.flatnonzero(mask))[1], f2)
-    v3, f3, kept3 = M.crop_sphere(v, f, center=[0, 0, 1], radius=0.8)
+    assert np.array_equal(R.crop(v, f, np.flatnonzero(mask))[1], f2)
+    v3, f3, kept3 = R.crop_sphere(v, f, center=[0, 0, 1], radius=0.8)
     assert (np.linalg.norm(v3 - [0, 0, 1], axis=1) <= 0.8).all() and len(f3) > 0
 
 
 def test_sample_point_cloud(surface):
     v, f = surface
-    p, fid, bary = M.sample_point_cloud(v, f, 500, seed=3)
+    p, fid, bary = S.sample_point_cloud(v, f, 500, seed=3)
     assert p.shape == (500, 3) and fid.shape == (500,) and bary.shape == (500, 3)
     np.testing.assert_allclose(p, np.einsum("pk,pkd->pd", bary, v[f[fid]]), atol=1e-12)
-    p2, fid2, _ = M.sample_point_cloud(v, f, 500, seed=3)
+    p2, fid2, _ = S.sample_point_cloud(v, f, 500, seed=3)
     assert np.array_equal(p, p2) and np.array_equal(fid, fid2)
-    assert not np.array_equal(M.sample_point_cloud(v, f, 500, seed=4)[1], fid)
-    assert M.closest_point(v, f, p)[3].max() < 1e-9 * _diag(v)
+    assert not np.array_equal(S.sample_point_cloud(v, f, 500, seed=4)[1], fid)
+    assert R.closest_point(v, f, p)[3].max() < 1e-9 * _diag(v)
 
 
 # -- proximity --------------------------------------------------------------
@@ -351,7 +352,7 @@ def test_closest_point(sphere):
     dirs = rng.standard_normal((300, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     pts = dirs * rng.uniform(0.3, 2.0, (300, 1))
-    closest, fid, bary, dist = M.closest_point(v, f, pts)
+    closest, fid, bary, dist = R.closest_point(v, f, pts)
     ref, ref_dist, _ = trimesh.proximity.closest_point(_tm(v, f), pts)
     np.testing.assert_allclose(closest, ref, atol=1e-9)
     np.testing.assert_allclose(dist, ref_dist, atol=1e-9)
@@ -360,7 +361,7 @@ def test_closest_point(sphere):
     np.testing.assert_allclose(closest, np.einsum("pk,pkd->pd", bary, v[f[fid]]), atol=1e-12)
     # A surface point is its own closest point.
     on = v[f[:50]].mean(axis=1)
-    _, fid_on, _, d_on = M.closest_point(v, f, on)
+    _, fid_on, _, d_on = R.closest_point(v, f, on)
     assert d_on.max() < 1e-12 and np.array_equal(fid_on, np.arange(50))
 
 
@@ -394,22 +395,22 @@ def test_one_ring_closest_point_agrees_with_the_exact_one(surface):
 
 def test_project_to_surface_round_trip(surface):
     v, f = surface
-    p, _, _ = M.sample_point_cloud(v, f, 300, seed=0)
-    fid, bary = M.project_to_surface(v, f, p)
+    p, _, _ = S.sample_point_cloud(v, f, 300, seed=0)
+    fid, bary = R.project_to_surface(v, f, p)
     back = SurfaceSamples(torch.tensor(fid), torch.tensor(bary)).evaluate(torch.tensor(v), torch.tensor(f))
     np.testing.assert_allclose(back.numpy(), p, atol=1e-6 * _diag(v))
 
 
-@pytest.mark.parametrize("kind", M.REMESH_KINDS)
+@pytest.mark.parametrize("kind", R.REMESH_KINDS)
 def test_remesh_template_on_surface(surface, kind):
     v, f = surface
-    nv, nf, fid, bary = M.remesh_template(v, f, kind)
+    nv, nf, fid, bary = R.remesh_template(v, f, kind)
     M.validate_mesh(nv, nf, require_faces=True)
     assert fid.shape == (len(nv),) and bary.shape == (len(nv), 3)
     assert (bary >= 0).all()
     np.testing.assert_allclose(bary.sum(1), 1.0)
     # On the original surface...
-    assert M.closest_point(v, f, nv)[3].max() < 1e-6 * _diag(v)
+    assert R.closest_point(v, f, nv)[3].max() < 1e-6 * _diag(v)
     # ...and exactly what evaluating (face_id, bary) on the template gives.
     ev = SurfaceSamples(torch.tensor(fid), torch.tensor(bary)).evaluate(torch.tensor(v), torch.tensor(f))
     np.testing.assert_allclose(nv, ev.numpy(), atol=1e-6 * _diag(v))
@@ -431,4 +432,4 @@ def test_remesh_template_on_surface(surface, kind):
 
 def test_remesh_template_unknown_kind(surface):
     with pytest.raises(ValueError, match="original, loop1, loop2, simplified"):
-        M.remesh_template(*surface, "loop3")
+        R.remesh_template(*surface, "loop3")

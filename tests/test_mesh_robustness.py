@@ -8,7 +8,9 @@ import torch
 import trimesh
 
 from lego import mesh as M
+from lego import remesh as R
 from lego import remesh as RM
+from lego import sampling as S
 
 # -- fixtures ---------------------------------------------------------------
 
@@ -54,13 +56,13 @@ def test_validate_require_surface_is_scale_invariant(surface):
 @pytest.mark.parametrize(
     "call",
     [
-        lambda v, f: M.loop_subdivide(v, f, levels=1),
-        lambda v, f: M.decimate(v, f, face_count=len(f) // 2),
-        lambda v, f: M.remesh_template(v, f, "loop1"),
-        lambda v, f: M.remesh_template(v, f, "simplified"),
-        lambda v, f: M.closest_point(v, f, np.ones((5, 3))),
-        lambda v, f: M.project_to_surface(v, f, np.ones((5, 3))),
-        lambda v, f: M.sample_point_cloud(v, f, 10),
+        lambda v, f: R.loop_subdivide(v, f, levels=1),
+        lambda v, f: R.decimate(v, f, face_count=len(f) // 2),
+        lambda v, f: R.remesh_template(v, f, "loop1"),
+        lambda v, f: R.remesh_template(v, f, "simplified"),
+        lambda v, f: R.closest_point(v, f, np.ones((5, 3))),
+        lambda v, f: R.project_to_surface(v, f, np.ones((5, 3))),
+        lambda v, f: S.sample_point_cloud(v, f, 10),
     ],
     ids=["loop_subdivide", "decimate", "remesh_loop1", "remesh_simplified", "closest_point",
          "project_to_surface", "sample_point_cloud"],
@@ -75,34 +77,34 @@ def test_surface_functions_refuse_all_zero_mesh(surface, call):
 def test_crop_keeps_working_on_a_degenerate_mesh(surface):
     # crop only indexes, so a collapsed mesh is no danger there.
     v, f = surface
-    v2, f2, kept = M.crop(np.zeros_like(v), f, np.ones(len(v), bool))
+    v2, f2, kept = R.crop(np.zeros_like(v), f, np.ones(len(v), bool))
     assert len(f2) == len(f) and not v2.any() and np.array_equal(kept, np.arange(len(v)))
 
 
 def test_loop_subdivide_size_guard(surface, monkeypatch):
     v, f = surface
-    v2, f2 = M.loop_subdivide(v, f, levels=2)
+    v2, f2 = R.loop_subdivide(v, f, levels=2)
     assert len(f2) == 16 * len(f)
     # The estimate is exact: a limit one below the real output refuses, the real output passes.
     monkeypatch.setattr(RM, "MAX_SUBDIVIDED_VERTS", len(v2))
-    assert M.loop_subdivide(v, f, levels=2)[0].shape == v2.shape
+    assert R.loop_subdivide(v, f, levels=2)[0].shape == v2.shape
     monkeypatch.setattr(RM, "MAX_SUBDIVIDED_VERTS", len(v2) - 1)
     msg = f"loop2 of {len(v):,} vertices would make {len(v2):,} vertices; lego supports at most {len(v2) - 1:,}"
     with pytest.raises(ValueError, match=msg) as info:
-        M.loop_subdivide(v, f, levels=2)
+        R.loop_subdivide(v, f, levels=2)
     assert "decimate first" in str(info.value)
     with pytest.raises(ValueError, match="loop2 of"):
-        M.remesh_template(v, f, "loop2")
-    assert len(M.remesh_template(v, f, "loop1")[1]) == 4 * len(f)  # loop1 is under the limit
+        R.remesh_template(v, f, "loop2")
+    assert len(R.remesh_template(v, f, "loop1")[1]) == 4 * len(f)  # loop1 is under the limit
 
 
 def test_loop2_of_a_flame_sized_mesh_is_supported():
     # FLAME has 5,023 vertices and 9,976 faces, open at the neck; this half sphere is a bit larger.
     ico = trimesh.creation.icosphere(subdivisions=5)
-    v, f, _ = M.crop(ico.vertices, ico.faces, ico.vertices[:, 2] > -0.05)
+    v, f, _ = R.crop(ico.vertices, ico.faces, ico.vertices[:, 2] > -0.05)
     assert len(v) > 5023 and len(f) > 9976
-    v2, f2 = M.loop_subdivide(v, f, levels=2)
-    assert len(f2) == 16 * len(f) and len(v2) < M.MAX_SUBDIVIDED_VERTS / 4
+    v2, f2 = R.loop_subdivide(v, f, levels=2)
+    assert len(f2) == 16 * len(f) and len(v2) < R.MAX_SUBDIVIDED_VERTS / 4
 
 
 def test_closest_point_chunks_bound_candidate_memory(sphere, monkeypatch):
@@ -124,7 +126,7 @@ def test_closest_point_chunks_bound_candidate_memory(sphere, monkeypatch):
         return real(mesh, query)
 
     monkeypatch.setattr(trimesh.proximity, "closest_point", spy)
-    closest, fid, bary, dist = M.closest_point(v, f, pts)
+    closest, fid, bary, dist = R.closest_point(v, f, pts)
     assert len(pairs) > 1 and max(pairs) <= budget
     np.testing.assert_allclose(closest, ref_close, atol=1e-9)
     np.testing.assert_allclose(dist, ref_dist, atol=1e-9)
@@ -135,7 +137,7 @@ def test_closest_point_refuses_non_finite_queries(sphere):
     pts = np.zeros((4, 3))
     pts[2, 1] = np.nan
     with pytest.raises(ValueError, match="1 query points are NaN/inf"):
-        M.closest_point(*sphere, pts)
+        R.closest_point(*sphere, pts)
 
 
 # -- 2. coordinates beyond float32 ------------------------------------------
@@ -246,9 +248,9 @@ def test_torch_geometry_rejects_bad_face_indices(sphere, fn):
 @pytest.mark.parametrize("levels", [1, 2])
 def test_loop_subdivide_keeps_unreferenced_vertex(sphere, levels):
     v, f = sphere
-    ref_v, ref_f = M.loop_subdivide(v, f, levels=levels)
+    ref_v, ref_f = R.loop_subdivide(v, f, levels=levels)
     at, pos = 10, [7.0, 8.0, 9.0]
-    v2, f2 = M.loop_subdivide(*_with_extra_vertex(v, f, at, pos), levels=levels)
+    v2, f2 = R.loop_subdivide(*_with_extra_vertex(v, f, at, pos), levels=levels)
     assert len(v2) == len(ref_v) + 1
     np.testing.assert_array_equal(v2[at], pos)  # untouched, at its index
     np.testing.assert_allclose(np.delete(v2, at, axis=0), ref_v, atol=1e-12)
@@ -258,7 +260,7 @@ def test_loop_subdivide_keeps_unreferenced_vertex(sphere, levels):
 
 def test_remesh_template_loop1_with_unreferenced_vertex(surface):
     v, f = _with_extra_vertex(*surface, len(surface[0]), [0.0, 0.0, 5.0])
-    nv, nf, fid, bary = M.remesh_template(v, f, "loop1")
+    nv, nf, fid, bary = R.remesh_template(v, f, "loop1")
     assert len(nf) == 4 * len(f) and len(nv) == len(v) + len(trimesh.Trimesh(v, f, process=False).edges_unique)
     np.testing.assert_allclose(nv, np.einsum("pk,pkd->pd", bary, v[f[fid]]), atol=1e-12)
 
@@ -274,9 +276,9 @@ def test_decimate_refuses_all_degenerate_result():
     f = np.r_[box.faces, len(box.vertices) + np.arange(72).reshape(-1, 3)]
     M.validate_mesh(v, f, require_surface=True)  # the input itself has area
     with pytest.raises(ValueError, match=r"decimate: face_count=4 gave \d+ faces, all of zero area"):
-        M.decimate(v, f, face_count=4)
+        R.decimate(v, f, face_count=4)
     # A result that keeps some area is still returned.
-    v2, f2 = M.decimate(v, f, face_count=30)
+    v2, f2 = R.decimate(v, f, face_count=30)
     assert trimesh.triangles.area(v2[f2]).sum() > 1.0
 
 
@@ -286,10 +288,10 @@ def test_decimate_refuses_all_degenerate_result():
 def test_face_functions_refuse_point_clouds(sphere):
     v, _ = sphere
     with pytest.raises(ValueError, match="crop input: no faces where faces are needed; got a point cloud"):
-        M.crop(v, None, np.ones(len(v), bool))
+        R.crop(v, None, np.ones(len(v), bool))
     with pytest.raises(ValueError, match="got a point cloud"):
-        M.crop_sphere(v, None, [0, 0, 0], 1.0)
+        R.crop_sphere(v, None, [0, 0, 0], 1.0)
     with pytest.raises(ValueError, match="vertex_face_barycentrics needs faces; got a point cloud"):
-        M.vertex_face_barycentrics(None, len(v))
+        R.vertex_face_barycentrics(None, len(v))
     with pytest.raises(ValueError, match="got 0 faces"):
-        M.crop(v, np.zeros((0, 3), np.int64), np.ones(len(v), bool))
+        R.crop(v, np.zeros((0, 3), np.int64), np.ones(len(v), bool))

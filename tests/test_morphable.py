@@ -6,23 +6,24 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from conftest import assert_same_data
 from scipy.spatial import cKDTree
 
+from lego.assets import head_files, load_model
+from lego.heads.tiny import build_tiny_head
 from lego.morphable import MorphableModel, batch_rodrigues
-from conftest import assert_same_data
-from lego.synthetic import build_tiny_head, load_tiny_head, tiny_head_path
 
 
 def test_shipped_model_is_regenerated_to_a_micrometre(tmp_path):
     out = build_tiny_head().save(tmp_path / "tiny_head.npz")
-    assert_same_data(out, tiny_head_path())
+    assert_same_data(out, head_files("tiny").model_path)
 
 
 def test_npz_writer_is_byte_reproducible(tmp_path):
     # Same arrays, same bytes (no timestamps, sorted members): exact by construction on any CPU.
     from lego.morphable import write_npz_deterministic
 
-    arrays = load_tiny_head().to_arrays()
+    arrays = load_model("tiny").to_arrays()
     write_npz_deterministic(tmp_path / "b.npz", arrays)
     write_npz_deterministic(tmp_path / "c.npz", dict(reversed(list(arrays.items()))))
     assert (tmp_path / "b.npz").read_bytes() == (tmp_path / "c.npz").read_bytes()

@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from lego.checkpoints import load_network, read_checkpoint, save_checkpoint, weights_id
-from lego.remesh import remesh_template
 from lego.nets import NetConfig, SurfaceDeformationNetwork, count_parameters
 from lego.pretrain import PretrainConfig, fit_latent, pretrain
+from lego.remesh import remesh_template
 
 SMALL = dict(batch_size=4, points_per_face=512, log_every=1, warmup_steps=5)
 #: The bound the shipped D_S stays under on held-out faces (its measured figure is in the note).
@@ -142,10 +142,10 @@ def test_fit_latent_rejects_wrong_topology(head):
 
 
 def test_shipped_ds_reconstructs_held_out_faces(head):
+    from lego.assets import head_files
     from lego.metrics import displacement_rms_mm, held_out_coefficients, reconstruction_errors, template_topologies
-    from lego.utils import data_dir
 
-    ds, payload = load_network(data_dir() / "ds_tiny.pt", expect_config=NetConfig.preset("tiny", head.n_shape, head.n_expr))
+    ds, payload = load_network(head_files("tiny").ds_path(), expect_config=NetConfig.preset("tiny", head.n_shape, head.n_expr))
     assert payload["kind"] == "D_S" and payload["extra"]["pretrain_config"]["sampler"] == "sims"
     beta, psi = held_out_coefficients(head, n=16)
     errors = reconstruction_errors(ds, head, template_topologies(head, ("original", "simplified")), beta, psi)

@@ -8,10 +8,16 @@ import scipy.stats
 import torch
 import trimesh
 
-from lego import mesh as M
-from lego.sampling import (SAMPLERS, SurfaceSamples, band_fractions, equal_area_bands, hybrid, make_sampler, sims,
-                           vertex_samples)
-
+from lego.sampling import (
+    SAMPLERS,
+    SurfaceSamples,
+    band_fractions,
+    equal_area_bands,
+    hybrid,
+    make_sampler,
+    sims,
+    vertex_samples,
+)
 
 # -- real meshes (same fallback logic as test_mesh) ---------------------------
 

@@ -5,12 +5,21 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from conftest import DATA_ATOL
-from lego.exemplar import load_exemplar, load_exemplar_pair, make_exemplar
+
+from lego.assets import load_exemplar
+from lego.exemplar import load_exemplar_pair, make_exemplar, read_exemplar
 from lego.mesh import face_normals, save_mesh
-from lego.styles import (STYLES, WarpConfig, apply_style, gaussian_bumps, gaussian_falloff, linear_fit_residual,
-                         radial_scaling, random_style_warp)
+from lego.styles import (
+    STYLES,
+    WarpConfig,
+    apply_style,
+    gaussian_bumps,
+    gaussian_falloff,
+    linear_fit_residual,
+    radial_scaling,
+    random_style_warp,
+)
 
 
 def test_at_least_five_named_styles():
@@ -71,7 +80,7 @@ def test_user_pair_loads_and_bad_pairs_are_rejected(head, tmp_path):
     with pytest.raises(ValueError, match="unknown style 'gargoyle'"):
         load_exemplar("gargoyle")
     with pytest.raises(FileNotFoundError, match="gargoyle.npz is missing"):
-        load_exemplar("gargoyle", folder=tmp_path)
+        read_exemplar(tmp_path / "gargoyle.npz")
 
 
 # -- the Gaussian-falloff toolkit ------------------------------------------------------------------

@@ -169,7 +169,8 @@ def test_stylize_and_blend_commands(stylizer, faces, tmp_path, capsys):
 
 
 def test_the_preset_option_loads_that_presets_shipped_dt(stylizer, faces, tmp_path, capsys):
-    from lego.stylize import DEFAULT_STYLE_PRESET, Stylizer
+    from lego.assets import DEFAULT_STYLE_PRESET
+    from lego.stylize import Stylizer
 
     truth, _ = faces
     src = save_mesh(tmp_path / "face.obj", truth[0], stylizer.model.faces)
@@ -187,6 +188,6 @@ def test_the_preset_option_loads_that_presets_shipped_dt(stylizer, faces, tmp_pa
     with pytest.raises(SystemExit):  # argparse: paper D_Ts are not shipped
         main(args + ["--preset", "paper", "--out", str(tmp_path / "paper.obj")])
     assert "invalid choice" in capsys.readouterr().err and not (tmp_path / "paper.obj").exists()
-    with pytest.raises(ValueError, match="unknown preset 'fields': choose from auto, copy, field, hybrid, paper, tiny "
-                                         "\\(the shipped styles come as auto, copy, field, hybrid, tiny\\)"):
+    with pytest.raises(ValueError, match="unknown preset 'fields': choose from auto, copy, hybrid, paper, tiny "
+                                         "\\(the shipped styles come as tiny, copy, hybrid, auto\\)"):
         Stylizer(stylizer.model, stylizer.ds, stylizer.mage, preset="fields")

@@ -18,6 +18,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+__all__ = [
+    "ImageEncoder", "check_images", "resize_images", "freeze", "unfreeze", "EncoderModule", "cosine_matrix",
+    "standardize", "output_embeddings", "embed_renders",
+]
+
 # Renders may overshoot [0, 1] by rounding (soft blending, bicubic resampling upstream);
 # anything beyond this is a caller passing 0-255 images or unnormalized tensors.
 _RANGE_TOL = 1e-3
@@ -172,3 +177,10 @@ def standardize(images: Tensor, mean: Tensor, std: Tensor) -> Tensor:
 def output_embeddings(embeddings: Tensor, normalize: bool) -> Tensor:
     """``(B, D)`` embeddings, L2-normalized along D when ``normalize`` (the losses use directions only)."""
     return F.normalize(embeddings, dim=-1) if normalize else embeddings
+
+
+def embed_renders(encoder: ImageEncoder, images: torch.Tensor, normalize: bool = True) -> torch.Tensor:
+    """``(B, V, H, W, 3) -> (B, V, D)``: one encoder call for all renders, L2-normalized by default."""
+    b, v = images.shape[:2]
+    e = encoder.encode(images.reshape(b * v, *images.shape[2:])).reshape(b, v, -1)
+    return torch.nn.functional.normalize(e, dim=-1) if normalize else e

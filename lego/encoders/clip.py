@@ -27,6 +27,8 @@ from lego.encoders.base import (
 )
 from lego.utils import default_device
 
+__all__ = ["OpenCLIPEncoder"]
+
 # The tiny encoder's own format before it became a lego checkpoint: still recognized as a lego file.
 _OLD_TINY_FORMAT = "lego-tiny-encoder-v1"
 

@@ -2,8 +2,8 @@
 
 ``TinyImageEncoder`` is the embedded default encoder: a five-layer strided CNN
 (about 0.65 M parameters, 2.6 MB) trained in a few CPU minutes by
-``lego.encoders.train.train_tiny_encoder``. ``load_tiny_encoder()`` reads the
-shipped ``data/synthetic/tiny_encoder.pt``.
+``lego.encoders.train.train_tiny_encoder``. ``load_tiny_encoder(path)`` reads
+one; the shipped one loads with ``lego.assets.load_encoder()``.
 
 Its files are lego checkpoints (``lego.checkpoints``, kind ``"tiny_encoder"``):
 the ``net_config`` is the ``TinyEncoderArch`` plus ``normalize``, and loading
@@ -29,12 +29,15 @@ from lego.encoders.base import (
     resize_images,
     standardize,
 )
-from lego.utils import data_dir
+
+__all__ = [
+    "TINY_ENCODER_KIND", "TINY_ENCODER_FORMAT", "MAX_TINY_PARAMETERS", "TinyEncoderArch", "TinyImageEncoder",
+    "load_tiny_encoder",
+]
 
 TINY_ENCODER_KIND = "tiny_encoder"
 #: The tiny encoder's files are lego checkpoints (it once had its own format, "lego-tiny-encoder-v1").
 TINY_ENCODER_FORMAT = FORMAT
-TINY_ENCODER_FILE = "tiny_encoder.pt"
 
 #: The most parameters a ``TinyEncoderArch`` may describe (the shipped one has 0.65 M). With
 #: the per-field bounds below, no stored arch can make ``load`` allocate more than ~200 MB.
@@ -253,22 +256,16 @@ def _stored_arch(path: str | PathLike, config: Mapping[str, Any]) -> tuple[TinyE
         raise ValueError(f"{path}: invalid stored encoder arch: {exc}") from None
 
 
-def tiny_encoder_path() -> Path:
-    """Where the shipped tiny encoder lives: ``data/synthetic/tiny_encoder.pt``."""
-    return data_dir() / TINY_ENCODER_FILE
-
-
-def load_tiny_encoder(path: str | PathLike | None = None, *, device: str | torch.device | None = None,
+def load_tiny_encoder(path: str | PathLike, *, device: str | torch.device | None = None,
                       frozen: bool = True) -> TinyImageEncoder:
-    """The shipped (or a given) tiny encoder, in eval mode and by default frozen.
+    """A saved tiny encoder, in eval mode and by default frozen (the shipped one: ``lego.assets.load_encoder``).
 
     Raises:
         FileNotFoundError: the file is missing; says how to make it.
     """
-    path = tiny_encoder_path() if path is None else Path(path)
+    path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(
-            f"tiny encoder weights not found at {path}; train them with `lego train-encoder` "
-            f"(writes {tiny_encoder_path()}, a few CPU minutes)")
+            f"tiny encoder weights not found at {path}; train them with `lego train-encoder` (a few CPU minutes)")
     enc = TinyImageEncoder.load(path, map_location=device)
     return enc.freeze() if frozen else enc

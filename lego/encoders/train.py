@@ -7,7 +7,7 @@ drawn from it with a contrastive objective (``view_info_nce``) that makes both
 identity changes and non-linear "shape style" warps move the embedding while
 camera/light jitter does not. ``TinyEncoderConfig`` is the schedule (the
 ``tiny`` preset made the shipped file). How well a trained encoder separates
-what it should is ``lego.metrics.separation_report``.
+what it should is ``lego.scores.separation_report``.
 
 Every random draw comes from the project's per-step generator
 (``lego.utils.step_generator``), and the learning rate follows the shared
@@ -19,7 +19,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field, fields
 from os import PathLike
-from pathlib import Path
 from typing import Any, Sequence
 
 import torch
@@ -31,11 +30,15 @@ from lego.encoders.tiny import TinyEncoderArch, TinyImageEncoder
 from lego.morphable import MorphableModel
 from lego.styles import WarpConfig, random_style_warp
 from lego.utils import (
-    check_new_output,
-    seed_everything,
     step_generator,
     warmup_cosine_lr,
 )
+
+__all__ = [
+    "BankConfig",
+    "TinyEncoderConfig", "sample_meshes", "render_jitters", "render_pairs", "view_info_nce", "render_bank",
+    "train_tiny_encoder",
+]
 
 # Independent random streams per step: 0 the bank's meshes, 1..bank_jitters its jitters (rendering
 # chunk `step`), _BATCH_STREAM the training batch of `step`.
@@ -43,30 +46,48 @@ _STREAMS, _BATCH_STREAM = 16, 9
 
 
 @dataclass(frozen=True)
+class BankConfig:
+    """The render bank the tiny encoder trains on, rendered once (rendering costs far more than a step).
+
+    ``identities`` random faces (beta ~ N(0, shape_std), psi ~ N(0, expression_std), expression
+    zeroed with probability ``neutral_prob``), each with ``warps`` randomly warped copies
+    (``warp``), every mesh rendered from every rig view under ``jitters`` independent rig
+    jitters (camera and light), ``render_batch`` identities per render call.
+    """
+
+    identities: int = 128
+    warps: int = 1
+    jitters: int = 2
+    render_batch: int = 8
+    shape_std: float = 1.0
+    expression_std: float = 1.0
+    neutral_prob: float = 0.3
+    warp: WarpConfig = field(default_factory=WarpConfig)
+
+    def __post_init__(self) -> None:
+        if min(self.identities, self.render_batch) < 1 or self.warps < 0:
+            raise ValueError("the bank's identities and render_batch must be >= 1 and its warps >= 0")
+        if not 2 <= self.jitters < _BATCH_STREAM:  # jitter streams 1..jitters stay off the batch's
+            raise ValueError(f"the bank's jitters must be from 2 (positives are two jitters of a mesh) to "
+                             f"{_BATCH_STREAM - 1}, got {self.jitters}")
+
+
+@dataclass(frozen=True)
 class TinyEncoderConfig:
     """Training schedule of the tiny encoder. ``preset("tiny")`` is the default (the shipped file).
 
-    Rendering through the differentiable rig costs far more than an encoder
-    step on a CPU, so training renders a *bank* once and then draws batches
-    from it. The bank holds ``bank_identities`` random faces (beta ~ N(0,
-    shape_std), psi ~ N(0, expression_std), expression zeroed with probability
-    ``neutral_prob``), each with ``warps`` randomly warped copies (``WarpConfig``),
-    every mesh rendered from every rig view under ``bank_jitters`` independent
-    rig jitters (camera and light). A step takes ``batch_identities`` faces with
-    all their copies, two jitters of each, and ``views_per_step`` random views,
-    shifts each image by up to ``shift_px`` pixels and scales its brightness by
-    up to ``brightness``, and applies InfoNCE within each view: the positive of a
-    render is the same mesh under the other jitter, the negatives every other
+    Training draws batches from a ``bank`` of renders (:class:`BankConfig`). A step takes
+    ``batch_identities`` faces with all their copies, two jitters of each, and
+    ``views_per_step`` random views, shifts each image by up to ``shift_px`` pixels and
+    scales its brightness by up to ``brightness``, and applies InfoNCE within each view: the
+    positive of a render is the same mesh under the other jitter, the negatives every other
     mesh (other identities, and the warped/unwarped siblings of the same face).
     """
 
     steps: int = 240
-    bank_identities: int = 128
-    warps: int = 1
-    bank_jitters: int = 2
+    bank: BankConfig = field(default_factory=BankConfig)
     batch_identities: int = 16
     views_per_step: int = 3
-    render_batch: int = 8
     lr: float = 3e-3
     lr_final: float = 5e-5
     warmup_steps: int = 15
@@ -74,36 +95,29 @@ class TinyEncoderConfig:
     temperature: float = 0.05
     shift_px: int = 4
     brightness: float = 0.1
-    shape_std: float = 1.0
-    expression_std: float = 1.0
-    neutral_prob: float = 0.3
-    warp: WarpConfig = field(default_factory=WarpConfig)
     arch: TinyEncoderArch = field(default_factory=TinyEncoderArch)
     seed: int = 0
     log_every: int = 5
 
     def __post_init__(self) -> None:
-        if min(self.steps, self.bank_identities, self.batch_identities, self.views_per_step, self.render_batch) < 1:
-            raise ValueError("steps, bank_identities, batch_identities, views_per_step and render_batch must be >= 1")
-        if self.warps < 0 or self.shift_px < 0 or not 0 <= self.brightness < 1:
-            raise ValueError("warps and shift_px must be >= 0, brightness in [0, 1)")
-        if not 2 <= self.bank_jitters < _BATCH_STREAM:  # jitter streams 1..bank_jitters stay off the batch's
-            raise ValueError(f"bank_jitters must be from 2 (positives are two jitters of a mesh) to "
-                             f"{_BATCH_STREAM - 1}, got {self.bank_jitters}")
-        if self.batch_identities > self.bank_identities:
-            raise ValueError("batch_identities cannot exceed bank_identities")
-        if self.batch_identities * (1 + self.warps) < 2:
-            raise ValueError("a step needs at least two meshes (batch_identities * (1 + warps) >= 2)")
+        if min(self.steps, self.batch_identities, self.views_per_step) < 1:
+            raise ValueError("steps, batch_identities and views_per_step must be >= 1")
+        if self.shift_px < 0 or not 0 <= self.brightness < 1:
+            raise ValueError("shift_px must be >= 0, brightness in [0, 1)")
+        if self.batch_identities > self.bank.identities:
+            raise ValueError("batch_identities cannot exceed the bank's identities")
+        if self.batch_identities * (1 + self.bank.warps) < 2:
+            raise ValueError("a step needs at least two meshes (batch_identities * (1 + the bank's warps) >= 2)")
         if not (self.lr > 0 and self.lr_final > 0 and self.temperature > 0):
             raise ValueError("lr, lr_final and temperature must be positive")
 
     @classmethod
-    def preset(cls, name: str, **overrides: Any) -> "TinyEncoderConfig":
+    def preset(cls, name: str, **overrides: Any) -> TinyEncoderConfig:
         """``tiny``: the shipped encoder (a few minutes on 2 CPU cores); ``smoke``: seconds, for tests."""
         presets: dict[str, dict[str, Any]] = {
             "tiny": dict(),
-            "smoke": dict(steps=3, bank_identities=3, batch_identities=2, views_per_step=2, warmup_steps=1,
-                          log_every=1, arch=TinyEncoderArch(channels=(8, 16, 16), groups=4, dim=16)),
+            "smoke": dict(steps=3, bank=BankConfig(identities=3), batch_identities=2, views_per_step=2,
+                          warmup_steps=1, log_every=1, arch=TinyEncoderArch(channels=(8, 16, 16), groups=4, dim=16)),
         }
         if name not in presets:
             raise ValueError(f"unknown preset {name!r}; choose from {sorted(presets)}")
@@ -111,14 +125,18 @@ class TinyEncoderConfig:
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
-        d["warp"], d["arch"] = self.warp.to_dict(), self.arch.to_dict()
+        d["bank"] = {f.name: getattr(self.bank, f.name) for f in fields(self.bank)}
+        d["bank"]["warp"], d["arch"] = self.bank.warp.to_dict(), self.arch.to_dict()
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TinyEncoderConfig":
+    def from_dict(cls, d: dict[str, Any]) -> TinyEncoderConfig:
         d = dict(d)
-        if "warp" in d:
-            d["warp"] = WarpConfig.from_dict(d["warp"])
+        if "bank" in d:
+            bank = dict(d["bank"])
+            if "warp" in bank:
+                bank["warp"] = WarpConfig.from_dict(bank["warp"])
+            d["bank"] = BankConfig(**bank)
         if "arch" in d:
             d["arch"] = TinyEncoderArch.from_dict(d["arch"])
         return cls(**d)
@@ -201,17 +219,18 @@ def _generator(seed: int, step: int, stream: int) -> torch.Generator:
 def render_bank(model: MorphableModel, rig, config: TinyEncoderConfig, progress: bool = False) -> tuple[Tensor, Tensor]:
     """The training bank: ``images (M, R, V, H, W, 3)`` uint8 and ``identity (M,)``.
 
-    ``M = bank_identities * (1 + warps)`` meshes, ``R = bank_jitters``. Stored as
+    ``M = bank.identities * (1 + bank.warps)`` meshes, ``R = bank.jitters``. Stored as
     uint8 (a quarter of float32's memory; 1/255 is far below what the encoder resolves).
     """
-    verts, identity = sample_meshes(model, config.bank_identities, config.warps, _generator(config.seed, 0, 0),
-                                    shape_std=config.shape_std, expression_std=config.expression_std,
-                                    neutral_prob=config.neutral_prob, warp=config.warp)
+    bank = config.bank
+    verts, identity = sample_meshes(model, bank.identities, bank.warps, _generator(config.seed, 0, 0),
+                                    shape_std=bank.shape_std, expression_std=bank.expression_std,
+                                    neutral_prob=bank.neutral_prob, warp=bank.warp)
     chunks = []
-    per = config.render_batch * (1 + config.warps)  # whole identities per chunk
+    per = bank.render_batch * (1 + bank.warps)  # whole identities per chunk
     for c, i in enumerate(tqdm(range(0, len(verts), per), desc="render encoder bank", disable=not progress,
                                leave=False)):
-        gens = [_generator(config.seed, c, 1 + r) for r in range(config.bank_jitters)]
+        gens = [_generator(config.seed, c, 1 + r) for r in range(bank.jitters)]
         imgs = render_jitters(rig, verts[i:i + per], model.faces, gens)
         chunks.append((imgs.clamp(0, 1) * 255).round().to(torch.uint8))
     return torch.cat(chunks, 0), identity
@@ -235,8 +254,8 @@ def _draw_batch(bank: Tensor, config: TinyEncoderConfig, step: int) -> Tensor:
     ``batch_identities`` faces with all their warps, two distinct jitters, ``K`` random views."""
     g = _generator(config.seed, step, _BATCH_STREAM)
     r_bank, n_views = bank.shape[1:3]
-    per_id = 1 + config.warps
-    ids = torch.randperm(config.bank_identities, generator=g)[:config.batch_identities]
+    per_id = 1 + config.bank.warps
+    ids = torch.randperm(config.bank.identities, generator=g)[:config.batch_identities]
     meshes = (ids[:, None] * per_id + torch.arange(per_id)).reshape(-1)  # each face with its warps
     jit = torch.argsort(torch.rand(len(meshes), r_bank, generator=g), 1)[:, :2]  # two distinct jitters
     views = torch.randperm(n_views, generator=g)[:min(config.views_per_step, n_views)]
@@ -308,22 +327,3 @@ def train_tiny_encoder(model: MorphableModel, rig, config: TinyEncoderConfig = T
                  "render_size": int(bank.shape[-2]), "bank_images": int(bank[..., 0, 0, 0].numel())}
         enc.save(out_path, extra=extra)
     return history
-
-
-def run_encoder_training(out: "str | PathLike | None", steps: int | None, seed: int, *, force: bool = False) -> dict:
-    """``lego train-encoder``: train the tiny image encoder on rig renders of the shipped model.
-
-    ``out`` defaults to the shipped file, which is replaced only with ``force``.
-    """
-    from lego.encoders.tiny import tiny_encoder_path
-    from lego.render import HierarchicalRig
-    from lego.synthetic import load_tiny_head
-
-    seed_everything(seed)
-    model = load_tiny_head()
-    overrides = {"seed": seed} if steps is None else {"seed": seed, "steps": steps}
-    config = TinyEncoderConfig.preset("tiny", **overrides)
-    out = check_new_output(Path(out) if out else tiny_encoder_path(), force=force, what="encoder file")
-    start = time.perf_counter()
-    history = train_tiny_encoder(model, HierarchicalRig.default(model, image_size=config.arch.image_size), config, out)
-    return {"path": str(out), "seconds": round(time.perf_counter() - start, 1), "history": history}

@@ -1,4 +1,4 @@
-"""MAGE on disk: save, load and the shipped tiny encoder (``data/synthetic/mage_tiny.pt``).
+"""MAGE on disk: save and load (the shipped one: ``lego.assets.load_mage``).
 
 A MAGE file is a lego checkpoint (``lego.checkpoints.save_module``) of kind
 ``"MAGE"``: its :class:`~lego.mage.model.MAGEConfig`, its latent sizes and the
@@ -28,20 +28,12 @@ from lego.checkpoints import (
     weights_id,
 )
 from lego.mage.model import MAGE, MAGEConfig
-from lego.utils import data_dir
 
-__all__ = ["MAGE_KIND", "MAGE_FILE", "MAX_MAGE_PARAMETERS", "mage_path", "save_mage", "load_mage",
-           "read_mage"]
+__all__ = ["MAGE_KIND", "MAX_MAGE_PARAMETERS", "save_mage", "load_mage", "read_mage"]
 
 MAGE_KIND = "MAGE"
-MAGE_FILE = "mage_tiny.pt"
 #: The paper preset has a few million parameters; the bound only stops a forged config.
 MAX_MAGE_PARAMETERS = 200_000_000
-
-
-def mage_path() -> Path:
-    """Where the shipped tiny MAGE lives: ``data/synthetic/mage_tiny.pt``."""
-    return data_dir() / MAGE_FILE
 
 
 def save_mage(path: str | PathLike, mage: MAGE, ds: nn.Module, *, extra: dict[str, Any] | None = None) -> Path:
@@ -78,25 +70,27 @@ def _build(path: str | PathLike, stored: Any, device: str | torch.device = "cpu"
     return MAGE(config, z_shape, z_expr, torch.zeros(3, device=device), 1.0, tv, tf, anchors)
 
 
-def load_mage(path: str | PathLike | None = None, *, ds: nn.Module | None = None,
+def load_mage(path: str | PathLike, *, ds: nn.Module | None = None, ds_file: str | PathLike | None = None,
               device: str | torch.device | None = None) -> MAGE:
-    """The shipped tiny MAGE (``path=None``) or a saved one, in eval mode.
+    """A saved MAGE, in eval mode (the shipped one: ``lego.assets.load_mage``).
 
     Args:
-        path: a file written by :func:`save_mage` (``lego train-mage``); None: the shipped one.
-        ds: the D_S it must belong to (its id is checked). None: the shipped
-            ``ds_tiny.pt``'s stored id is the reference.
+        path: a file written by :func:`save_mage` (``lego train-mage``).
+        ds: the D_S it must belong to (its id is checked).
+        ds_file: without ``ds``, a D_S file whose stored id is the reference (read, not loaded).
         device: where to put it (default CPU).
 
     Raises:
-        FileNotFoundError: no such file (says how to make the shipped one).
+        FileNotFoundError: no such file (says how to make one).
         ValueError: not a MAGE file, an invalid or oversized config, weights that
             do not fit it or fail their id, or a MAGE of another D_S.
     """
-    path = mage_path() if path is None else Path(path)
+    path = Path(path)
+    if (ds is None) == (ds_file is None):
+        raise ValueError("load_mage: give the D_S the MAGE belongs to, as ds= or ds_file=")
     if not path.is_file():
         raise FileNotFoundError(f"MAGE weights not found at {path}; train them with `lego train-mage` "
-                                f"(writes {mage_path()}, a few CPU minutes)")
+                                "(a few CPU minutes)")
     payload = read_mage(path)
     if payload["base_id"] is not None:
         raise ValueError(f"{path}: a MAGE file stores all its weights, but this one is stored as a difference "
@@ -104,8 +98,7 @@ def load_mage(path: str | PathLike | None = None, *, ds: nn.Module | None = None
     if ds is not None:
         source, what = weights_id(ds), "the given D_S"
     else:
-        ds_file = data_dir() / "ds_tiny.pt"
-        source, what = read_checkpoint(ds_file)["id"], f"the shipped D_S ({ds_file.name})"
+        source, what = read_checkpoint(ds_file)["id"], f"the D_S of {Path(ds_file).name}"
     if payload["source_id"] != source:
         raise ValueError(f"{path} encodes for the D_S with id {payload['source_id']!r}, not {what} "
                          f"(id {source!r}); train a MAGE for it with `lego train-mage --ds ...`")

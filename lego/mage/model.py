@@ -35,6 +35,7 @@ from lego.mage.layers import (
     heat_kernel_signature,
 )
 from lego.mage.operators import TorchOperators, surface_operators
+from lego.remesh import ClosestPointIndex
 
 __all__ = ["MAGEConfig", "MAGE"]
 
@@ -292,8 +293,6 @@ class MAGE(nn.Module):
         there barycentrically, so both are smooth over the surface and the same
         for any sampling of it.
         """
-        from lego.remesh import ClosestPointIndex
-
         # Built once, and again only if the buffers were replaced or written (load_state_dict).
         stamp = tuple((b.data_ptr(), b._version) for b in (self.template_verts, self.template_faces))
         if self._index is None or self._index[0] != stamp:

@@ -33,6 +33,7 @@ from lego.remesh import (
     remesh_template,
     vertex_face_barycentrics,
 )
+from lego.sampling import sample_point_cloud
 
 __all__ = ["INPUT_KINDS", "EvalInput", "evaluation_inputs", "mage_errors"]
 
@@ -66,7 +67,6 @@ def evaluation_inputs(model: Any, kinds: tuple[str, ...] = INPUT_KINDS, seed: in
     """The input kinds of the quality table on ``model``'s template (deterministic in ``seed``)."""
     import trimesh
 
-    from lego.sampling import sample_point_cloud
 
     v = model.v_template.detach().double().cpu().numpy()
     f = model.faces.cpu().numpy().astype(np.int64)

@@ -31,7 +31,7 @@ every example instead (slower; the benchmark compares both).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -50,11 +50,49 @@ from lego.remesh import (
 from lego.sampling import sample_point_cloud
 from lego.utils import frozen, step_generator
 
-__all__ = ["MAGETrainConfig", "Topology", "topology_pool", "operator_bank", "train_mage", "evaluate_mage",
+__all__ = ["PoolConfig", "MAGETrainConfig", "PoolTopology", "topology_pool", "operator_bank", "train_mage", "evaluate_mage",
            "warm_start_projection", "MAGE_REMESH_KINDS"]
 
 #: The topology kinds :class:`MAGETrainConfig.kinds` may name.
 MAGE_REMESH_KINDS = ("original", "loop1", "decimated", "crop", "cloud")
+
+
+@dataclass(frozen=True)
+class PoolConfig:
+    """The pool of random topologies MAGE trains on (:func:`topology_pool`).
+
+    Attributes:
+        kinds: topology kinds, from :data:`MAGE_REMESH_KINDS`.
+        per_kind: topologies built per kind (random kinds get several variants).
+        decimate_range: fraction of the template's vertices a decimation keeps.
+        loop_base: vertices of the decimation that "loop1" subdivides (about 4x after).
+        cloud_points: ``(lo, hi)`` points of a cloud.
+        cloud_noise: standard deviation of the clouds' Gaussian noise, meters.
+    """
+
+    kinds: tuple[str, ...] = MAGE_REMESH_KINDS
+    per_kind: int = 3
+    decimate_range: tuple[float, float] = (0.15, 0.6)
+    loop_base: int = 600
+    cloud_points: tuple[int, int] = (1000, 3000)
+    cloud_noise: float = 3e-4
+
+    def __post_init__(self) -> None:
+        bad = [k for k in self.kinds if k not in MAGE_REMESH_KINDS]
+        if bad or not self.kinds:
+            raise ValueError(f"PoolConfig.kinds: unknown {bad} (or none given); valid: {MAGE_REMESH_KINDS}")
+        for name in ("per_kind", "loop_base"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"PoolConfig.{name} must be >= 1, got {getattr(self, name)}")
+        lo, hi = self.decimate_range
+        if not 0 < lo <= hi < 1:
+            raise ValueError(f"PoolConfig.decimate_range must be 0 < lo <= hi < 1, got {self.decimate_range}")
+        if not 0 < self.cloud_points[0] <= self.cloud_points[1]:
+            raise ValueError(f"PoolConfig.cloud_points must be 0 < lo <= hi, got {self.cloud_points}")
+
+
+#: The tiny preset's pool: smaller decimations and clouds than the defaults.
+_TINY_POOL = PoolConfig(per_kind=2, decimate_range=(0.15, 0.3), loop_base=300, cloud_points=(1000, 1500))
 
 
 @dataclass(frozen=True)
@@ -64,12 +102,7 @@ class MAGETrainConfig:
     Attributes:
         steps, lr: Adam steps and learning rate.
         batch: surfaces per step (each a new random ``(beta, psi)`` and topology).
-        kinds: topology kinds, from :data:`MAGE_REMESH_KINDS`.
-        pool_per_kind: topologies built per kind (random kinds get several variants).
-        decimate_range: fraction of the template's vertices a decimation keeps.
-        loop_base: vertices of the decimation that "loop1" subdivides (about 4x after).
-        cloud_points: ``(lo, hi)`` points of a cloud.
-        cloud_noise: standard deviation of the clouds' Gaussian noise, meters.
+        pool: the random topologies (:class:`PoolConfig`).
         shape_std, expression_std: scale of the random coefficients.
         seed: seeds the pool and every step (:func:`lego.utils.step_generator`).
         grad_clip: max gradient norm (None: no clipping).
@@ -88,12 +121,7 @@ class MAGETrainConfig:
     steps: int = 2000
     lr: float = 1e-3
     batch: int = 4
-    kinds: tuple[str, ...] = MAGE_REMESH_KINDS
-    pool_per_kind: int = 3
-    decimate_range: tuple[float, float] = (0.15, 0.6)
-    loop_base: int = 600
-    cloud_points: tuple[int, int] = (1000, 3000)
-    cloud_noise: float = 3e-4
+    pool: PoolConfig = field(default_factory=PoolConfig)
     shape_std: float = 1.0
     expression_std: float = 1.0
     seed: int = 0
@@ -105,29 +133,24 @@ class MAGETrainConfig:
     ridge: float = 1e-3
 
     def __post_init__(self) -> None:
-        bad = [k for k in self.kinds if k not in MAGE_REMESH_KINDS]
-        if bad or not self.kinds:
-            raise ValueError(f"MAGETrainConfig.kinds: unknown {bad} (or none given); valid: {MAGE_REMESH_KINDS}")
-        for name in ("steps", "batch", "pool_per_kind", "loop_base"):
+        for name in ("steps", "batch"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"MAGETrainConfig.{name} must be >= 1, got {getattr(self, name)}")
         if int(self.bank_faces) < 0 or self.recon_weight < 0 or not 0 < self.lr_final <= 1:
             raise ValueError("MAGETrainConfig: bank_faces and recon_weight must be >= 0, lr_final in (0, 1]")
-        lo, hi = self.decimate_range
-        if not 0 < lo <= hi < 1:
-            raise ValueError(f"MAGETrainConfig.decimate_range must be 0 < lo <= hi < 1, got {self.decimate_range}")
-        if not 0 < self.cloud_points[0] <= self.cloud_points[1]:
-            raise ValueError(f"MAGETrainConfig.cloud_points must be 0 < lo <= hi, got {self.cloud_points}")
+        if not isinstance(self.pool, PoolConfig):
+            raise ValueError(f"MAGETrainConfig.pool must be a PoolConfig, got {type(self.pool).__name__}")
 
     @classmethod
-    def tiny(cls, **overrides: Any) -> MAGETrainConfig:
-        """A few minutes on 2 CPU cores: a ridge warm start on 512 faces, then 200 steps of 4 surfaces."""
-        return replace(cls(steps=200, lr=1e-3, batch=4, pool_per_kind=2, decimate_range=(0.15, 0.3),
-                           loop_base=300, cloud_points=(1000, 1500), warm_start=512), **overrides)
+    def tiny(cls, pool: dict[str, Any] | None = None, **overrides: Any) -> MAGETrainConfig:
+        """A few minutes on 2 CPU cores: a ridge warm start on 512 faces, then 200 steps of 4 surfaces.
+        ``pool`` changes some fields of the tiny preset's :class:`PoolConfig`; ``overrides`` the rest."""
+        return replace(cls(steps=200, lr=1e-3, batch=4, pool=replace(_TINY_POOL, **(pool or {})), warm_start=512),
+                       **overrides)
 
 
 @dataclass(frozen=True)
-class Topology:
+class PoolTopology:
     """One training topology on the template.
 
     ``W``: ``(M, N)`` sparse COO float tensor, its vertices from the template's
@@ -154,26 +177,27 @@ def _bary_map(tfaces: np.ndarray, n: int, face_id: np.ndarray, bary: np.ndarray)
     return w.coalesce().float()
 
 
-def topology_pool(model: Any, config: MAGETrainConfig) -> list[Topology]:
-    """The pool of :class:`Topology` for ``config.kinds``, ``config.pool_per_kind`` each, deterministic in the seed."""
+def topology_pool(model: Any, config: MAGETrainConfig) -> list[PoolTopology]:
+    """The pool of :class:`PoolTopology` for ``config.pool.kinds``, ``config.pool.per_kind`` each, deterministic in
+    the seed."""
     v = model.v_template.detach().double().cpu().numpy()
     f = model.faces.cpu().numpy().astype(np.int64)
     n = len(v)
     rng = np.random.default_rng(config.seed)
-    pool: list[Topology] = []
-    for kind in config.kinds:
-        for i in range(1 if kind == "original" else config.pool_per_kind):
+    pool: list[PoolTopology] = []
+    for kind in config.pool.kinds:
+        for i in range(1 if kind == "original" else config.pool.per_kind):
             if kind == "original":
                 fid, bary = vertex_face_barycentrics(f, n)
-                pool.append(Topology(kind, _bary_map(f, n, fid, bary), f.copy()))
+                pool.append(PoolTopology(kind, _bary_map(f, n, fid, bary), f.copy()))
             elif kind in ("decimated", "loop1"):
-                count = (int(rng.uniform(*config.decimate_range) * n) if kind == "decimated"
-                         else int(config.loop_base * rng.uniform(0.9, 1.1)))
+                count = (int(rng.uniform(*config.pool.decimate_range) * n) if kind == "decimated"
+                         else int(config.pool.loop_base * rng.uniform(0.9, 1.1)))
                 new_v, new_f = decimate(v, f, vertex_count=count)
                 if kind == "loop1":
                     new_v, new_f = loop_subdivide(new_v, new_f, levels=1)
                 _, fid, bary, _ = closest_point(v, f, new_v)  # back onto the template surface
-                pool.append(Topology(kind, _bary_map(f, n, fid, bary), new_f))
+                pool.append(PoolTopology(kind, _bary_map(f, n, fid, bary), new_f))
             elif kind == "crop":
                 face = model.regions["face"].cpu().numpy()
                 pick = v[face[rng.integers(len(face))]]
@@ -182,11 +206,11 @@ def topology_pool(model: Any, config: MAGETrainConfig) -> list[Topology]:
                 mask[face[np.linalg.norm(v[face] - pick, axis=1) <= radius]] = True
                 _, new_f, kept = crop(v, f, mask)
                 fid, bary = vertex_face_barycentrics(f, n)
-                pool.append(Topology(kind, _bary_map(f, n, fid[kept], bary[kept]), new_f))
+                pool.append(PoolTopology(kind, _bary_map(f, n, fid[kept], bary[kept]), new_f))
             else:  # cloud
-                count = int(rng.integers(config.cloud_points[0], config.cloud_points[1] + 1))
+                count = int(rng.integers(config.pool.cloud_points[0], config.pool.cloud_points[1] + 1))
                 _, fid, bary = sample_point_cloud(v, f, count, seed=int(rng.integers(2**31)))
-                pool.append(Topology(kind, _bary_map(f, n, fid, bary), None, config.cloud_noise))
+                pool.append(PoolTopology(kind, _bary_map(f, n, fid, bary), None, config.pool.cloud_noise))
     return pool
 
 
@@ -201,7 +225,7 @@ def _latents(ds: nn.Module, model: Any, config: MAGETrainConfig, batch: int,
         return z, ds.deform_template(model, z)
 
 
-def _topology_verts(topo: Topology, template_verts: Tensor, g: torch.Generator | None) -> Tensor:
+def _topology_verts(topo: PoolTopology, template_verts: Tensor, g: torch.Generator | None) -> Tensor:
     """``(M, 3)`` float64 vertices of ``topo`` on a deformed template (plus the cloud's noise)."""
     verts = (topo.W @ template_verts.detach().cpu().float()).double()
     if topo.noise and g is not None:
@@ -218,7 +242,7 @@ class BankEntry:
     seconds: float
 
 
-def operator_bank(mage: MAGE, ds: nn.Module, model: Any, pool: list[Topology], config: MAGETrainConfig,
+def operator_bank(mage: MAGE, ds: nn.Module, model: Any, pool: list[PoolTopology], config: MAGETrainConfig,
                   progress: bool = False) -> list[BankEntry]:
     """``config.bank_faces`` operator sets per topology of ``pool``, each on its own random face.
 
@@ -240,7 +264,7 @@ def operator_bank(mage: MAGE, ds: nn.Module, model: Any, pool: list[Topology], c
     return bank
 
 
-def _example(mage: MAGE, ds: nn.Module, model: Any, topo: Topology, template_verts: Tensor, z: Tensor,
+def _example(mage: MAGE, ds: nn.Module, model: Any, topo: PoolTopology, template_verts: Tensor, z: Tensor,
              g: torch.Generator, ops: TorchOperators | None, recon_weight: float) -> tuple[Tensor, float]:
     """The loss of one example and the seconds its operators took (0 when given)."""
     verts = _topology_verts(topo, template_verts, g)
@@ -258,7 +282,7 @@ def _example(mage: MAGE, ds: nn.Module, model: Any, topo: Topology, template_ver
     return loss, ops_time
 
 
-def warm_start_projection(mage: MAGE, ds: nn.Module, model: Any, pool: list[Topology],
+def warm_start_projection(mage: MAGE, ds: nn.Module, model: Any, pool: list[PoolTopology],
                           config: MAGETrainConfig, progress: bool = False) -> float:
     """Fit MAGE's projection head by ridge regression on ``config.warm_start`` random faces; return the fit's L_enc.
 
@@ -289,7 +313,7 @@ def warm_start_projection(mage: MAGE, ds: nn.Module, model: Any, pool: list[Topo
     return float((fitted - z.cpu()).square().sum(-1).mean())
 
 
-def evaluate_mage(mage: MAGE, ds: nn.Module, model: Any, pool: list[Topology], *, count: int = 8,
+def evaluate_mage(mage: MAGE, ds: nn.Module, model: Any, pool: list[PoolTopology], *, count: int = 8,
                   seed: int = 12345, config: MAGETrainConfig | None = None) -> float:
     """Mean ``L_enc`` over ``count`` held-out faces (seed ``seed``), cycling through ``pool``, exact operators."""
     config = config or MAGETrainConfig()
@@ -307,7 +331,7 @@ def evaluate_mage(mage: MAGE, ds: nn.Module, model: Any, pool: list[Topology], *
 
 
 def train_mage(mage: MAGE, ds: nn.Module, model: Any, config: MAGETrainConfig | None = None,
-               progress: bool = True, pool: list[Topology] | None = None,
+               progress: bool = True, pool: list[PoolTopology] | None = None,
                bank: list[BankEntry] | None = None) -> dict[str, list[float]]:
     """Train ``mage`` in place to invert D_S: minimize ``L_enc = ||z - MAGE(D_S(z))||^2``.
 
@@ -371,43 +395,3 @@ def train_mage(mage: MAGE, ds: nn.Module, model: Any, config: MAGETrainConfig | 
             history["ops_time"].append(ops_time)
             bar.set_postfix(loss=f"{history['loss'][-1]:.4g}")
     return history
-
-
-def run_mage_training(out: Any, steps: int | None, seed: int, *, force: bool = False, ds_path: Any = None,
-                      warm_start: int | None = None, progress: bool = True) -> dict[str, Any]:
-    """``lego train-mage``: train the tiny MAGE for a D_S (the shipped one by default) and save it.
-
-    ``out`` defaults to the shipped ``data/synthetic/mage_tiny.pt``, replaced
-    only with ``force``. Returns a report: the path, seconds, the training
-    history's summary and held-out ``L_enc`` before and after.
-    """
-    from pathlib import Path
-
-    from lego.checkpoints import load_network
-    from lego.mage.files import mage_path, save_mage
-    from lego.mage.model import MAGEConfig
-    from lego.synthetic import load_tiny_head
-    from lego.utils import check_new_output, data_dir, seed_everything
-
-    seed_everything(seed)
-    if (steps is not None and steps < 1) or (warm_start is not None and warm_start < 0):
-        raise ValueError(f"train-mage: --steps must be >= 1 and --warm-start >= 0, got {steps} and {warm_start}")
-    out = check_new_output(Path(out) if out else mage_path(), force=force, what="MAGE file")
-    ds, _ = load_network(Path(ds_path) if ds_path else data_dir() / "ds_tiny.pt")
-    model = load_tiny_head()
-    overrides: dict[str, Any] = {"seed": seed}
-    if steps is not None:
-        overrides["steps"] = steps
-    if warm_start is not None:
-        overrides["warm_start"] = warm_start
-    config = MAGETrainConfig.tiny(**overrides)
-    start = time.perf_counter()
-    mage = MAGE.for_network(ds, model, MAGEConfig.tiny(), seed=seed)
-    held_out = topology_pool(model, replace(config, seed=seed + 1000))
-    history = train_mage(mage, ds, model, config, progress=progress)
-    after = evaluate_mage(mage, ds, model, held_out, count=2 * len(held_out), config=config)
-    seconds = round(time.perf_counter() - start, 1)
-    save_mage(out, mage, ds, extra={"train_config": asdict(config), "history": history, "seconds": seconds,
-                                    "held_out_l_enc": after})
-    return {"path": str(out), "seconds": seconds, "held_out_l_enc": after,
-            "warm_start_l_enc": history["warm_start_loss"][0], "final_loss": history["loss"][-1]}

@@ -39,8 +39,6 @@ lazily for the same reason.
 
 from __future__ import annotations
 
-from typing import Any
-
 from lego.viz.draw import render_mesh, render_mesh_with_points, render_points, turntable
 from lego.viz.gl import OffscreenGL, gl_available, gl_context
 from lego.viz.images import error_colormap, image_grid, save_gif, save_png, show
@@ -63,14 +61,4 @@ __all__ = [
     "OffscreenGL",
     "cylindrical_uv",
     "camera_pose",
-    "vertex_normals",
 ]
-
-
-def __getattr__(name: str) -> Any:
-    # lego.mesh imports trimesh; only pay for it when someone asks for the name.
-    if name == "vertex_normals":
-        from lego.mesh import vertex_normals
-
-        return vertex_normals
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

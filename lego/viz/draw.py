@@ -29,6 +29,8 @@ from lego.viz.pyrender_backend import _render_pyrender
 from lego.viz.scene import _make_view, _world_radius
 from lego.viz.texture import DEFAULT_COLOR, DEFAULT_POINT_COLOR
 
+__all__ = ["render_mesh", "render_points", "render_mesh_with_points", "turntable"]
+
 _BACKENDS = ("auto", "pyrender", "matplotlib")
 
 

@@ -39,6 +39,7 @@ def _normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """
     import torch
 
+    # lego.mesh imports trimesh (about a second): paid on the first picture, not on `import lego.viz`.
     from lego.mesh import vertex_normals
 
     n = vertex_normals(torch.as_tensor(verts), torch.as_tensor(faces), validate=True).numpy()

@@ -17,6 +17,8 @@ import numpy as np
 from lego.utils import atomic_path
 from lego.viz.inputs import ArrayLike, _to_numpy
 
+__all__ = ["error_colormap", "LABEL_SIZE", "image_grid", "save_png", "save_gif", "show"]
+
 if TYPE_CHECKING:  # pragma: no cover
     import matplotlib.axes
     from PIL import ImageFont

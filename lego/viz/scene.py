@@ -15,6 +15,8 @@ import numpy as np
 
 from lego.viz.inputs import _rgb
 
+__all__ = ["camera_pose"]
+
 # Lights live in the camera frame (x right, y up, +z toward the viewer) so the face
 # reads the same from every azimuth. The key comes from the upper left at a fairly
 # oblique angle (relief: nose, brows, lips get soft gradients), a weaker fill from

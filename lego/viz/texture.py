@@ -14,6 +14,8 @@ import numpy as np
 
 from lego.viz.inputs import ArrayLike, _check_verts
 
+__all__ = ["DEFAULT_COLOR", "DEFAULT_POINT_COLOR", "cylindrical_uv"]
+
 DEFAULT_COLOR = (0.75, 0.72, 0.68)
 DEFAULT_POINT_COLOR = (0.85, 0.12, 0.10)
 # Checker tones, multiplied into the surface colour (sRGB-ish space).

@@ -1,19 +1,8 @@
-"""The baselines LeGO is compared with: the copied offset and Deformation Transfer.
+"""Deformation Transfer (Sumner & Popovic 2004, "Deformation Transfer for Triangle Meshes").
 
-Each takes the one exemplar pair (M_S, M_T) in template topology and stylizes
-another face of the same topology without any learning:
-
-* ``ExemplarOffset``: ``D_S(z) + (M_T - M_S)``, the exemplar's displacement
-  added vertex by vertex (the naive reference of ``lego.metrics``).
-* ``DeformationTransfer``: Sumner & Popovic 2004, "Deformation Transfer for
-  Triangle Meshes". The per-triangle deformation gradients ``T_f`` of
-  M_S -> M_T are applied to the new face's own triangles, and the vertices
-  that best realise them are found by a sparse least-squares (Poisson) solve.
-  ``DeformationTransferNetwork`` runs it on D_S(z), with the network interface
-  ``lego.metrics.stylization_errors`` measures.
-
-The transfers beyond the paper (the landmark field, its hybrid with Deformation
-Transfer, and choosing between priors with validation pairs) are in ``lego.priors``.
+The per-triangle deformation gradients ``T_f`` of M_S -> M_T are applied to the new
+face's own triangles, and the vertices that best realise them are found by a sparse
+least-squares (Poisson) solve, factorized once per face.
 
 Formulation (why N unknowns and not the paper's N + F): the paper solves for
 the vertices and one free "fourth vertex" per triangle, minimising
@@ -31,14 +20,14 @@ scale the normal direction by 1, not s).
 Translation is not determined by gradients. Convention: in every connected
 component, the output's vertex centroid is the input's moved by the
 exemplar's own mean displacement there, ``mean(M_T - M_S)``. So transferring
-onto M_S gives M_T exactly, and the centroid moves as ``ExemplarOffset``'s does.
+onto M_S gives M_T exactly, and the centroid moves as the copy's does.
 """
 
 from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
-from typing import Literal, TypeVar
+from typing import Any, Literal
 
 import numpy as np
 import scipy.sparse as sp
@@ -46,74 +35,14 @@ import torch
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
 
-from lego.morphable import MorphableModel
-from lego.nets import SurfaceDeformationNetwork
+from lego.transfers.base import ArrayT, Transfer, as_f64
 
-__all__ = ["DeformationTransfer", "DeformationTransferNetwork", "ExemplarOffset", "frames"]
+__all__ = ["DEGENERATE_REL", "DeformationTransfer", "frames"]
 
-ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
 #: A triangle whose doubled area is below this fraction of the mesh's squared bounding-box
 #: diagonal counts as degenerate: its frame has no inverse in float64.
 DEGENERATE_REL = 1e-14
-
-
-class _OnDS(torch.nn.Module):
-    """A transfer applied to ``D_S(z)``, with a network's ``encode`` / ``deform_template`` interface
-    (what ``lego.metrics.stylization_errors`` measures). Subclasses say how D_S's faces are stylized."""
-
-    def __init__(self, ds: SurfaceDeformationNetwork) -> None:
-        super().__init__()
-        self.ds = ds
-
-    def encode(self, shape: torch.Tensor, expression: torch.Tensor) -> torch.Tensor:
-        return self.ds.encode(shape, expression)
-
-    def deform_template(self, model: MorphableModel, z: torch.Tensor) -> torch.Tensor:
-        """``(B, Z) -> (B, N, 3)`` meters."""
-        return self.stylize(self.ds.deform_template(model, z))
-
-    def stylize(self, faces: torch.Tensor) -> torch.Tensor:
-        """``(B, N, 3)`` D_S faces -> the stylized faces, meters."""
-        raise NotImplementedError
-
-
-class ExemplarOffset(_OnDS):
-    """The naive transfer: ``D_S(z) + (M_T - M_S)``, the exemplar's displacement added to every face.
-
-    A reference for ``stylization_errors`` (it has the ``encode`` / ``deform_template``
-    interface of a network); a learned D_T is measured against it and the untouched D_S.
-    """
-
-    def __init__(self, ds: SurfaceDeformationNetwork, exemplar) -> None:
-        source, target = torch.as_tensor(exemplar.source), torch.as_tensor(exemplar.target)
-        if source.shape != target.shape or source.ndim != 2 or source.shape[-1] != 3:
-            raise ValueError(f"the exemplar pair must be two (N, 3) meshes of one topology, got "
-                             f"{tuple(source.shape)} and {tuple(target.shape)}")
-        if not (torch.isfinite(source).all() and torch.isfinite(target).all()):
-            raise ValueError("the exemplar pair has NaN or infinite coordinates")
-        super().__init__(ds)
-        self.register_buffer("offset", (target - source).detach().clone())
-
-    def stylize(self, faces: torch.Tensor) -> torch.Tensor:
-        return faces + self.offset.to(faces.device)
-
-
-# -- Deformation Transfer ---------------------------------------------------------------------------
-
-
-def _as_f64(x: np.ndarray | torch.Tensor, name: str) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        x = x.detach().cpu().numpy()
-    x = np.asarray(x)
-    if not (np.issubdtype(x.dtype, np.floating) or np.issubdtype(x.dtype, np.integer)):
-        raise ValueError(f"{name} must hold real numbers, got dtype {x.dtype}")
-    x = x.astype(np.float64)
-    if not np.isfinite(x).all():
-        bad = np.argwhere(~np.isfinite(x))
-        first = tuple(int(i) for i in bad[0])
-        raise ValueError(f"{name} has {len(bad)} NaN or infinite coordinates, the first at index {first}")
-    return x
 
 
 def _edges(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -143,7 +72,7 @@ def frames(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.stack([e1, e2, e3], axis=-1)
 
 
-class DeformationTransfer:
+class DeformationTransfer(Transfer):
     """Transfer the deformation M_S -> M_T onto other faces of the same topology.
 
     Args:
@@ -166,7 +95,7 @@ class DeformationTransfer:
     def __init__(self, source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor,
                  faces: np.ndarray | torch.Tensor, *, weighting: Literal["uniform", "area"] = "uniform",
                  cache_size: int = 8) -> None:
-        src, tgt = _as_f64(source, "source"), _as_f64(target, "target")
+        src, tgt = as_f64(source, "source"), as_f64(target, "target")
         for name, v in (("source", src), ("target", tgt)):
             if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
                 raise ValueError(f"{name} must be (N, 3) vertices, got shape {v.shape}")
@@ -265,7 +194,7 @@ class DeformationTransfer:
         Raises:
             ValueError: wrong shape, NaN/inf, or zero-area triangles in a face.
         """
-        x = _as_f64(face_verts, "face_verts")
+        x = as_f64(face_verts, "face_verts")
         if x.ndim not in (2, 3) or x.shape[-2:] != (self.n_verts, 3):
             raise ValueError(f"face_verts must be ({self.n_verts}, 3) or (B, {self.n_verts}, 3) in the pair's "
                              f"topology, got shape {x.shape}")
@@ -281,21 +210,11 @@ class DeformationTransfer:
 
     __call__ = transfer
 
+    @classmethod
+    def of(cls, pair: Any, faces: np.ndarray | torch.Tensor, **kwargs: Any) -> DeformationTransfer:
+        """From an exemplar (anything with ``source`` and ``target``) and the shared triangles."""
+        return cls(pair.source, pair.target, faces, **kwargs)
 
-class DeformationTransferNetwork(_OnDS):
-    """``DeformationTransfer(M_S -> M_T)`` applied to ``D_S(z)``: a baseline with a network's
-    ``encode`` / ``deform_template`` interface, for ``lego.metrics.stylization_errors``.
-
-    Each D_S(z) has its own geometry, so every new face costs one sparse factorization
-    (about 40 ms on the tiny head, 2289 vertices); the pair's gradients are computed once.
-    """
-
-    def __init__(self, ds: SurfaceDeformationNetwork, exemplar, faces: np.ndarray | torch.Tensor, **kwargs) -> None:
-        super().__init__(ds)
-        self.deformation_transfer = DeformationTransfer(exemplar.source, exemplar.target, faces, **kwargs)
-
-    def stylize(self, faces: torch.Tensor) -> torch.Tensor:
-        return self.deformation_transfer(faces)
-
-
-# -- the landmark field ----------------------------------------------------------------------------
+    def displacement(self, verts: ArrayT) -> ArrayT:
+        """``transfer(verts) - verts``, meters, same type."""
+        return self.transfer(verts) - verts

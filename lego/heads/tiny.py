@@ -19,11 +19,15 @@ FLAME. Everything is deterministic: ``lego build-data`` rewrites
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from lego.morphable import MorphableModel
+
+__all__ = [
+    "head_sdf", "HeadGrid", "build_head_mesh", "FEATURES", "head_regions", "EXPRESSION_PEAK",
+    "EXPRESSION_PEAK_DEFAULT", "build_tiny_head",
+]
 
 # -- signed distance primitives (numpy, p is (..., 3), meters) --------------------------
 
@@ -404,42 +408,3 @@ def build_tiny_head(grid: HeadGrid = HeadGrid()) -> MorphableModel:
                            name="tiny-synthetic-head",
                            component_names={"identity": names_id, "expression": names_ex})
     return model
-
-
-def tiny_head_path():
-    """Where the shipped model lives."""
-    from lego.utils import data_dir
-
-    return data_dir() / "tiny_head.npz"
-
-
-def load_tiny_head() -> MorphableModel:
-    """Load the shipped model (``lego build-data`` writes it)."""
-    path = tiny_head_path()
-    if not path.exists():
-        raise FileNotFoundError(f"{path} is missing; run `lego build-data` to regenerate it")
-    return MorphableModel.load(path)
-
-
-def build_data(out: Path | None = None, *, force: bool = False) -> list[Path]:
-    """Write the shipped synthetic data into ``out`` (default ``data/synthetic``).
-
-    Existing files are replaced only with ``force``: the regenerated data equals
-    the shipped data to a micrometre, not bit for bit on every CPU.
-    """
-    from lego.exemplar import (  # lazy: exemplar builds on this module
-        exemplar_dir,
-        write_exemplars,
-    )
-    from lego.styles import STYLES
-    from lego.utils import check_new_output
-
-    target = tiny_head_path() if out is None else Path(out) / "tiny_head.npz"
-    folder = exemplar_dir() if out is None else Path(out) / "exemplars"
-    names = ["identity.obj", *(f"{s}{ext}" for s in STYLES for ext in (".obj", ".npz"))]
-    for path in (target, *(folder / n for n in names)):
-        check_new_output(path, force=force, what="data file")
-    build_tiny_head().save(target)
-    # Exemplars from the saved model, exactly what users load: in-memory strides can round differently.
-    model = MorphableModel.load(target)
-    return [target, *write_exemplars(model, folder)]

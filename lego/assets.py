@@ -1,0 +1,193 @@
+"""The registry of shipped files: for each head, where its morphable model, D_S, MAGE,
+image encoder, exemplar pairs and D_T per style live, and how they load.
+
+    from lego.assets import load_model, load_ds, load_style
+    model = load_model("tiny")                    # the shipped synthetic head
+    ds = load_ds("tiny")                          # its pretrained D_S
+    dt = load_style("goblin", ds)                 # a shipped style's D_T, checked against that D_S
+
+This is the one module that knows file names under ``data/``: inference code
+(:mod:`lego.stylize`) loads through it and never imports a trainer, and a second
+head is one more :data:`HEADS` entry. It sits above the methods (it loads their
+networks) and below the applications.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from os import PathLike
+from pathlib import Path
+
+import torch
+
+from lego.checkpoints import load_dt, load_network
+from lego.encoders.tiny import TinyImageEncoder, load_tiny_encoder
+from lego.exemplar import Exemplar, check_style_name, read_exemplar
+from lego.mage.files import load_mage as load_mage_file
+from lego.mage.model import MAGE
+from lego.morphable import MorphableModel
+from lego.nets import SurfaceDeformationNetwork
+from lego.recipes import RECIPES, SHIPPED_RECIPES
+from lego.styles import STYLES
+from lego.utils import data_dir
+
+__all__ = ["Head", "HEADS", "head_files", "dt_path", "load_model", "load_ds", "load_style", "load_encoder", "load_mage",
+           "load_exemplar", "DEFAULT_STYLE_PRESET", "STYLE_PRESETS", "SHIPPED_PRESETS"]
+
+#: The preset of the shipped D_T files a style name loads.
+DEFAULT_STYLE_PRESET = "auto"
+#: Every preset a D_T file may be named after (``dt_STYLE_PRESET.pt``): each recipe of ``lego.recipes``.
+STYLE_PRESETS = tuple(RECIPES)
+#: The presets whose D_T ships for every named style.
+SHIPPED_PRESETS = SHIPPED_RECIPES
+
+
+@dataclass(frozen=True)
+class Head:
+    """Where one head's shipped files live (all inside ``folder()``).
+
+    Attributes:
+        name: the registry key (``lego ... --model NAME``).
+        folder: the head's data folder (a function: ``LEGO_DATA`` may move it at run time).
+        model_file, ds_file, mage_file, encoder_file: file names inside the folder.
+        styles: the named styles whose exemplar pairs and D_T files ship.
+        rebuild: the command that regenerates a missing model file.
+    """
+
+    name: str
+    folder: Callable[[], Path]
+    model_file: str
+    ds_file: str
+    mage_file: str
+    encoder_file: str
+    styles: tuple[str, ...]
+    rebuild: str
+
+    @property
+    def model_path(self) -> Path:
+        return self.folder() / self.model_file
+
+    def ds_path(self, preset: str | None = None) -> Path:
+        """The shipped D_S (``preset=None``), or where ``lego pretrain --preset PRESET`` writes this head's."""
+        return self.folder() / (self.ds_file if preset is None else f"ds_{preset}.pt")
+
+    @property
+    def mage_path(self) -> Path:
+        return self.folder() / self.mage_file
+
+    @property
+    def encoder_path(self) -> Path:
+        return self.folder() / self.encoder_file
+
+    @property
+    def exemplar_dir(self) -> Path:
+        return self.folder() / "exemplars"
+
+    def dt_path(self, style: str, preset: str) -> Path:
+        """Where the D_T of ``style`` fitted with ``preset`` lives: ``styles/dt_STYLE_PRESET.pt``."""
+        return self.folder() / "styles" / f"dt_{style}_{preset}.pt"
+
+
+#: Every head lego ships, by name.
+HEADS: dict[str, Head] = {
+    "tiny": Head("tiny", data_dir, "tiny_head.npz", "ds_tiny.pt", "mage_tiny.pt", "tiny_encoder.pt",
+                 tuple(STYLES), "lego build-data"),
+}
+
+
+def head_files(name: str = "tiny") -> Head:
+    """The registry entry of a shipped head; a clear error naming the heads for any other name."""
+    if name not in HEADS:
+        raise ValueError(f"unknown head {name!r}: the shipped heads are {', '.join(sorted(HEADS))}")
+    return HEADS[name]
+
+
+def dt_path(style: str, preset: str, head_name: str = "tiny") -> Path:
+    """Where a shipped style's D_T lives (see :meth:`Head.dt_path`)."""
+    return head_files(head_name).dt_path(style, preset)
+
+
+def load_model(spec: str | PathLike = "tiny", *, n_shape: int = 300, n_expr: int = 100) -> MorphableModel:
+    """The model a command runs on: a shipped head's name (``"tiny"``), a FLAME
+    ``generic_model.pkl``, or a lego ``.npz`` written by :meth:`MorphableModel.save`.
+
+    ``n_shape`` / ``n_expr`` apply to a FLAME pickle (FLAME 2020/2023 carry 300 / 100).
+
+    Raises:
+        FileNotFoundError: a shipped head's file is missing (says how to rebuild it), or no such file.
+        ValueError: a file that is neither ``.pkl`` nor ``.npz``.
+    """
+    if str(spec) in HEADS:
+        entry = HEADS[str(spec)]
+        if not entry.model_path.exists():
+            raise FileNotFoundError(f"{entry.model_path} is missing; run `{entry.rebuild}` to regenerate it")
+        return MorphableModel.load(entry.model_path)
+    path = Path(spec)
+    if not path.is_file():
+        raise FileNotFoundError(f"--model {spec}: no such file (use {' or '.join(sorted(HEADS))}, "
+                                "or a FLAME generic_model.pkl)")
+    if path.suffix == ".npz":
+        return MorphableModel.load(path)
+    if path.suffix != ".pkl":
+        raise ValueError(f"--model {spec}: expected {' or '.join(sorted(HEADS))}, a FLAME .pkl or a lego .npz")
+    return MorphableModel.from_flame(path, n_shape=n_shape, n_expr=n_expr)
+
+
+def load_ds(head_name: str = "tiny") -> SurfaceDeformationNetwork:
+    """A shipped head's pretrained D_S.
+
+    Raises:
+        FileNotFoundError: the file is missing (says how to restore or retrain it).
+    """
+    path = head_files(head_name).ds_path()
+    if not path.is_file():
+        raise FileNotFoundError(f"the shipped D_S is missing ({path}); restore it from git or retrain it "
+                                "with `lego pretrain --preset tiny --force`")
+    return load_network(path)[0]
+
+
+def load_style(style: str | PathLike, ds: SurfaceDeformationNetwork, *, preset: str = DEFAULT_STYLE_PRESET,
+               head_name: str = "tiny") -> SurfaceDeformationNetwork:
+    """A D_T in eval mode: a shipped style's name (its ``preset`` file) or a D_T file, checked against ``ds``.
+
+    Raises:
+        ValueError: neither a shipped style nor a ``.pt`` file, or a D_T of another D_S.
+        FileNotFoundError: no such D_T file.
+    """
+    entry, key = head_files(head_name), str(style)
+    if key in entry.styles:
+        path = entry.dt_path(key, preset)
+    elif Path(key).suffix == ".pt":
+        path = Path(key)
+    else:
+        raise ValueError(f"unknown style {key!r}: give one of {', '.join(entry.styles)} or a D_T file (.pt)")
+    if not path.is_file():
+        raise FileNotFoundError(f"no D_T at {path}; make it with `lego finetune`")
+    return load_dt(path, ds)[0].eval()
+
+
+def load_encoder(head_name: str = "tiny", *, device: str | torch.device | None = None) -> TinyImageEncoder:
+    """A shipped head's tiny image encoder, in eval mode and frozen."""
+    return load_tiny_encoder(head_files(head_name).encoder_path, device=device)
+
+
+def load_mage(head_name: str = "tiny", *, ds: SurfaceDeformationNetwork | None = None,
+              device: str | torch.device | None = None) -> MAGE:
+    """A shipped head's MAGE, checked against ``ds`` (default: the head's shipped D_S, by its stored id)."""
+    entry = head_files(head_name)
+    return load_mage_file(entry.mage_path, ds=ds, ds_file=entry.ds_path() if ds is None else None, device=device)
+
+
+def load_exemplar(style: str, head_name: str = "tiny") -> Exemplar:
+    """A shipped style's exemplar pair (M_S, M_T) with its coefficients Phi_ref.
+
+    Raises:
+        ValueError: not a shipped style (says what to use for one's own pair).
+        FileNotFoundError: the file is missing (says how to rebuild it).
+    """
+    entry = head_files(head_name)
+    check_style_name(style)
+    if style not in entry.styles:
+        raise ValueError(f"unknown style {style!r}; shipped styles: {sorted(entry.styles)}")
+    return read_exemplar(entry.exemplar_dir / f"{style}.npz", hint=f"run `{entry.rebuild}` to regenerate it")

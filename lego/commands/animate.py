@@ -1,0 +1,61 @@
+"""``lego animate``: a face file in any topology, stylized and driven by an expression clip, to a GIF or MP4."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lego.animate import CLIPS, animate, make_clip, require_mp4_writer, write_video
+from lego.mesh import load_mesh, save_mesh
+from lego.stylize import Stylizer
+from lego.utils import atomic_dir, check_new_output, check_output_dir
+from lego.viz import render_mesh
+
+
+def run_animation(input_path: str | PathLike, out: str | PathLike, *, style: str, clip: str, frames: int = 24,
+                  size: int = 256, fps: float = 12, meshes_dir: str | PathLike | None = None, force: bool = False,
+                  preset: str | None = None) -> dict[str, Any]:
+    """Stylize the face in ``input_path`` and animate it with ``clip``; write ``out`` (``.gif`` or ``.mp4``).
+
+    ``clip`` is a name of :data:`lego.animate.CLIPS` or a ``.npy`` file of a ``(T, E)`` or
+    ``(T, E + 1)`` array (see :func:`lego.animate.make_clip`). ``meshes_dir`` also writes each
+    frame as an OBJ. A style name loads ``preset``'s shipped D_T (default
+    ``lego.assets.DEFAULT_STYLE_PRESET``). Inputs and outputs are checked before any work.
+    """
+    start = time.perf_counter()
+    out = check_new_output(Path(out), force=force, what="animation")
+    if out.suffix.lower() not in (".gif", ".mp4"):
+        raise ValueError(f"{out}: an animation must end in .gif or .mp4")
+    if out.suffix.lower() == ".mp4":
+        require_mp4_writer()
+    if meshes_dir is not None:
+        check_output_dir(Path(meshes_dir), owner="lego animate")
+    face = load_mesh(input_path)
+    stylizer = Stylizer.default(preset=preset)
+    if clip in CLIPS:
+        the_clip = make_clip(clip, stylizer.model, frames=frames)
+    elif Path(clip).suffix == ".npy" and Path(clip).is_file():
+        the_clip = make_clip(np.load(clip, allow_pickle=False), stylizer.model)
+    else:
+        raise ValueError(f"--clip must be one of {', '.join(CLIPS)} or a .npy file of (T, E) psi; got {clip!r}")
+    verts = animate(stylizer, face, style, the_clip)
+    faces = stylizer.model.faces.numpy()
+    pictures = [render_mesh(v, faces, size=size, azimuth=25) for v in verts]
+    write_video(out, pictures, fps=fps)
+    if meshes_dir is not None:
+        with atomic_dir(Path(meshes_dir), owner="lego animate") as stage:
+            for t, v in enumerate(verts):
+                save_mesh(stage / f"frame_{t:04d}.obj", v, faces)
+    return {"path": str(out), "frames": len(the_clip), "seconds": round(time.perf_counter() - start, 2)}
+
+
+def main(args: argparse.Namespace) -> None:
+    report = run_animation(args.input, args.out, style=args.style, clip=args.clip, frames=args.frames,
+                           size=args.size, fps=args.fps, meshes_dir=args.meshes, force=args.force,
+                           preset=args.preset)
+    print(f"wrote {report['path']} ({report['frames']} frames) in {report['seconds']} s")

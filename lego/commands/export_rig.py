@@ -1,0 +1,29 @@
+"""``lego export-rig``: a face in any topology to its stylized blend-shape rig (OBJ targets and a GLB)."""
+
+from __future__ import annotations
+
+import argparse
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+from lego.export import RIG_OWNER, export_blendshapes
+from lego.mesh import load_mesh
+from lego.stylize import Stylizer
+from lego.utils import check_output_dir
+
+
+def run_export_rig(input_path: str | PathLike, out: str | PathLike, *, style: str, amplitude: float = 2.0,
+                   jaw_angle: float = 0.3, preset: str | None = None) -> dict[str, Any]:
+    """Read a face and write its stylized rig folder (a style name loads ``preset``'s shipped D_T)."""
+    check_output_dir(Path(out), owner=RIG_OWNER)
+    face = load_mesh(input_path)
+    stylizer = Stylizer.default(preset=preset)
+    return export_blendshapes(stylizer, face, style, out, amplitude=amplitude, jaw_angle=jaw_angle)
+
+
+def main(args: argparse.Namespace) -> None:
+    report = run_export_rig(args.input, args.out, style=args.style, amplitude=args.amplitude,
+                            jaw_angle=args.jaw, preset=args.preset)
+    print(f"wrote {len(report['files'])} files to {args.out}: neutral.obj, {len(report['targets'])} targets "
+          "as OBJ, and rig.glb with them as morph targets")

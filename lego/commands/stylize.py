@@ -1,0 +1,102 @@
+"""``lego stylize`` and ``lego blend``: read a face, stylize it, write the result (OBJ, PLY or GLB)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lego.mage.align import align_to_template
+from lego.mage.fit import DEFAULT_REFINE_STEPS
+from lego.mesh import Mesh, load_mesh, save_mesh
+from lego.nets import SurfaceDeformationNetwork
+from lego.stylize import TOPOLOGIES, Stylizer, blend
+from lego.utils import check_new_output
+
+
+def _parse_floats(text: str | None, what: str) -> list[float] | None:
+    """Comma-separated finite numbers (None stays None); a clear error naming the option otherwise."""
+    if text is None:
+        return None
+    try:
+        values = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"{what} must be comma-separated numbers, got {text!r}") from None
+    if not values or not all(np.isfinite(values)):
+        raise ValueError(f"{what} must be finite numbers, got {text!r}")
+    return values
+
+
+def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequence[str],
+                weights: Sequence[float] | str | None = None, topology: str = "template",
+                expression: str | None = None, align: bool = False, force: bool = False,
+                refine_steps: int | None = None, preset: str | None = None) -> dict[str, Any]:
+    """Stylize the face in ``input_path`` with one style, or a blend of several, and write ``out``.
+
+    ``preset`` picks which shipped D_T a style name loads (``lego.assets.SHIPPED_PRESETS``;
+    default ``DEFAULT_STYLE_PRESET``).
+
+    Every input is read and checked, and the output checked writable and new
+    (or ``force``), before any work; the output file appears only when complete.
+
+    Returns:
+        A report: the output path, its vertex count, the topology, seconds per stage.
+    """
+    start = time.perf_counter()
+    out = check_new_output(Path(out), force=force, what="output mesh")
+    if out.suffix.lower() not in (".obj", ".ply", ".glb"):
+        raise ValueError(f"{out}: the output must end in .obj, .ply or .glb")
+    face = load_mesh(input_path)
+    target: str | Mesh = topology
+    if topology not in TOPOLOGIES:
+        if not Path(topology).is_file():
+            raise ValueError(f"--topology must be template, input or a mesh file on the template surface; "
+                             f"{topology!r} is none of these")
+        target = load_mesh(topology)
+        if target.faces is None:
+            raise ValueError(f"{topology}: a desired topology must be a mesh with faces, not a point cloud")
+    psi = _parse_floats(expression, "--expression")
+    stylizer = Stylizer.default(DEFAULT_REFINE_STEPS if refine_steps is None else refine_steps, preset=preset)
+    style: SurfaceDeformationNetwork
+    if len(styles) > 1:
+        w = _parse_floats(weights, "--weights") if isinstance(weights, str) or weights is None else list(weights)
+        if w is None:
+            w = [1.0 / len(styles)] * len(styles)
+        style = blend([stylizer.style(s) for s in styles], w)
+    else:
+        style = stylizer.style(styles[0])
+    load_time = time.perf_counter() - start
+    if align:
+        fit = align_to_template(face.verts, stylizer.model)
+        if not fit.converged:
+            raise ValueError(f"{input_path}: could not align the input to the template ({fit.rms * 1000:.1f} mm "
+                             "RMS after ICP); is it a head?")
+        face = Mesh(fit.verts, face.faces)
+    result = stylizer.stylize(face, style, topology=target, expression=psi)
+    t0 = time.perf_counter()
+    save_mesh(out, result.verts, result.faces)
+    timings = {"load": load_time, **result.timings, "write": time.perf_counter() - t0}
+    return {"path": str(out), "vertices": int(len(result.verts)), "topology": result.topology,
+            "seconds": {k: round(v, 3) for k, v in timings.items()}}
+
+
+def main(args: argparse.Namespace) -> None:
+    if args.command == "blend":
+        styles = [s for s in args.styles.split(",") if s]
+        if len(styles) < 2:
+            raise ValueError("--styles needs at least two styles, comma-separated (e.g. goblin,elf)")
+        weights = args.weights
+    else:
+        if (args.style is None) == (args.dt is None):
+            raise ValueError("give exactly one of --style NAME or --dt FILE")
+        styles, weights = [args.style or str(args.dt)], None
+    report = run_stylize(args.input, args.out, styles=styles, weights=weights, topology=args.topology,
+                         expression=args.expression, align=args.align, force=args.force,
+                         refine_steps=args.refine_steps, preset=args.preset)
+    secs = ", ".join(f"{k} {v:.2f} s" for k, v in report["seconds"].items())
+    print(f"wrote {report['path']} ({report['vertices']} vertices, {report['topology']} topology; {secs})")
