@@ -27,6 +27,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from lego.morphable import MAX_JAW_RADIANS, MorphableModel, check_coefficients
+from lego.stylize import Stylizer
 from lego.utils import atomic_path
 from lego.viz import save_gif
 
@@ -56,12 +58,12 @@ class Clip:
         return int(self.psi.shape[0])
 
 
-def _component(model: Any, name: str) -> int | None:
+def _component(model: MorphableModel, name: str) -> int | None:
     names = model.component_names.get("expression", [])
     return names.index(name) if name in names else None
 
 
-def make_clip(name: str | Any, model: Any, frames: int = 24) -> Clip:
+def make_clip(name: str | Any, model: MorphableModel, frames: int = 24) -> Clip:
     """A named clip (:data:`CLIPS`) on ``model``'s expression basis, or a user's array.
 
     Args:
@@ -80,6 +82,8 @@ def make_clip(name: str | Any, model: Any, frames: int = 24) -> Clip:
         if a.ndim != 2 or a.shape[1] not in (e, e + 1):
             raise ValueError(f"a clip array must be (T, {e}) psi or (T, {e + 1}) psi + jaw, got {tuple(a.shape)}")
         jaw = a[:, e] if a.shape[1] == e + 1 else torch.zeros(len(a))
+        check_coefficients(a[:, :e], "a clip's expression coefficients")
+        check_coefficients(jaw, "a clip's jaw angles", MAX_JAW_RADIANS)
         return Clip(a[:, :e].contiguous(), jaw.contiguous())
     if name not in CLIPS:
         raise ValueError(f"unknown clip {name!r}: one of {', '.join(CLIPS)}, or a (T, E) array")
@@ -111,14 +115,14 @@ def make_clip(name: str | Any, model: Any, frames: int = 24) -> Clip:
     return Clip(psi, jaw)
 
 
-def open_jaw(model: Any, verts: Tensor, jaw: Tensor | float) -> Tensor:
+def open_jaw(model: MorphableModel, verts: Tensor, jaw: Tensor | float) -> Tensor:
     """``(B, N, 3)`` template-topology vertices with the jaw turned by ``jaw`` radians (``(B,)`` or one value)."""
     pose = torch.zeros(len(verts), 3 * model.n_joints)
     pose[:, 3 * JAW_JOINT] = torch.as_tensor(jaw, dtype=pose.dtype)
     return model.pose_vertices(verts, pose)
 
 
-def animate(stylizer: Any, face: Any, style: Any, clip: Clip | str, *, z: Tensor | None = None) -> Tensor:
+def animate(stylizer: Stylizer, face: Any, style: Any, clip: Clip | str, *, z: Tensor | None = None) -> Tensor:
     """Frames ``(T, N, 3)`` meters of ``face`` stylized by ``style`` and driven by ``clip``, in template topology.
 
     Args:

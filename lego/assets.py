@@ -30,7 +30,7 @@ from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 from lego.recipes import RECIPES, SHIPPED_RECIPES
 from lego.styles import STYLES
-from lego.utils import data_dir
+from lego.utils import data_dir, data_root
 
 __all__ = ["Head", "HEADS", "head_files", "dt_path", "load_model", "load_ds", "load_style", "load_encoder", "load_mage",
            "load_exemplar", "DEFAULT_STYLE_PRESET", "STYLE_PRESETS", "SHIPPED_PRESETS"]
@@ -50,7 +50,8 @@ class Head:
     Attributes:
         name: the registry key (``lego ... --model NAME``).
         folder: the head's data folder (a function: ``LEGO_DATA`` may move it at run time).
-        model_file, ds_file, mage_file, encoder_file: file names inside the folder.
+        model_file, ds_file, mage_file, encoder_file: file names inside the folder (``encoder_file``
+            None: the head renders like the tiny one and shares its image encoder).
         styles: the named styles whose exemplar pairs and D_T files ship.
         rebuild: the command that regenerates a missing model file.
     """
@@ -60,7 +61,7 @@ class Head:
     model_file: str
     ds_file: str
     mage_file: str
-    encoder_file: str
+    encoder_file: str | None
     styles: tuple[str, ...]
     rebuild: str
 
@@ -78,7 +79,7 @@ class Head:
 
     @property
     def encoder_path(self) -> Path:
-        return self.folder() / self.encoder_file
+        return HEADS["tiny"].encoder_path if self.encoder_file is None else self.folder() / self.encoder_file
 
     @property
     def exemplar_dir(self) -> Path:
@@ -93,6 +94,10 @@ class Head:
 HEADS: dict[str, Head] = {
     "tiny": Head("tiny", data_dir, "tiny_head.npz", "ds_tiny.pt", "mage_tiny.pt", "tiny_encoder.pt",
                  tuple(STYLES), "lego build-data"),
+    # The ICT Face Model Light (lego.heads.ict). Its model ships; its D_S, MAGE and styles are to come
+    # (issue 29), and their loaders say so.
+    "ict": Head("ict", lambda: data_root() / "ict", "ict_head.npz", "ds_tiny.pt", "mage_tiny.pt", None, (),
+                "lego build-data --model ict --from PATH/TO/ict_face_model_light.npz"),
 }
 
 
@@ -142,8 +147,8 @@ def load_ds(head_name: str = "tiny") -> SurfaceDeformationNetwork:
     """
     path = head_files(head_name).ds_path()
     if not path.is_file():
-        raise FileNotFoundError(f"the shipped D_S is missing ({path}); restore it from git or retrain it "
-                                "with `lego pretrain --preset tiny --force`")
+        raise FileNotFoundError(f"the {head_name} head's D_S is missing ({path}); restore it from git or train it "
+                                f"with `lego pretrain --model {head_name} --preset tiny --force`")
     return load_network(path)[0]
 
 

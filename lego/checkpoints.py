@@ -199,10 +199,13 @@ def load_state(path: str | PathLike, module: nn.Module, payload: Mapping[str, An
     this is the step that trusts the tensors' shapes.
 
     Raises:
-        ValueError: the base is missing or another network, the weights do not fit,
-            or they fail the stored id (file corrupted).
+        ValueError: a stored tensor holds NaN or infinite values, the base is missing or another
+            network, the weights do not fit, or they fail the stored id (file corrupted).
     """
     state = dict(payload["state_dict"])
+    for name, tensor in state.items():  # a NaN weight would run the whole pipeline and fail at the output
+        if isinstance(tensor, torch.Tensor) and tensor.is_floating_point() and not torch.isfinite(tensor).all():
+            raise ValueError(f"{path}: the stored tensor {name!r} holds NaN or infinite values; refused")
     if payload["base_id"] is not None:
         if base is None or weights_id(base) != payload["base_id"]:
             raise ValueError(f"{path} is stored as its difference from the network with id "

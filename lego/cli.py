@@ -32,7 +32,7 @@ from pathlib import Path
 from lego.assets import SHIPPED_PRESETS
 from lego.finetune import TRAINABLE
 from lego.recipes import RECIPES
-from lego.utils import TrainingInterrupted
+from lego.utils import TrainingInterrupted, apply_thread_setting
 
 __all__ = ["build_parser", "main"]
 
@@ -85,23 +85,9 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
     p.set_defaults(command_module="export_rig")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``lego`` argument parser; each command's ``command_module`` (in :mod:`lego.commands`) runs it."""
-    parser = argparse.ArgumentParser(prog="lego", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    force_help = "replace an existing output (never done without it)"
-    p = sub.add_parser("build-data", help="regenerate data/synthetic/ (equal to the shipped files to 1e-6 m)")
-    p.add_argument("--out", type=Path, default=None, help="folder to write into (default: data/synthetic)")
-    p.add_argument("--force", action="store_true", help=force_help)
-    p.set_defaults(command_module="build_data")
-    p = sub.add_parser("demo", help="the main job on the shipped models: unseen faces in three topologies, five styles, "
-                       "a blend, a talking GIF, index.html")
-    p.add_argument("--out", type=Path, default=Path("demo_out"),
-                   help="output folder: new, empty, or an earlier demo's (replaced atomically)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--size", type=int, default=256, help="picture size in pixels")
-    p.set_defaults(command_module="demo")
-    model_help = "the morphable model: tiny (the shipped synthetic head) or path/to/generic_model.pkl (FLAME)"
+def _add_training_parsers(sub: argparse._SubParsersAction, force_help: str, model_help: str,
+                          unfinished_help: str) -> None:
+    """The commands that train the shipped networks: pretrain, train-encoder, train-mage."""
     p = sub.add_parser("pretrain", help="train the surface deformation network D_S on a morphable model")
     p.add_argument("--model", default="tiny", help=model_help)
     p.add_argument("--preset", choices=["tiny", "paper"], default="tiny")
@@ -131,8 +117,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warm-start", type=int, default=None, metavar="N",
                    help="faces for the ridge warm start of the projection head (default: the preset's 512)")
     p.add_argument("--ds", type=Path, default=None, help="the D_S checkpoint (default data/synthetic/ds_tiny.pt)")
+    p.add_argument("--allow-unfinished", action="store_true", help=unfinished_help)
     p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(command_module="train_mage")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``lego`` argument parser; each command's ``command_module`` (in :mod:`lego.commands`) runs it."""
+    parser = argparse.ArgumentParser(prog="lego", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    force_help = "replace an existing output (never done without it)"
+    unfinished_help = "use a D_S whose pretraining stopped early (an interrupted or periodic checkpoint)"
+    p = sub.add_parser("build-data", help="regenerate a head's shipped data: data/synthetic/ (equal to the shipped "
+                       "files to 1e-6 m), or data/ict/ with --model ict --from PATH")
+    p.add_argument("--model", choices=("tiny", "ict"), default="tiny", help="the head whose data to build")
+    p.add_argument("--from", dest="source", type=Path, default=None,
+                   help="with --model ict: the packed ict_face_model_light.npz (LICENSE-ICT-FaceKit beside it)")
+    p.add_argument("--out", type=Path, default=None, help="folder to write into (default: the head's data folder)")
+    p.add_argument("--force", action="store_true", help=force_help)
+    p.set_defaults(command_module="build_data")
+    p = sub.add_parser("demo", help="the main job on the shipped models: unseen faces in three topologies, five styles, "
+                       "a blend, a talking GIF, index.html")
+    p.add_argument("--out", type=Path, default=Path("demo_out"),
+                   help="output folder: new, empty, or an earlier demo's (replaced atomically)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", type=int, default=256, help="picture size in pixels")
+    p.set_defaults(command_module="demo")
+    model_help = ("the morphable model: a shipped head (tiny, the synthetic one; ict, the ICT Face Model Light), "
+                  "or path/to/generic_model.pkl (FLAME)")
+    _add_training_parsers(sub, force_help, model_help, unfinished_help)
     _add_application_parsers(sub, force_help)
     p = sub.add_parser("finetune", help="one-shot fine-tuning of D_S into a style (D_T)")
     p.add_argument("--model", default="tiny", help=model_help + "; with a FLAME model give --ds and --exemplar")
@@ -156,6 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="D_T path (default data/synthetic/styles/dt_STYLE_PRESET.pt, or ./dt_LABEL_PRESET.pt for --exemplar)")
     p.add_argument("--force", action="store_true", help=force_help)
     p.add_argument("--ds", type=Path, default=None, help="the D_S checkpoint (default data/synthetic/ds_tiny.pt)")
+    p.add_argument("--allow-unfinished", action="store_true", help=unfinished_help)
     p.add_argument("--clip-model", default=None, help="use a real CLIP image tower of this open_clip architecture")
     p.add_argument("--clip-weights", type=Path, default=None, help="local CLIP checkpoint file (never downloaded)")
     p.add_argument("--clip-config", type=Path, default=None, help="open_clip model config JSON for --clip-model")
@@ -168,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run one ``lego`` command; 0 on success, 2 for bad input, 130 when interrupted."""
     args = build_parser().parse_args(argv)
     try:
+        apply_thread_setting()  # a bad LEGO_THREADS is an error of this command, not a traceback at import
         # Lazy on purpose: a command imports only its own stack (the renderer, GL, trimesh).
         importlib.import_module(f"lego.commands.{args.command_module}").main(args)
     except TrainingInterrupted as stop:
@@ -177,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"lego {args.command}: interrupted; nothing was written", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, ImportError) as exc:
+    except (ValueError, ImportError, OSError) as exc:  # OSError: a missing file, a full disk, a file-size limit
         print(f"lego {args.command}: error: {exc}", file=sys.stderr)
         return 2
     return 0

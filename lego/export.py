@@ -28,6 +28,8 @@ import torch
 
 from lego.animate import open_jaw
 from lego.mesh import save_mesh
+from lego.morphable import MAX_JAW_RADIANS, check_coefficients
+from lego.stylize import Stylizer
 from lego.utils import atomic_dir, check_output_dir
 
 __all__ = ["RIG_OWNER", "export_blendshapes", "read_rig_glb"]
@@ -89,7 +91,7 @@ def read_rig_glb(path: str | Path) -> dict[str, Any]:
     return {"neutral": neutral, "faces": faces, "targets": targets}
 
 
-def export_blendshapes(stylizer: Any, face: Any, style: Any, out: str | Path, *, amplitude: float = 2.0,
+def export_blendshapes(stylizer: Stylizer, face: Any, style: Any, out: str | Path, *, amplitude: float = 2.0,
                        jaw_angle: float = 0.3, z: torch.Tensor | None = None) -> dict[str, Any]:
     """Write a stylized blend-shape rig of ``face`` in ``style`` to the folder ``out`` (see the module docstring).
 
@@ -107,8 +109,8 @@ def export_blendshapes(stylizer: Any, face: Any, style: Any, out: str | Path, *,
     """
     out = Path(out)
     check_output_dir(out, owner=RIG_OWNER)
-    if not (np.isfinite(amplitude) and np.isfinite(jaw_angle)):
-        raise ValueError("export_blendshapes: amplitude and jaw_angle must be finite")
+    check_coefficients(amplitude, "the amplitude (--amplitude)")
+    check_coefficients(jaw_angle, "the jaw angle (--jaw)", MAX_JAW_RADIANS)
     model = stylizer.model
     dt = stylizer.style(style)
     e = model.n_expr

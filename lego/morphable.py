@@ -30,7 +30,14 @@ from lego.flame_layout import flame_arrays
 from lego.flame_pickle import read_flame_pickle
 from lego.utils import atomic_path
 
-__all__ = ["FLAME_JOINTS", "STAGE_REGIONS", "REQUIRED_REGIONS", "batch_rodrigues", "MorphableModel", "flame_regions"]
+__all__ = ["FLAME_JOINTS", "STAGE_REGIONS", "REQUIRED_REGIONS", "batch_rodrigues", "MorphableModel", "flame_regions",
+           "MAX_COEFFICIENT", "MAX_JAW_RADIANS", "check_coefficients"]
+
+#: The largest identity or expression coefficient lego takes, in the model's standard deviations
+#: (its coefficients are drawn N(0, 1)): beyond it a face is no longer one the model describes.
+MAX_COEFFICIENT = 5.0
+#: The largest jaw opening lego takes, radians (about 57 degrees).
+MAX_JAW_RADIANS = 1.0
 
 #: Joint order of FLAME's kinematic tree.
 FLAME_JOINTS = ("global", "neck", "jaw", "left_eye", "right_eye")
@@ -48,6 +55,16 @@ STAGE_REGIONS: dict[str, tuple[str, ...]] = {
 REQUIRED_REGIONS = tuple(dict.fromkeys(r for names in STAGE_REGIONS.values() for r in names))
 
 _FORMAT = "lego-morphable-v1"
+
+
+def check_coefficients(values: Tensor | np.ndarray | float, what: str, limit: float = MAX_COEFFICIENT) -> None:
+    """Refuse non-finite ``values`` or any beyond ``limit`` in absolute value, naming ``what`` and the range."""
+    v = torch.as_tensor(np.asarray(values, dtype=np.float64))
+    if not torch.isfinite(v).all():
+        raise ValueError(f"{what} must be finite numbers")
+    if v.numel() and float(v.abs().max()) > limit:
+        raise ValueError(f"{what} must lie within +-{limit:g} (the model's standard deviations for coefficients, "
+                         f"radians for the jaw), got {float(v.abs().max()):.4g}")
 
 
 def batch_rodrigues(axis_angle: Tensor) -> Tensor:
@@ -186,6 +203,12 @@ class MorphableModel(nn.Module):
     def f(self) -> Tensor:
         """FLAME's name for ``faces``."""
         return self.faces
+
+    @property
+    def expression_names(self) -> tuple[str, ...]:
+        """The expression components' names (ARKit's for ICT; ``psi0, psi1, ...`` when the model names none)."""
+        names = self.component_names.get("expression")
+        return tuple(names) if names else tuple(f"psi{i}" for i in range(self.n_expr))
 
     @property
     def n_verts(self) -> int:

@@ -14,6 +14,7 @@ same number of points for every sampler so that only coverage differs.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, dataclass
 from os import PathLike
 from pathlib import Path
@@ -36,7 +37,7 @@ from lego.utils import (
     warmup_cosine_lr,
 )
 
-__all__ = ["PretrainConfig", "pretrain", "LatentFit", "fit_latent"]
+__all__ = ["PretrainConfig", "unfinished_steps", "check_finished", "pretrain", "LatentFit", "fit_latent"]
 
 
 @dataclass(frozen=True)
@@ -160,6 +161,29 @@ def pretrain(
     checkpoint(end)
     net.eval()
     return history
+
+
+def unfinished_steps(payload: dict[str, Any]) -> tuple[int, int] | None:
+    """``(step, steps)`` when a D_S checkpoint is an unfinished pretraining (interrupted, or a periodic
+    save), else None: what ``lego pretrain`` wrote records both in the file."""
+    extra = payload.get("extra", {})
+    stored = extra.get("pretrain_config")
+    if payload.get("kind") != "D_S" or not isinstance(stored, dict) or "step" not in extra or "steps" not in stored:
+        return None
+    step, steps = int(extra["step"]), int(stored["steps"])
+    return (step, steps) if step < steps else None
+
+
+def check_finished(path: str | PathLike, *, allow_unfinished: bool = False) -> None:
+    """Refuse a D_S file whose pretraining stopped early (``--allow-unfinished`` lets it through, with a warning)."""
+    left = unfinished_steps(read_checkpoint(path))
+    if left is None:
+        return
+    message = (f"{path} is an unfinished pretraining (step {left[0]:,} of {left[1]:,}): continue it with "
+               f"`lego pretrain --resume --out {path}`")
+    if not allow_unfinished:
+        raise ValueError(message + ", or pass --allow-unfinished to use it as it is")
+    warnings.warn(message + "; used as it is (--allow-unfinished)", stacklevel=2)
 
 
 def _same_schedule(stored: dict[str, Any] | None, config: PretrainConfig) -> bool:

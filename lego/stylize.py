@@ -28,6 +28,7 @@ chosen topology with it:
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from os import PathLike
@@ -41,11 +42,15 @@ from lego.assets import DEFAULT_STYLE_PRESET, SHIPPED_PRESETS, STYLE_PRESETS, lo
 from lego.mage.fit import DEFAULT_REFINE_STEPS, refine_latent
 from lego.mage.model import MAGE
 from lego.mesh import Mesh, load_mesh
-from lego.morphable import MorphableModel
+from lego.morphable import MorphableModel, check_coefficients
 from lego.nets import SurfaceDeformationNetwork
 from lego.remesh import closest_point
 
-__all__ = ["Stylized", "Stylizer", "blend", "TOPOLOGIES", "locate_points", "displace_points"]
+__all__ = ["Stylized", "Stylizer", "blend", "BLEND_WEIGHT_RANGE", "TOPOLOGIES", "locate_points", "displace_points"]
+
+#: The range of each weight of :func:`blend`: from 0 to 1 interpolates; beyond it, up to one style's length
+#: past either end, extrapolates (weights far outside give networks that no longer make a face).
+BLEND_WEIGHT_RANGE = (-1.0, 2.0)
 
 #: The named output topologies of :meth:`Stylizer.stylize` (a :class:`Mesh` is the third way).
 TOPOLOGIES = ("template", "input")
@@ -83,14 +88,18 @@ def blend(dts: Sequence[SurfaceDeformationNetwork], weights: Sequence[float]) ->
 
     Raises:
         ValueError: fewer than one network, a weight count that differs,
-            non-finite weights, weights that do not sum to 1, or networks of
-            different configs.
+            non-finite weights, weights that do not sum to 1 or leave ``BLEND_WEIGHT_RANGE``,
+            or networks of different configs.
     """
     if len(dts) < 1 or len(dts) != len(weights):
         raise ValueError(f"blend: give one weight per D_T, got {len(dts)} networks and {len(weights)} weights")
     w = [float(x) for x in weights]
     if not all(np.isfinite(w)) or abs(sum(w) - 1.0) > 1e-6:
         raise ValueError(f"blend: the weights must be finite and sum to 1, got {w} (sum {sum(w):.6g})")
+    lo, hi = BLEND_WEIGHT_RANGE
+    if not all(lo <= x <= hi for x in w):
+        raise ValueError(f"blend: each weight must lie in [{lo:g}, {hi:g}] (interpolation, or extrapolation by "
+                         f"up to one style's length), got {w}")
     first = dts[0]
     states = [d.state_dict() for d in dts]
     for i, d in enumerate(dts[1:], 1):
@@ -165,6 +174,7 @@ class Stylizer:
         """``z_e = M_exp(psi)``: ``(B, <=E)`` (or ``(<=E,)``) coefficients, the rest zero -> ``(B, z_e)``."""
         psi = torch.as_tensor(np.asarray(expression, dtype=np.float32))
         psi = psi.reshape(1, -1) if psi.ndim < 2 else psi
+        check_coefficients(psi, "expression coefficients")
         if psi.shape[1] > self.model.n_expr:
             raise ValueError(f"expression has {psi.shape[1]} coefficients, the model {self.model.n_expr}")
         psi = torch.nn.functional.pad(psi, (0, self.model.n_expr - psi.shape[1]))
@@ -179,6 +189,7 @@ class Stylizer:
     def encode(self, verts: Any, faces: Any = None, expression: Any = None) -> Tensor:
         """``(1, Z)``: MAGE's latent of a face, refined on the face (``refine_steps``), with
         ``z_e`` replaced by ``M_exp(expression)`` if given."""
+        verts, faces = _drop_unreferenced(verts, faces)
         with torch.no_grad():
             z = self.mage.encode(verts, faces)
         if self.refine_steps:
@@ -232,6 +243,24 @@ class Stylizer:
         styled = dt.deform_template(self.model, z)[0].double().numpy()
         tf = self.model.faces.numpy()
         return displace_points(face.verts, locate_points(recon, tf, face.verts), styled - recon, tf)
+
+
+def _drop_unreferenced(verts: Any, faces: Any) -> tuple[Any, Any]:
+    """A mesh's vertices that some face uses, and its faces renumbered; warns how many were dropped.
+    (A point cloud, or a mesh that uses every vertex, comes back as it is.)"""
+    if faces is None:
+        return verts, faces
+    f = np.asarray(faces)
+    n = len(verts)
+    used = np.unique(f.ravel())
+    if len(used) == n:
+        return verts, faces
+    warnings.warn(f"{n - len(used)} of the face's {n} vertices are used by no triangle; they are ignored when "
+                  "reading its latent", stacklevel=3)
+    remap = np.full(n, -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    v = verts[torch.as_tensor(used)] if isinstance(verts, torch.Tensor) else np.asarray(verts)[used]
+    return v, remap[f]
 
 
 def locate_points(surface: np.ndarray, faces: np.ndarray, points: Any) -> tuple[np.ndarray, np.ndarray]:

@@ -7,9 +7,11 @@ import dataclasses
 import math
 import os
 import random
+import re
 import shutil
 import tempfile
 import typing
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Callable, Iterator, TypeVar
@@ -19,8 +21,8 @@ import torch
 
 __all__ = [
     "T", "seed_everything", "warmup_cosine_lr", "step_generator", "apply_thread_setting", "resolve_device",
-    "TrainingInterrupted", "deferred_interrupts", "frozen", "on_device", "default_device", "data_dir",
-    "clean_stale_temporaries", "check_writable", "atomic_path", "SHIPPED_NOTE", "check_new_output",
+    "TrainingInterrupted", "deferred_interrupts", "frozen", "on_device", "default_device", "data_dir", "data_root",
+    "clean_stale_temporaries", "check_writable", "check_number", "atomic_path", "SHIPPED_NOTE", "check_new_output",
     "OUTPUT_MARKER", "check_output_dir", "atomic_dir", "read_format_file", "config_to_dict", "config_from_dict",
 ]
 
@@ -167,12 +169,16 @@ def default_device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
+def data_root() -> Path:
+    """The shipped ``data`` folder, one subfolder per head (override with ``LEGO_DATA_ROOT``)."""
+    env = os.environ.get("LEGO_DATA_ROOT")
+    return Path(env) if env else Path(__file__).resolve().parent.parent / "data"
+
+
 def data_dir() -> Path:
-    """The shipped ``data/synthetic`` folder (override with ``LEGO_DATA``)."""
+    """The tiny head's shipped ``data/synthetic`` folder (override with ``LEGO_DATA``)."""
     env = os.environ.get("LEGO_DATA")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parent.parent / "data" / "synthetic"
+    return Path(env) if env else data_root() / "synthetic"
 
 
 # Temporary names carry the writer's PID, so a later run can tell a killed
@@ -205,8 +211,10 @@ def clean_stale_temporaries(folder: Path, name: str) -> list[Path]:
     removed = []
     if not folder.is_dir():
         return removed
-    for entry in folder.glob(f".{name}{_TMP_TAG}*"):
-        pid = entry.name[len(f".{name}{_TMP_TAG}"):].split("-", 1)[0]
+    prefix = f".{name}{_TMP_TAG}"
+    # A plain prefix test, not a glob: a name may hold [ ] * ?, which a pattern would read as wildcards.
+    for entry in (e for e in folder.iterdir() if e.name.startswith(prefix)):
+        pid = entry.name[len(prefix):].split("-", 1)[0]
         if not pid.isdigit() or _pid_alive(int(pid)):
             continue
         if entry.is_dir() and not entry.is_symlink():
@@ -227,7 +235,7 @@ def check_writable(path: str | os.PathLike, *, what: str = "output", overwrite: 
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"{what} {path} is a folder; give a file path")
-    if path.exists() and not overwrite:
+    if (path.exists() or path.is_symlink()) and not overwrite:
         raise ValueError(f"{what} {path} already exists; pass --force to replace it or choose another path")
     parent = path.parent
     while not parent.exists():
@@ -275,7 +283,7 @@ def check_new_output(path: Path, *, force: bool, what: str, resume_hint: bool = 
     file under the shipped ``data/synthetic``, why replacing it matters (``shipped_note``).
     """
     check_writable(path, what=what)
-    if path.exists() and not force:
+    if (path.exists() or path.is_symlink()) and not force:  # a dangling link is something there too
         shipped = data_dir().resolve() in path.resolve().parents
         why = f" It is a shipped file: {shipped_note}." if shipped else ""
         resume = " --resume to continue it," if resume_hint else ""
@@ -289,26 +297,27 @@ def check_new_output(path: Path, *, force: bool, what: str, resume_hint: bool = 
 OUTPUT_MARKER = ".lego-output"
 
 
-def check_output_dir(path: str | os.PathLike, *, owner: str) -> Path:
+def check_output_dir(path: str | os.PathLike, *, owner: str, option: str = "--out") -> Path:
     """Check, before any work, that ``path`` may become (or be replaced by) ``owner``'s output folder.
 
     Allowed: a path that does not exist yet, an empty folder, or a folder an
     earlier ``owner`` run wrote (it holds :data:`OUTPUT_MARKER` naming ``owner``).
     Refused with ``ValueError``: a file, the working folder or one of its
-    parents, and any other folder (its contents are the user's).
+    parents, and any other folder (its contents are the user's). ``option`` is the
+    command-line option the messages name.
     """
     path = Path(path)
     resolved = path.resolve()
     if resolved == Path.cwd().resolve() or resolved in Path.cwd().resolve().parents or resolved == Path.home():
-        raise ValueError(f"--out {path} is the working folder, one of its parents or home; "
+        raise ValueError(f"{option} {path} is the working folder, one of its parents or home; "
                          "give a new folder name such as demo_out")
     if path.exists() or path.is_symlink():
         if not path.is_dir() or path.is_symlink():
-            raise ValueError(f"--out {path} exists and is not a folder; it is left alone: choose another name")
+            raise ValueError(f"{option} {path} exists and is not a folder; it is left alone: choose another name")
         marker = path / OUTPUT_MARKER
         mine = marker.is_file() and marker.read_text(errors="replace").strip() == owner
         if not mine and any(path.iterdir()):
-            raise ValueError(f"--out {path} is a folder that {owner} did not write; its contents are left alone: "
+            raise ValueError(f"{option} {path} is a folder that {owner} did not write; its contents are left alone: "
                              "choose a new or empty folder")
     check_writable(path / OUTPUT_MARKER, what="output folder")
     return path
@@ -353,6 +362,35 @@ def atomic_dir(path: str | os.PathLike, *, owner: str = "lego") -> Iterator[Path
             shutil.rmtree(stage)
 
 
+#: The members of a ``torch.save`` archive, below its one top-level folder.
+_TORCH_MEMBER = re.compile(r"(data\.pkl|\.format_version|\.storage_alignment|byteorder|version|"
+                           r"\.data/serialization_id|data/\d+)")
+
+
+def _check_torch_archive(path: Path, what: str) -> None:
+    """Refuse, before torch unpacks anything, a zip that ``torch.save`` did not write: a member torch does
+    not write, a compressed member (torch stores them; compression is how a small file unpacks to
+    gigabytes), or declared sizes larger than the file."""
+    if not zipfile.is_zipfile(path):
+        return  # not an archive: torch.load refuses it with its own reason
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = archive.infolist()
+    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise ValueError(f"{path} is not {what} (a damaged archive: {exc})") from None
+    prefixes = {m.filename.split("/", 1)[0] for m in members}
+    for m in members:
+        rest = m.filename.split("/", 1)[1] if "/" in m.filename else ""
+        if len(prefixes) != 1 or not _TORCH_MEMBER.fullmatch(rest):
+            raise ValueError(f"{path} is not {what}: its archive holds {m.filename!r}, which torch.save never "
+                             "writes; refused before loading")
+        if m.compress_type != zipfile.ZIP_STORED:
+            raise ValueError(f"{path} is not {what}: its member {m.filename!r} is compressed, which torch.save "
+                             "never does; refused before loading (it could unpack to any size)")
+    if sum(m.file_size for m in members) > path.stat().st_size:
+        raise ValueError(f"{path} is not {what}: its archive declares more bytes than the file holds")
+
+
 def read_format_file(path: str | os.PathLike, file_format: str, what: str) -> dict:
     """A ``torch.save``d dict read with ``weights_only=True`` (a file cannot run code),
     checked to carry ``"format": file_format``.
@@ -362,12 +400,12 @@ def read_format_file(path: str | os.PathLike, file_format: str, what: str) -> di
     A file that pickles Python code (say a call to ``os.system``) is refused with a message
     saying so and naming the call.
     """
-    import pickle  # local: only this function needs them
-    import re
+    import pickle  # local: only this function needs it
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist ({what} expected)")
+    _check_torch_archive(path, what)
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
@@ -413,3 +451,15 @@ def config_from_dict(cls: type[T], data: Mapping[str, Any]) -> T:
             value = tuple(value)
         values[name] = value
     return cls(**values)
+
+
+def check_number(value: float, option: str, lo: float, hi: float, *, integer: bool = False) -> float:
+    """``value`` if it is a finite number in ``[lo, hi]`` (an integer with ``integer``), else a ``ValueError``
+    naming ``option`` and the range: every command checks its options with it before any work."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and lo <= value <= hi
+    if ok and integer and not float(value).is_integer():
+        ok = False
+    if not ok:
+        kind = "an integer" if integer else "a number"
+        raise ValueError(f"{option} must be {kind} from {lo:g} to {hi:g}, got {value!r}")
+    return value

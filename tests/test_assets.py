@@ -26,7 +26,7 @@ from lego.styles import STYLES
 
 def test_the_tiny_head_and_every_file_it_ships():
     tiny = head_files("tiny")
-    assert set(HEADS) == {"tiny"} and tiny.styles == tuple(STYLES)
+    assert set(HEADS) == {"tiny", "ict"} and tiny.styles == tuple(STYLES)
     for path in (tiny.model_path, tiny.ds_path(), tiny.mage_path, tiny.encoder_path, tiny.exemplar_dir):
         assert path.exists(), path
     for style in STYLES:
@@ -37,6 +37,15 @@ def test_the_tiny_head_and_every_file_it_ships():
     shipped = {dt_path(s, p).name for s in STYLES for p in SHIPPED_PRESETS}
     assert {p.name for p in (tiny.folder() / "styles").glob("dt_*.pt")} == shipped
     assert DEFAULT_STYLE_PRESET in SHIPPED_PRESETS and STYLE_PRESETS == tuple(RECIPES)
+
+
+def test_the_ict_head_ships_its_model_and_says_what_is_still_to_come():
+    ict = head_files("ict")
+    assert ict.model_path.is_file() and ict.styles == ()
+    assert ict.encoder_path == head_files("tiny").encoder_path  # it renders like the tiny head, shares its encoder
+    assert load_model("ict").n_verts == 5026
+    with pytest.raises(FileNotFoundError, match="the ict head's D_S is missing.*lego pretrain --model ict"):
+        load_ds("ict")
 
 
 def test_loaders_bind_what_they_load_to_the_shipped_ds():
@@ -55,7 +64,7 @@ def test_loaders_bind_what_they_load_to_the_shipped_ds():
 
 
 def test_bad_names_and_missing_files_say_what_to_do(tmp_path, monkeypatch):
-    with pytest.raises(ValueError, match="unknown head 'flame': the shipped heads are tiny"):
+    with pytest.raises(ValueError, match="unknown head 'flame': the shipped heads are ict, tiny"):
         head_files("flame")
     ds = load_ds()
     with pytest.raises(ValueError, match="unknown style 'gargoyle'"):
@@ -69,12 +78,12 @@ def test_bad_names_and_missing_files_say_what_to_do(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match="no such file"):
         load_model(tmp_path / "nope.pkl")
     (tmp_path / "model.obj").write_text("v 0 0 0\n")
-    with pytest.raises(ValueError, match="expected tiny, a FLAME .pkl or a lego .npz"):
+    with pytest.raises(ValueError, match="expected ict or tiny, a FLAME .pkl or a lego .npz"):
         load_model(tmp_path / "model.obj")
     monkeypatch.setenv("LEGO_DATA", str(tmp_path / "empty"))  # the folder moves at run time
     with pytest.raises(FileNotFoundError, match="run `lego build-data`"):
         load_model("tiny")
-    with pytest.raises(FileNotFoundError, match="retrain it"):
+    with pytest.raises(FileNotFoundError, match="the tiny head.s D_S is missing"):
         load_ds()
     with pytest.raises(FileNotFoundError, match="lego train-encoder"):
         load_encoder()

@@ -490,3 +490,133 @@ def test_write_npz_deterministic_moved_to_checkpoints_and_still_imports_from_mor
     assert (tmp_path / "1.npz").read_bytes() == (tmp_path / "2.npz").read_bytes()
     with np.load(tmp_path / "1.npz") as d:
         assert sorted(d.files) == ["a", "b"] and np.array_equal(d["b"], arrays["b"])
+
+
+# -- issue 28: archives that unpack to gigabytes, and fuzzed files ---------------------------------
+
+
+def test_a_compressed_or_foreign_archive_member_is_refused_before_loading(tmp_path):
+    import zipfile
+
+    from lego.assets import load_ds
+
+    ds = load_ds()
+    with zipfile.ZipFile(DT) as src:
+        members = [(info, src.read(info)) for info in src.infolist()]
+    prefix = members[0][0].filename.split("/", 1)[0]
+    for label, extra_member, compression in (("compressed", None, zipfile.ZIP_DEFLATED),
+                                             ("foreign", f"{prefix}/payload.bin", zipfile.ZIP_STORED)):
+        forged = tmp_path / f"{label}.pt"
+        with zipfile.ZipFile(forged, "w") as dst:
+            for info, data in members:
+                dst.writestr(info.filename, data, compress_type=compression)
+            if extra_member:
+                dst.writestr(extra_member, b"\0" * 1024)
+        with pytest.raises(ValueError, match="compressed|never writes"):
+            load_dt(forged, ds)
+
+
+def test_a_fuzzed_checkpoint_is_refused_or_loads_unchanged(tmp_path):
+    """Random byte flips anywhere in a real D_T file: a clean refusal, or the very same network."""
+    import numpy as np
+
+    from lego.assets import load_ds
+
+    ds = load_ds()
+    reference = {k: v.clone() for k, v in load_dt(DT, ds)[0].state_dict().items()}
+    data = DT.read_bytes()
+    rng = np.random.default_rng(28)
+    for trial in range(40):
+        blob = bytearray(data)
+        for at in rng.integers(0, len(blob), size=int(rng.integers(1, 8))):
+            blob[at] ^= int(rng.integers(1, 256))
+        path = tmp_path / f"fuzz{trial}.pt"
+        path.write_bytes(bytes(blob))
+        try:
+            dt, _ = load_dt(path, ds)
+        except (ValueError, FileNotFoundError):
+            continue
+        assert all(torch.equal(reference[k], v) for k, v in dt.state_dict().items()), f"trial {trial} loaded changed"
+
+
+def _cache_case(head, tmp_path):
+    import numpy as np
+
+    from lego.mage.operators import clear_operator_cache, surface_operators
+
+    v, f = head.v_template.numpy().astype(np.float64), head.faces.numpy()
+    fresh = surface_operators(v, f, k=24, cache=False)
+    cache = tmp_path / "cache"
+    clear_operator_cache()  # so the call computes and writes the file, not serves the memory's copy
+    surface_operators(v, f, k=24, cache_dir=cache)
+    (path,) = cache.glob("*.npz")
+    return v, f, fresh, path
+
+
+def _same_operators(a, b) -> bool:
+    import numpy as np
+
+    dense = all(np.array_equal(getattr(a, n), getattr(b, n)) for n in ("mass", "evals", "evecs", "frames"))
+    return dense and all((getattr(a, n) != getattr(b, n)).nnz == 0 for n in ("L", "grad_x", "grad_y"))
+
+
+@pytest.mark.parametrize("resign", [False, True], ids=["corrupted", "planted with a valid checksum"])
+def test_a_fuzzed_operator_cache_file_is_recomputed_never_used(head, tmp_path, resign):
+    """Each array of a real cache file corrupted in turn (random values, indices out of range, a
+    non-monotone index pointer, huge or NaN values, another shape): the next call recomputes the
+    operators exactly as a fresh computation gives them, in this process (no crash) and on disk."""
+    import numpy as np
+
+    from lego.mage import operator_store
+    from lego.mage.operators import clear_operator_cache, surface_operators
+
+    v, f, fresh, path = _cache_case(head, tmp_path)
+    with np.load(path, allow_pickle=False) as z:
+        original = {name: np.array(z[name]) for name in z.files}
+    rng = np.random.default_rng(0)
+    arrays = [n for n in original if n not in ("version", "key", "checksum")]
+    for name in arrays:
+        a = original[name]
+        # What breaks the file's structure (a shape, an index, a pointer, a NaN) is refused even under a
+        # valid checksum; random or huge values are refused by the checksum (and, where the operators'
+        # own properties show it, by those: positive masses, ascending eigenvalues, normalized bases).
+        variants = [a[: max(1, len(a) // 2)]]
+        if a.dtype.kind == "f":
+            variants.append(np.where(np.arange(a.size).reshape(a.shape) == 0, np.nan, a))
+        else:
+            variants.append(np.full_like(a, 10**9))
+        if name.endswith("indptr"):
+            variants.append(a[::-1].copy())
+        if not resign:
+            variants += [rng.standard_normal(a.shape).astype(a.dtype) if a.dtype.kind == "f"
+                         else rng.integers(0, 10**6, a.shape).astype(a.dtype), np.full_like(a, 1e30)]
+        for bad in variants:
+            planted = {**original, name: bad}
+            if resign:
+                planted["checksum"] = np.array(operator_store._checksum(
+                    {k: planted[k] for k in arrays}))
+            np.savez(path, **planted)
+            clear_operator_cache()
+            got = surface_operators(v, f, k=24, cache_dir=path.parent)
+            assert _same_operators(got, fresh), f"{name}: a planted cache file was used"
+            clear_operator_cache()
+            assert _same_operators(surface_operators(v, f, k=24, cache_dir=path.parent), fresh)  # rewritten
+    clear_operator_cache()
+
+
+def test_a_compressed_operator_cache_file_is_never_unpacked(head, tmp_path):
+    import zipfile
+
+    from lego.mage.operators import clear_operator_cache, surface_operators
+
+    v, f, fresh, path = _cache_case(head, tmp_path)
+    with zipfile.ZipFile(path) as src:
+        members = [(info.filename, src.read(info)) for info in src.infolist()]
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as dst:
+        for name, data in members:
+            dst.writestr(name, data)
+    clear_operator_cache()
+    assert _same_operators(surface_operators(v, f, k=24, cache_dir=path.parent), fresh)
+    with zipfile.ZipFile(path) as rewritten:
+        assert {info.compress_type for info in rewritten.infolist()} == {zipfile.ZIP_STORED}
+    clear_operator_cache()

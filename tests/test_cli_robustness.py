@@ -319,3 +319,158 @@ def test_an_ignored_sigint_stays_ignored(head):
             assert signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL  # SIGTERM still saves
     finally:
         signal.signal(signal.SIGINT, before)
+
+
+# ------------------------------------------------------------------ 10. hostile or careless values (issue 28)
+
+
+def _face(head, tmp_path: Path) -> Path:
+    return save_mesh(tmp_path / "face.obj", head.v_template.numpy(), head.faces.numpy())
+
+
+def _no_work(monkeypatch):
+    """Fail the test if a command gets as far as loading the shipped models."""
+    import lego.stylize
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the command loaded the models before checking its options")
+
+    monkeypatch.setattr(lego.stylize.Stylizer, "default", classmethod(refuse))
+
+
+@pytest.mark.parametrize("args, message", [
+    (["stylize", "{face}", "--style", "goblin", "--expression", "1e30,1e30"], "--expression must lie within"),
+    (["stylize", "{face}", "--style", "goblin", "--expression", "nan"], "finite"),
+    (["export-rig", "{face}", "--style", "goblin", "--amplitude", "1e20"], "--amplitude must lie within"),
+    (["export-rig", "{face}", "--style", "goblin", "--jaw", "3"], "--jaw must lie within"),
+    (["blend", "{face}", "--styles", "goblin,elf", "--weights", "1e9,-999999999"], "each in [-1, 2]"),
+    (["animate", "{face}", "--style", "goblin", "--size", "0"], "--size must be an integer from 16"),
+    (["animate", "{face}", "--style", "goblin", "--fps", "nan"], "--fps must be a number"),
+    (["animate", "{face}", "--style", "goblin", "--frames", "0"], "--frames must be an integer"),
+])
+def test_absurd_values_are_refused_before_any_work(head, tmp_path, capsys, monkeypatch, args, message):
+    _no_work(monkeypatch)
+    face = _face(head, tmp_path)
+    out = tmp_path / ("out.gif" if args[0] == "animate" else "rig" if args[0] == "export-rig" else "out.obj")
+    assert main([a.format(face=face) for a in args] + ["--out", str(out)]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_coefficients_beyond_the_range_are_refused_by_the_library_too(head):
+    from lego.animate import make_clip
+    from lego.morphable import MAX_COEFFICIENT
+    from lego.stylize import Stylizer, blend
+
+    stylizer = Stylizer.default(refine_steps=0)
+    with pytest.raises(ValueError, match="within"):
+        stylizer.expression_latent([MAX_COEFFICIENT * 2])
+    stylizer.expression_latent([MAX_COEFFICIENT])  # the edge of the range is allowed
+    with pytest.raises(ValueError, match="jaw angles"):
+        make_clip(torch.cat([torch.zeros(3, head.n_expr), torch.full((3, 1), 2.0)], 1), head)
+    goblin, elf = stylizer.style("goblin"), stylizer.style("elf")
+    with pytest.raises(ValueError, match=r"in \[-1, 2\]"):
+        blend([goblin, elf], [3.0, -2.0])
+    blend([goblin, elf], [1.5, -0.5])  # extrapolation by half a style is fine
+
+
+def test_a_dt_with_non_finite_weights_is_refused_when_loaded(tmp_path):
+    from lego.assets import dt_path, load_ds
+    from lego.checkpoints import load_dt
+
+    payload = torch.load(dt_path("elf", "tiny"), weights_only=True)
+    name = next(iter(payload["state_dict"]))
+    payload["state_dict"][name] = payload["state_dict"][name].clone()
+    payload["state_dict"][name].view(-1)[0] = float("nan")
+    torch.save(payload, tmp_path / "dt_nan.pt")
+    with pytest.raises(ValueError, match=f"'{name}' holds NaN or infinite values"):
+        load_dt(tmp_path / "dt_nan.pt", load_ds())
+
+
+def test_disk_errors_and_a_bad_thread_count_are_messages_not_tracebacks(head, tmp_path, capsys, monkeypatch):
+    import errno
+
+    import lego.commands.stylize
+
+    face = _face(head, tmp_path)
+
+    def full_disk(path, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(lego.commands.stylize, "save_mesh", full_disk)
+    out = tmp_path / "out.obj"
+    assert main(["stylize", str(face), "--style", "goblin", "--refine-steps", "0", "--out", str(out)]) == 2
+    assert "lego stylize: error: [Errno 28] No space left on device" in capsys.readouterr().err
+    assert not out.exists()
+    monkeypatch.setenv("LEGO_THREADS", "abc")
+    assert main(["stylize", str(face), "--style", "goblin", "--out", str(out)]) == 2
+    assert "LEGO_THREADS must be a positive integer, got 'abc'" in capsys.readouterr().err
+    # import lego with it warns instead of failing (a notebook keeps working)
+    proc = subprocess.run([sys.executable, "-c", "import lego"], env={**os.environ, "LEGO_THREADS": "abc"},
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "LEGO_THREADS must be a positive integer" in proc.stderr
+
+
+def test_a_dangling_symlink_at_out_is_not_replaced_without_force(head, tmp_path, capsys):
+    out = tmp_path / "out.obj"
+    out.symlink_to(tmp_path / "missing-target.obj")
+    assert main(["stylize", str(_face(head, tmp_path)), "--style", "goblin", "--out", str(out)]) == 2
+    assert "already exists" in capsys.readouterr().err and out.is_symlink()
+
+
+def test_the_meshes_folder_error_names_its_own_option(head, tmp_path, capsys, monkeypatch):
+    _no_work(monkeypatch)
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("mine")
+    args = ["animate", str(_face(head, tmp_path)), "--style", "goblin", "--out", str(tmp_path / "a.gif"),
+            "--meshes", str(tmp_path / "mine")]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "--meshes" in err and "--out" not in err
+
+
+def test_stale_temporaries_with_brackets_in_the_name_are_cleaned(tmp_path):
+    dead = _dead_pid()
+    stale = tmp_path / f".face[1].obj.lego-tmp-{dead}-abc.obj"
+    stale.write_bytes(b"half")
+    with atomic_path(tmp_path / "face[1].obj") as tmp:
+        tmp.write_bytes(b"whole")
+    assert not stale.exists() and (tmp_path / "face[1].obj").read_bytes() == b"whole"
+
+
+def test_an_unfinished_pretraining_is_refused_downstream_unless_allowed(tmp_path, capsys):
+    from lego.checkpoints import read_checkpoint
+    from lego.pretrain import check_finished, unfinished_steps
+
+    ds = tmp_path / "ds.pt"
+    assert main(["pretrain", "--steps", "4", "--out", str(ds), "--eval-faces", "1"]) == 0
+    assert unfinished_steps(read_checkpoint(ds)) is None
+    check_finished(ds)  # a finished run passes
+    payload = torch.load(ds, weights_only=True)
+    payload["extra"]["step"] = 1  # what an interrupted run leaves: one step of four
+    torch.save(payload, ds)
+    capsys.readouterr()
+    assert main(["train-mage", "--steps", "1", "--ds", str(ds), "--out", str(tmp_path / "m.pt")]) == 2
+    err = capsys.readouterr().err
+    assert "unfinished pretraining (step 1 of 4)" in err and "--allow-unfinished" in err
+    assert not (tmp_path / "m.pt").exists()
+    with pytest.warns(UserWarning, match="used as it is"):
+        check_finished(ds, allow_unfinished=True)
+
+
+def test_a_face_off_the_template_frame_is_pointed_at_align(head, tmp_path, capsys):
+    face = save_mesh(tmp_path / "cm.obj", head.v_template.numpy() * 100, head.faces.numpy())
+    assert main(["stylize", str(face), "--style", "goblin", "--out", str(tmp_path / "o.obj")]) == 2
+    assert "--align" in capsys.readouterr().err
+
+
+def test_vertices_used_by_no_face_are_ignored_with_a_warning(head, tmp_path):
+    import numpy as np
+
+    from lego.stylize import Stylizer
+
+    verts = np.concatenate([head.v_template.numpy(), [[0.0, 0.0, 0.0]]])
+    stylizer = Stylizer.default(refine_steps=0)
+    with pytest.warns(UserWarning, match="1 of the face's 2290 vertices are used by no triangle"):
+        z = stylizer.encode(verts, head.faces.numpy())
+    torch.testing.assert_close(z, stylizer.encode(head.v_template.numpy(), head.faces.numpy()))

@@ -13,8 +13,11 @@ import numpy as np
 from lego.animate import CLIPS, animate, make_clip, require_mp4_writer, write_video
 from lego.mesh import load_mesh, save_mesh
 from lego.stylize import Stylizer
-from lego.utils import atomic_dir, check_new_output, check_output_dir
+from lego.utils import atomic_dir, check_new_output, check_number, check_output_dir
 from lego.viz import render_mesh
+
+#: The picture sizes (pixels) and clip lengths (frames) the command accepts.
+MIN_PICTURE_PX, MAX_PICTURE_PX, MAX_FRAMES = 16, 2048, 10_000
 
 
 def run_animation(input_path: str | PathLike, out: str | PathLike, *, style: str, clip: str, frames: int = 24,
@@ -28,13 +31,16 @@ def run_animation(input_path: str | PathLike, out: str | PathLike, *, style: str
     ``lego.assets.DEFAULT_STYLE_PRESET``). Inputs and outputs are checked before any work.
     """
     start = time.perf_counter()
+    check_number(size, "--size", MIN_PICTURE_PX, MAX_PICTURE_PX, integer=True)
+    check_number(fps, "--fps", 0.1, 120)
+    check_number(frames, "--frames", 1, MAX_FRAMES, integer=True)
     out = check_new_output(Path(out), force=force, what="animation")
     if out.suffix.lower() not in (".gif", ".mp4"):
         raise ValueError(f"{out}: an animation must end in .gif or .mp4")
     if out.suffix.lower() == ".mp4":
         require_mp4_writer()
     if meshes_dir is not None:
-        check_output_dir(Path(meshes_dir), owner="lego animate")
+        check_output_dir(Path(meshes_dir), owner="lego animate", option="--meshes")
     face = load_mesh(input_path)
     stylizer = Stylizer.default(preset=preset)
     if clip in CLIPS:

@@ -1,16 +1,19 @@
-"""``lego build-data``: regenerate the tiny head's shipped data (the model and the exemplar pairs)."""
+"""``lego build-data``: regenerate a head's shipped data: the tiny head's model and exemplar pairs, or the
+ICT head's model from the packed ICT Face Model Light (``--model ict --from PATH``)."""
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from lego.assets import head_files
 from lego.exemplar import write_exemplars
+from lego.heads.ict import build_ict_head, build_report
 from lego.heads.tiny import build_tiny_head
 from lego.morphable import MorphableModel
 from lego.styles import STYLES
-from lego.utils import check_new_output
+from lego.utils import atomic_path, check_new_output
 
 
 def build_data(out: Path | None = None, *, force: bool = False) -> list[Path]:
@@ -31,6 +34,47 @@ def build_data(out: Path | None = None, *, force: bool = False) -> list[Path]:
     return [target, *write_exemplars(model, folder)]
 
 
+#: The MIT notice of ICT-FaceKit, which must travel with every model derived from it.
+ICT_LICENSE = "LICENSE-ICT-FaceKit"
+
+
+def build_ict_data(source: Path, out: Path | None = None, *, force: bool = False) -> list[Path]:
+    """Write the ICT head (``ict_head.npz``), what its decimation loses (``ict_head.json``) and ICT-FaceKit's
+    MIT notice into ``out`` (default: the ict head's folder, ``data/ict``).
+
+    ``source`` is the packed ``ict_face_model_light.npz``; its ``LICENSE-ICT-FaceKit`` must lie beside it.
+    Existing files are replaced only with ``force``.
+    """
+    source = Path(source)
+    licence = source.parent / ICT_LICENSE
+    if not licence.is_file():
+        raise FileNotFoundError(f"{licence}: ICT-FaceKit's MIT notice must lie beside {source.name}; a model "
+                                "derived from it ships with it")
+    ict = head_files("ict")
+    folder = ict.folder() if out is None else Path(out)
+    targets = [folder / ict.model_file, folder / "ict_head.json", folder / ICT_LICENSE]
+    for path in targets:
+        check_new_output(path, force=force, what="data file")
+    model = build_ict_head(source)
+    folder.mkdir(parents=True, exist_ok=True)
+    model.save(targets[0])
+    # The report from the saved model, exactly what users load.
+    report = build_report(source, MorphableModel.load(targets[0]))
+    with atomic_path(targets[1]) as tmp:
+        tmp.write_text(json.dumps(report, indent=1) + "\n")
+    with atomic_path(targets[2]) as tmp:
+        tmp.write_text(licence.read_text())
+    return targets
+
+
 def main(args: argparse.Namespace) -> None:
-    for path in build_data(args.out, force=args.force):
+    if args.model == "ict":
+        if args.source is None:
+            raise ValueError("--model ict needs --from PATH/TO/ict_face_model_light.npz (the packed ICT model)")
+        paths = build_ict_data(args.source, args.out, force=args.force)
+    elif args.source is not None:
+        raise ValueError("--from is read only with --model ict: the tiny head is generated, not converted")
+    else:
+        paths = build_data(args.out, force=args.force)
+    for path in paths:
         print(f"wrote {path}")

@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 
 from lego.demo import write_demo
+from lego.utils import check_number
 
 
 def main(args: argparse.Namespace) -> None:
+    check_number(args.size, "--size", 64, 2048, integer=True)
     summary = write_demo(args.out, seed=args.seed, size=args.size)
     print(f"wrote {len(summary['files'])} files, summary.json and index.html to {args.out} in "
           f"{summary['seconds']['total']} s (renderer {summary['renderer']}); stylized faces leave "

@@ -9,6 +9,7 @@ from typing import Any
 
 from lego.export import RIG_OWNER, export_blendshapes
 from lego.mesh import load_mesh
+from lego.morphable import MAX_JAW_RADIANS, check_coefficients
 from lego.stylize import Stylizer
 from lego.utils import check_output_dir
 
@@ -16,6 +17,8 @@ from lego.utils import check_output_dir
 def run_export_rig(input_path: str | PathLike, out: str | PathLike, *, style: str, amplitude: float = 2.0,
                    jaw_angle: float = 0.3, preset: str | None = None) -> dict[str, Any]:
     """Read a face and write its stylized rig folder (a style name loads ``preset``'s shipped D_T)."""
+    check_coefficients(amplitude, "--amplitude")
+    check_coefficients(jaw_angle, "--jaw", MAX_JAW_RADIANS)
     check_output_dir(Path(out), owner=RIG_OWNER)
     face = load_mesh(input_path)
     stylizer = Stylizer.default(preset=preset)

@@ -14,6 +14,7 @@ from lego.encoders.clip import OpenCLIPEncoder
 from lego.exemplar import load_exemplar_pair, validation_exemplars
 from lego.finetune import trainable_parameters
 from lego.metrics import stylization_errors
+from lego.pretrain import check_finished
 from lego.recipes import recipe, run_recipe
 from lego.render import HierarchicalRig
 from lego.styles import STYLES
@@ -33,9 +34,11 @@ def _check_arguments(style: str | None, exemplar: list[Path] | None, preset: str
         raise ValueError("--clip-model needs --clip-weights FILE: a CLIP with random weights stylizes nothing")
     if clip_weights is not None and not Path(clip_weights).is_file():
         raise FileNotFoundError(f"--clip-weights {clip_weights} does not exist (a local CLIP checkpoint expected)")
-    if model_spec not in HEADS and style is not None:
-        raise ValueError("--style NAME is a procedural style of the tiny head; with --model give your pair "
-                         "with --exemplar IDENTITY.obj STYLE.obj")
+    if style is not None and (model_spec not in HEADS or style not in HEADS[model_spec].styles):
+        shipped = HEADS[model_spec].styles if model_spec in HEADS else ()
+        raise ValueError(f"--style {style}: the {model_spec} model ships "
+                         + (f"the styles {', '.join(shipped)}" if shipped else "no styles")
+                         + "; give your own pair with --exemplar IDENTITY.obj STYLE.obj")
     if model_spec not in HEADS and ds_path is None:
         raise ValueError("--model needs --ds: the D_S pretrained on that model (lego pretrain --model ...)")
     if second_exemplars is not None and not recipe(preset).validated:
@@ -51,7 +54,8 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
                    out: Path | None, image_size: int, *, ds_path: Path | None = None, clip_model: str | None = None,
                    clip_weights: Path | None = None, clip_config: Path | None = None, device: str = "cpu",
                    force: bool = False, train: str | None = None, model_spec: str = "tiny",
-                   fit_steps: int | None = None, second_exemplars: list[list[Path]] | None = None) -> dict[str, Any]:
+                   fit_steps: int | None = None, second_exemplars: list[list[Path]] | None = None,
+                   allow_unfinished: bool = False) -> dict[str, Any]:
     """Make a D_T with recipe ``preset`` (``lego.recipes.RECIPES``) from a D_S (the shipped one by default),
     for a procedural style or a user's OBJ pair.
 
@@ -70,7 +74,9 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
     torch_device = resolve_device(device)
     seed_everything(seed)
     model = load_model(model_spec)
-    pair = load_exemplar(style) if style is not None else load_exemplar_pair(model, exemplar[0], exemplar[1])
+    head = model_spec if model_spec in HEADS else None  # a shipped head: its own D_S, exemplars and folder
+    pair = (load_exemplar(style, head) if style is not None
+            else load_exemplar_pair(model, exemplar[0], exemplar[1]))
     chosen = recipe(preset)
     validation = []
     if chosen.validated:
@@ -80,13 +86,14 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
                  **({} if train is None else {"train": train}),
                  **({} if fit_steps is None else {"fit_steps": fit_steps})}
     dataclasses.replace(chosen.config, **overrides)  # a bad --steps or --train fails here, before any loading
-    ds_path = ds_path or head_files("tiny").ds_path()
+    ds_path = ds_path or head_files(head or "tiny").ds_path()
+    check_finished(ds_path, allow_unfinished=allow_unfinished)
     ds, _ = load_network(ds_path)
     if (ds.cfg.n_shape, ds.cfg.n_expr) != (model.n_shape, model.n_expr):
         raise ValueError(f"{ds_path}: D_S takes {ds.cfg.n_shape}/{ds.cfg.n_expr} coefficients, the model "
                          f"{model.name} has {model.n_shape}/{model.n_expr}")
     # Shipped styles go next to the shipped D_S; a user's pair into the working folder.
-    out = out or (head_files("tiny").dt_path(pair.style, preset) if style is not None
+    out = out or (head_files(head).dt_path(pair.style, preset) if style is not None
                   else Path(f"dt_{pair.style}_{preset}.pt"))
     check_new_output(out, force=force, what="D_T")
     trainable_parameters(ds, train or chosen.config.train)  # a FiLM D_S with a hypernetwork recipe fails here
@@ -97,7 +104,7 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
         if clip_model is not None:
             encoder = OpenCLIPEncoder(clip_model, pretrained=clip_weights, model_config=clip_config, device=device)
         else:
-            encoder = load_encoder().to(torch_device)
+            encoder = load_encoder(head or "tiny").to(torch_device)
     start = time.perf_counter()
     dt, history, choice = run_recipe(preset, ds, pair, model=model, rig=rig, encoder=encoder,
                                      validation=validation, overrides=overrides, out=out)
@@ -120,7 +127,7 @@ def main(args: argparse.Namespace) -> None:
                             args.image_size, ds_path=args.ds, clip_model=args.clip_model,
                             clip_weights=args.clip_weights, clip_config=args.clip_config, device=args.device,
                             force=args.force, train=args.train, model_spec=args.model, fit_steps=args.fit_steps,
-                            second_exemplars=args.second_exemplar)
+                            second_exemplars=args.second_exemplar, allow_unfinished=args.allow_unfinished)
     if "prior_choice" in report:
         choice = report["prior_choice"]
         errors = choice["errors"]

@@ -14,8 +14,9 @@ import numpy as np
 from lego.mage.align import align_to_template
 from lego.mage.fit import DEFAULT_REFINE_STEPS
 from lego.mesh import Mesh, load_mesh, save_mesh
+from lego.morphable import check_coefficients
 from lego.nets import SurfaceDeformationNetwork
-from lego.stylize import TOPOLOGIES, Stylizer, blend
+from lego.stylize import BLEND_WEIGHT_RANGE, TOPOLOGIES, Stylizer, blend
 from lego.utils import check_new_output
 
 
@@ -61,12 +62,18 @@ def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequ
         if target.faces is None:
             raise ValueError(f"{topology}: a desired topology must be a mesh with faces, not a point cloud")
     psi = _parse_floats(expression, "--expression")
-    stylizer = Stylizer.default(DEFAULT_REFINE_STEPS if refine_steps is None else refine_steps, preset=preset)
-    style: SurfaceDeformationNetwork
+    if psi is not None:
+        check_coefficients(psi, "--expression")
+    w: list[float] | None = None
     if len(styles) > 1:
         w = _parse_floats(weights, "--weights") if isinstance(weights, str) or weights is None else list(weights)
-        if w is None:
-            w = [1.0 / len(styles)] * len(styles)
+        w = [1.0 / len(styles)] * len(styles) if w is None else w
+        lo, hi = BLEND_WEIGHT_RANGE
+        if len(w) != len(styles) or abs(sum(w) - 1.0) > 1e-6 or not all(lo <= x <= hi for x in w):
+            raise ValueError(f"--weights must be one per style, each in [{lo:g}, {hi:g}], summing to 1; got {w}")
+    stylizer = Stylizer.default(DEFAULT_REFINE_STEPS if refine_steps is None else refine_steps, preset=preset)
+    style: SurfaceDeformationNetwork
+    if w is not None:
         style = blend([stylizer.style(s) for s in styles], w)
     else:
         style = stylizer.style(styles[0])

@@ -14,12 +14,13 @@ from lego.checkpoints import load_network
 from lego.mage.files import save_mage
 from lego.mage.model import MAGE, MAGEConfig
 from lego.mage.train import MAGETrainConfig, evaluate_mage, topology_pool, train_mage
+from lego.pretrain import check_finished
 from lego.utils import check_new_output, seed_everything
 
 
 def run_mage_training(out: str | PathLike | None, steps: int | None, seed: int, *, force: bool = False,
                       ds_path: str | PathLike | None = None, warm_start: int | None = None,
-                      progress: bool = True) -> dict[str, Any]:
+                      progress: bool = True, allow_unfinished: bool = False) -> dict[str, Any]:
     """Train MAGE and save it; ``out`` defaults to the shipped file, replaced only with ``force``.
 
     Returns a report: the path, seconds, the held-out ``L_enc`` after training and the
@@ -30,7 +31,9 @@ def run_mage_training(out: str | PathLike | None, steps: int | None, seed: int, 
         raise ValueError(f"train-mage: --steps must be >= 1 and --warm-start >= 0, got {steps} and {warm_start}")
     tiny = head_files("tiny")
     out = check_new_output(Path(out) if out else tiny.mage_path, force=force, what="MAGE file")
-    ds, _ = load_network(Path(ds_path) if ds_path else tiny.ds_path())
+    ds_file = Path(ds_path) if ds_path else tiny.ds_path()
+    check_finished(ds_file, allow_unfinished=allow_unfinished)
+    ds, _ = load_network(ds_file)
     model = load_model("tiny")
     overrides: dict[str, Any] = {"seed": seed}
     if steps is not None:
@@ -52,6 +55,6 @@ def run_mage_training(out: str | PathLike | None, steps: int | None, seed: int, 
 
 def main(args: argparse.Namespace) -> None:
     report = run_mage_training(args.out, args.steps, args.seed, force=args.force, ds_path=args.ds,
-                               warm_start=args.warm_start)
+                               warm_start=args.warm_start, allow_unfinished=args.allow_unfinished)
     print(f"wrote {report['path']} in {report['seconds']} s; held-out L_enc {report['held_out_l_enc']:.4f} "
           f"(ridge warm start alone {report['warm_start_l_enc']:.4f} on its own faces)")

@@ -28,6 +28,7 @@ import numpy as np
 import trimesh
 
 from lego.mesh import validate_mesh
+from lego.morphable import MorphableModel
 from lego.remesh import closest_point
 from lego.sampling import sample_point_cloud
 
@@ -82,7 +83,7 @@ def _rms_to_surface(mesh: trimesh.Trimesh, points: np.ndarray) -> float:
     return float(np.sqrt(np.mean(dist ** 2)))
 
 
-def align_to_template(verts: Any, model: Any, *, faces: Any = None, max_iterations: int = 40,
+def align_to_template(verts: Any, model: MorphableModel, *, faces: Any = None, max_iterations: int = 40,
                       max_rms: float = 0.01, seed: int = 0) -> Alignment:
     """Similarity-align a face (mesh or point cloud) onto ``model``'s template surface.
 

@@ -46,6 +46,7 @@ from scipy.spatial import cKDTree
 from torch import Tensor, nn
 
 from lego.mesh import vertex_normals
+from lego.morphable import MorphableModel
 from lego.remesh import OneRingClosestPoint
 from lego.utils import frozen
 
@@ -59,7 +60,7 @@ MAX_FIT_POINTS = 6000
 DEFAULT_REFINE_STEPS = 150
 
 
-def refine_latent(ds: nn.Module, model: Any, z0: Tensor, points: Any, *,
+def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any, *,
                   steps: int = DEFAULT_REFINE_STEPS, lr: float = 0.02, match_every: int = 2,
                   coverage: float = 0.004, prior: float = 0.0, z_std: Tensor | None = None,
                   seed: int = 0) -> Tensor:

@@ -32,7 +32,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor, nn
 
-from lego.mage.operators import TorchOperators
+from lego.mage.operator_store import TorchOperators
 
 __all__ = ["spectral_diffusion", "implicit_diffusion", "tangent_gradients", "LearnedTimeDiffusion",
            "SpatialGradientFeatures", "MiniMLP", "DiffusionNetBlock", "DiffusionNetConfig", "DiffusionNet",

@@ -34,7 +34,9 @@ from lego.mage.layers import (
     area_weighted_mean,
     heat_kernel_signature,
 )
-from lego.mage.operators import TorchOperators, surface_operators
+from lego.mage.operator_store import TorchOperators
+from lego.mage.operators import surface_operators
+from lego.morphable import MorphableModel
 from lego.remesh import ClosestPointIndex
 
 __all__ = ["MAGEConfig", "MAGE"]
@@ -213,7 +215,7 @@ class MAGE(nn.Module):
         return self.z_shape + self.z_expr
 
     @classmethod
-    def for_network(cls, ds: nn.Module, model: Any, config: MAGEConfig | None = None,
+    def for_network(cls, ds: nn.Module, model: MorphableModel, config: MAGEConfig | None = None,
                     seed: int = 0) -> MAGE:
         """A MAGE for D_S ``ds`` (its latent sizes) and ``model``'s template (its frame)."""
         v = model.v_template.detach().double().cpu()
@@ -318,7 +320,7 @@ class MAGE(nn.Module):
         offset = float(torch.linalg.norm(centre - self.centre.to(centre)))
         ratio = self.config.max_scale_ratio
         hint = ("MAGE expects meters in the head's frame (the template's): align the surface to the "
-                "template first (e.g. a similarity fit on landmarks, or rescale mm to m)")
+                "template first (lego stylize --align, or lego.mage.align_to_template), or rescale mm to m")
         if not rms > 0 or not r0 / ratio <= rms <= r0 * ratio:
             raise ValueError(f"MAGE.encode: the surface's RMS radius is {rms:.4g} m, the template's "
                              f"{r0:.4g} m (allowed factor {ratio:g}); {hint}")

@@ -32,18 +32,12 @@ a component of its own and take one of the ``k`` eigenpairs).
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import ctypes
 import glob
 import hashlib
 import os
-import threading
-import warnings
-import zipfile
-import zlib
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -55,14 +49,22 @@ import scipy.sparse.linalg as sla
 import torch
 from scipy.spatial import cKDTree
 
+from lego.mage.operator_store import (
+    OPERATOR_VERSION,
+    SurfaceOperators,
+    TorchOperators,
+    clear_operator_cache,
+    default_cache_dir,
+    disk_load,
+    disk_save,
+    frozen_operators,
+    memory_get,
+    memory_put,
+)
 from lego.mesh import ArrayLike, _to_numpy, validate_mesh, vertex_normals
-from lego.utils import atomic_path
 
 __all__ = ["SurfaceOperators", "TorchOperators", "surface_operators", "operator_key", "tangent_frames",
            "default_cache_dir", "clear_operator_cache", "OPERATOR_VERSION", "CLOUD_NEIGHBORS"]
-
-#: Part of every cache key: bump it whenever the operators' definition changes.
-OPERATOR_VERSION = "lego-mage-operators-1"
 
 #: Neighbours per point of a cloud, for its Laplacian, normals and gradients
 #: (robust_laplacian's default; DiffusionNet uses the same count for gradients).
@@ -71,112 +73,10 @@ CLOUD_NEIGHBORS = 30
 #: Up to this many vertices a dense symmetric eigensolver is faster than ARPACK.
 _DENSE_EIG_MAX = 600
 
-#: The in-memory LRU holds at most this many surfaces and this many bytes.
-_MEMORY_ENTRIES = 16
-_MEMORY_BYTES = 512 * 2**20
-
 #: Tikhonov term of the per-vertex 2x2 least-squares systems, relative to their
 #: trace; keeps a vertex whose neighbours are collinear finite (its gradient
 #: across the line is then 0) while biasing regular vertices by ~1e-6.
 _GRAD_REG = 1e-6
-
-
-# --------------------------------------------------------------------------
-# containers
-# --------------------------------------------------------------------------
-
-
-class _Sized:
-    """``n_verts`` and ``k`` of an operator set with ``mass (N,)`` and ``evals (k,)``."""
-
-    @property
-    def n_verts(self) -> int:
-        return int(self.mass.shape[0])
-
-    @property
-    def k(self) -> int:
-        return int(self.evals.shape[0])
-
-
-@dataclass(frozen=True)
-class SurfaceOperators(_Sized):
-    """The geometry-only operators of one surface (numpy / scipy, float64).
-
-    Attributes:
-        mass: ``(N,)`` lumped vertex areas, m^2 (all > 0).
-        L: ``(N, N)`` CSR cotangent Laplacian, weak form, PSD, dimensionless.
-        evals: ``(k,)`` ascending eigenvalues of ``L phi = lambda M phi``, 1/m^2, >= 0.
-        evecs: ``(N, k)`` M-orthonormal eigenvectors, 1/m.
-        grad_x, grad_y: ``(N, N)`` CSR; ``grad_x @ f`` is the gradient of the
-            per-vertex field ``f`` along each vertex's ``frames[:, 0]``, 1/m.
-        frames: ``(N, 3, 3)`` rows ``(x axis, y axis, normal)``, orthonormal, right-handed.
-        key: the content hash the caches file it under.
-
-    Instances served from the cache are shared: the dense arrays are read-only,
-    and the sparse matrices must not be modified in place either.
-    """
-
-    mass: np.ndarray
-    L: sp.csr_matrix
-    evals: np.ndarray
-    evecs: np.ndarray
-    grad_x: sp.csr_matrix
-    grad_y: sp.csr_matrix
-    frames: np.ndarray
-    key: str
-
-    @property
-    def nbytes(self) -> int:
-        dense = self.mass.nbytes + self.evals.nbytes + self.evecs.nbytes + self.frames.nbytes
-        return dense + sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes
-                           for m in (self.L, self.grad_x, self.grad_y))
-
-    def to_torch(self, device: torch.device | str | None = None,
-                 dtype: torch.dtype = torch.float32) -> TorchOperators:
-        """Copies as torch tensors for the layers (see :class:`TorchOperators`)."""
-
-        def dense(a: np.ndarray) -> torch.Tensor:
-            return torch.tensor(a, dtype=dtype, device=device)  # copies: the cached arrays are read-only
-
-        grad = sp.csr_matrix(sp.vstack([self.grad_x, self.grad_y]))
-        return TorchOperators(mass=dense(self.mass), L=_torch_csr(self.L, dtype, device), evals=dense(self.evals),
-                              evecs=dense(self.evecs), grad=_torch_csr(grad, dtype, device),
-                              grad_t=_torch_csr(sp.csr_matrix(grad.T), dtype, device), frames=dense(self.frames))
-
-
-def _torch_csr(m: sp.csr_matrix, dtype: torch.dtype, device: torch.device | str | None) -> torch.Tensor:
-    # CSR, not COO: CSR @ dense was 6x faster on one CPU thread (5k vertices, 32 channels).
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
-        return torch.sparse_csr_tensor(
-            torch.from_numpy(m.indptr.astype(np.int64)), torch.from_numpy(m.indices.astype(np.int64)),
-            torch.tensor(m.data, dtype=dtype), m.shape, device=device, check_invariants=False)
-
-
-@dataclass(frozen=True)
-class TorchOperators(_Sized):
-    """:class:`SurfaceOperators` as torch tensors on one device, what the layers take.
-
-    ``mass (N,)``, ``evals (k,)``, ``evecs (N, k)`` and ``frames (N, 3, 3)`` as
-    in :class:`SurfaceOperators`; ``L (N, N)`` a sparse CSR tensor; ``grad``
-    the CSR ``(2N, N)`` stack ``[grad_x; grad_y]`` and ``grad_t`` its
-    ``(N, 2N)`` transpose, kept so that backpropagating through the gradient
-    is one more CSR product (torch's own CSR backward sorts the matrix on every
-    call). Build with :meth:`SurfaceOperators.to_torch`.
-    """
-
-    mass: torch.Tensor
-    L: torch.Tensor
-    evals: torch.Tensor
-    evecs: torch.Tensor
-    grad: torch.Tensor
-    grad_t: torch.Tensor
-    frames: torch.Tensor
-
-    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> TorchOperators:
-        """The same operators on another device and/or float dtype."""
-        return TorchOperators(**{name: getattr(self, name).to(device=device, dtype=dtype)
-                                 for name in ("mass", "L", "evals", "evecs", "grad", "grad_t", "frames")})
 
 
 # --------------------------------------------------------------------------
@@ -436,86 +336,7 @@ def _compute(v: np.ndarray, f: np.ndarray | None, k: int, normals: np.ndarray | 
     src, dst = _cloud_edges(v) if f is None else _mesh_edges(f, len(v))
     frames = tangent_frames(_normals(v, f, src, dst, normals))
     grad_x, grad_y = _gradient_operators(v, frames, src, dst)
-    return _frozen(SurfaceOperators(mass, L, evals, evecs, grad_x, grad_y, frames, key))
-
-
-def _frozen(ops: SurfaceOperators) -> SurfaceOperators:
-    for a in (ops.mass, ops.evals, ops.evecs, ops.frames):
-        a.flags.writeable = False
-    return ops
-
-
-# --------------------------------------------------------------------------
-# caches
-# --------------------------------------------------------------------------
-
-
-_MEMORY: collections.OrderedDict[str, SurfaceOperators] = collections.OrderedDict()
-_MEMORY_LOCK = threading.Lock()
-_SPARSE = ("L", "grad_x", "grad_y")
-_DENSE = ("mass", "evals", "evecs", "frames")
-
-
-def default_cache_dir() -> Path:
-    """``$LEGO_CACHE/operators`` if ``LEGO_CACHE`` is set, else ``~/.cache/lego/operators``."""
-    root = os.environ.get("LEGO_CACHE", "").strip()
-    return (Path(root).expanduser() if root else Path.home() / ".cache" / "lego") / "operators"
-
-
-def clear_operator_cache() -> None:
-    """Empty the in-memory cache (the disk cache is left alone)."""
-    with _MEMORY_LOCK:
-        _MEMORY.clear()
-
-
-def _memory_get(key: str) -> SurfaceOperators | None:
-    with _MEMORY_LOCK:
-        ops = _MEMORY.get(key)
-        if ops is not None:
-            _MEMORY.move_to_end(key)
-        return ops
-
-
-def _memory_put(ops: SurfaceOperators) -> None:
-    with _MEMORY_LOCK:
-        _MEMORY[ops.key] = ops
-        _MEMORY.move_to_end(ops.key)
-        while len(_MEMORY) > 1 and (len(_MEMORY) > _MEMORY_ENTRIES
-                                    or sum(o.nbytes for o in _MEMORY.values()) > _MEMORY_BYTES):
-            _MEMORY.popitem(last=False)
-
-
-def _disk_save(path: Path, ops: SurfaceOperators) -> None:
-    arrays = {name: getattr(ops, name) for name in _DENSE}
-    for name in _SPARSE:
-        m = getattr(ops, name)
-        arrays.update({f"{name}_data": m.data, f"{name}_indices": m.indices, f"{name}_indptr": m.indptr})
-    try:
-        with atomic_path(path) as tmp:
-            np.savez(tmp, version=np.array(OPERATOR_VERSION), key=np.array(ops.key), **arrays)
-    except OSError as exc:  # a read-only or full cache folder only costs the next run a recompute
-        warnings.warn(f"surface_operators: could not write the cache file {path}: {exc}", stacklevel=3)
-
-
-def _disk_load(path: Path, key: str, n: int, k: int) -> SurfaceOperators | None:
-    """The cached operators, or None when the file is missing, corrupt or not for this key."""
-    if not path.is_file():
-        return None
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if str(z["version"]) != OPERATOR_VERSION or str(z["key"]) != key:
-                return None
-            dense = {name: np.array(z[name], dtype=np.float64) for name in _DENSE}
-            sparse = {name: sp.csr_matrix((z[f"{name}_data"], z[f"{name}_indices"], z[f"{name}_indptr"]),
-                                          shape=(n, n)) for name in _SPARSE}
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error):
-        return None
-    shapes = {"mass": (n,), "evals": (k,), "evecs": (n, k), "frames": (n, 3, 3)}
-    if any(dense[name].shape != shape or not np.isfinite(dense[name]).all() for name, shape in shapes.items()):
-        return None
-    if any(not np.isfinite(m.data).all() for m in sparse.values()):
-        return None
-    return _frozen(SurfaceOperators(key=key, **dense, **sparse))
+    return frozen_operators(SurfaceOperators(mass, L, evals, evecs, grad_x, grad_y, frames, key))
 
 
 def lumped_mass(verts: ArrayLike, faces: ArrayLike | None = None) -> np.ndarray:
@@ -565,13 +386,13 @@ def surface_operators(
     key = operator_key(v, f, int(k), nrm)
     if not cache:
         return _compute(v, f, int(k), nrm, key)
-    ops = _memory_get(key)
+    ops = memory_get(key)
     if ops is not None:
         return ops
     path = Path(cache_dir if cache_dir is not None else default_cache_dir()) / f"{key}.npz"
-    ops = _disk_load(path, key, len(v), int(k))
+    ops = disk_load(path, key, len(v), int(k))
     if ops is None:
         ops = _compute(v, f, int(k), nrm, key)
-        _disk_save(path, ops)
-    _memory_put(ops)
+        disk_save(path, ops)
+    memory_put(ops)
     return ops

@@ -26,6 +26,7 @@ from torch import Tensor, nn
 
 from lego.mage.fit import refine_latent
 from lego.mage.model import MAGE
+from lego.morphable import MorphableModel
 from lego.remesh import (
     closest_point,
     crop,
@@ -63,7 +64,7 @@ class EvalInput:
         return v
 
 
-def evaluation_inputs(model: Any, kinds: tuple[str, ...] = INPUT_KINDS, seed: int = 0) -> dict[str, EvalInput]:
+def evaluation_inputs(model: MorphableModel, kinds: tuple[str, ...] = INPUT_KINDS, seed: int = 0) -> dict[str, EvalInput]:
     """The input kinds of the quality table on ``model``'s template (deterministic in ``seed``)."""
     import trimesh
 
@@ -100,7 +101,7 @@ def _rms_mm(a: Tensor, b: Tensor) -> float:
 
 
 @torch.no_grad()
-def mage_errors(mage: MAGE, ds: nn.Module, model: Any, shape: Tensor, expression: Tensor, *,
+def mage_errors(mage: MAGE, ds: nn.Module, model: MorphableModel, shape: Tensor, expression: Tensor, *,
                 inputs: dict[str, EvalInput] | None = None, refine_steps: int = 0,
                 seed: int = 0) -> dict[str, dict[str, float]]:
     """Per input kind: mean RMS error (mm) of ``D_S(MAGE(input))`` against the true face, and seconds.

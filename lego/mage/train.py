@@ -39,7 +39,9 @@ import torch
 from torch import Tensor, nn
 
 from lego.mage.model import MAGE
-from lego.mage.operators import TorchOperators, lumped_mass, surface_operators
+from lego.mage.operator_store import TorchOperators
+from lego.mage.operators import lumped_mass, surface_operators
+from lego.morphable import MorphableModel
 from lego.remesh import (
     closest_point,
     crop,
@@ -177,7 +179,7 @@ def _bary_map(tfaces: np.ndarray, n: int, face_id: np.ndarray, bary: np.ndarray)
     return w.coalesce().float()
 
 
-def topology_pool(model: Any, config: MAGETrainConfig) -> list[PoolTopology]:
+def topology_pool(model: MorphableModel, config: MAGETrainConfig) -> list[PoolTopology]:
     """The pool of :class:`PoolTopology` for ``config.pool.kinds``, ``config.pool.per_kind`` each, deterministic in
     the seed."""
     v = model.v_template.detach().double().cpu().numpy()
@@ -214,7 +216,7 @@ def topology_pool(model: Any, config: MAGETrainConfig) -> list[PoolTopology]:
     return pool
 
 
-def _latents(ds: nn.Module, model: Any, config: MAGETrainConfig, batch: int,
+def _latents(ds: nn.Module, model: MorphableModel, config: MAGETrainConfig, batch: int,
              g: torch.Generator) -> tuple[Tensor, Tensor]:
     """``z (B, Z)`` of random coefficients and the deformed template ``(B, N, 3)`` meters (no grad)."""
     beta, psi = model.sample_coefficients(batch, shape_std=config.shape_std,
@@ -242,7 +244,7 @@ class BankEntry:
     seconds: float
 
 
-def operator_bank(mage: MAGE, ds: nn.Module, model: Any, pool: list[PoolTopology], config: MAGETrainConfig,
+def operator_bank(mage: MAGE, ds: nn.Module, model: MorphableModel, pool: list[PoolTopology], config: MAGETrainConfig,
                   progress: bool = False) -> list[BankEntry]:
     """``config.bank_faces`` operator sets per topology of ``pool``, each on its own random face.
 
@@ -264,7 +266,7 @@ def operator_bank(mage: MAGE, ds: nn.Module, model: Any, pool: list[PoolTopology
     return bank
 
 
-def _example(mage: MAGE, ds: nn.Module, model: Any, topo: PoolTopology, template_verts: Tensor, z: Tensor,
+def _example(mage: MAGE, ds: nn.Module, model: MorphableModel, topo: PoolTopology, template_verts: Tensor, z: Tensor,
              g: torch.Generator, ops: TorchOperators | None, recon_weight: float) -> tuple[Tensor, float]:
     """The loss of one example and the seconds its operators took (0 when given)."""
     verts = _topology_verts(topo, template_verts, g)
@@ -282,7 +284,7 @@ def _example(mage: MAGE, ds: nn.Module, model: Any, topo: PoolTopology, template
     return loss, ops_time
 
 
-def warm_start_projection(mage: MAGE, ds: nn.Module, model: Any, pool: list[PoolTopology],
+def warm_start_projection(mage: MAGE, ds: nn.Module, model: MorphableModel, pool: list[PoolTopology],
                           config: MAGETrainConfig, progress: bool = False) -> float:
     """Fit MAGE's projection head by ridge regression on ``config.warm_start`` random faces; return the fit's L_enc.
 
@@ -313,7 +315,7 @@ def warm_start_projection(mage: MAGE, ds: nn.Module, model: Any, pool: list[Pool
     return float((fitted - z.cpu()).square().sum(-1).mean())
 
 
-def evaluate_mage(mage: MAGE, ds: nn.Module, model: Any, pool: list[PoolTopology], *, count: int = 8,
+def evaluate_mage(mage: MAGE, ds: nn.Module, model: MorphableModel, pool: list[PoolTopology], *, count: int = 8,
                   seed: int = 12345, config: MAGETrainConfig | None = None) -> float:
     """Mean ``L_enc`` over ``count`` held-out faces (seed ``seed``), cycling through ``pool``, exact operators."""
     config = config or MAGETrainConfig()
@@ -330,7 +332,7 @@ def evaluate_mage(mage: MAGE, ds: nn.Module, model: Any, pool: list[PoolTopology
     return float(torch.stack(losses).mean())
 
 
-def train_mage(mage: MAGE, ds: nn.Module, model: Any, config: MAGETrainConfig | None = None,
+def train_mage(mage: MAGE, ds: nn.Module, model: MorphableModel, config: MAGETrainConfig | None = None,
                progress: bool = True, pool: list[PoolTopology] | None = None,
                bank: list[BankEntry] | None = None) -> dict[str, list[float]]:
     """Train ``mage`` in place to invert D_S: minimize ``L_enc = ||z - MAGE(D_S(z))||^2``.

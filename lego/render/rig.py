@@ -17,6 +17,8 @@ from typing import Any, Sequence
 import torch
 from torch import Tensor
 
+from lego.morphable import MorphableModel
+
 from .cameras import Cameras, _as_float_tensor, _check_verts, look_at
 from .pipeline import RenderOutput, render
 from .shade import Light
@@ -179,7 +181,7 @@ class HierarchicalRig:
     # ---- constructors
 
     @staticmethod
-    def _regions(model: Any, names: Sequence[str]) -> dict[str, Tensor]:
+    def _regions(model: MorphableModel, names: Sequence[str]) -> dict[str, Tensor]:
         regions = getattr(model, "regions", None)
         if not isinstance(regions, dict):
             raise ValueError("model has no `regions` dict of template vertex indices")
@@ -197,7 +199,7 @@ class HierarchicalRig:
     @classmethod
     def default(
         cls,
-        model: Any,
+        model: MorphableModel,
         image_size: int = 128,
         jitter: RigJitter | None = RigJitter(),
         fov_deg: float = 30.0,
@@ -235,7 +237,7 @@ class HierarchicalRig:
 
     @classmethod
     def single_view(
-        cls, model: Any, image_size: int = 128, jitter: RigJitter | None = RigJitter(), fov_deg: float = 30.0
+        cls, model: MorphableModel, image_size: int = 128, jitter: RigJitter | None = RigJitter(), fov_deg: float = 30.0
     ) -> "HierarchicalRig":
         """One canonical frontal view of the whole head (the paper's "w/o hierarchical rendering").
 

@@ -72,12 +72,8 @@ def choose_prior(model: MorphableModel, source: np.ndarray | torch.Tensor, targe
     One pair cannot tell the candidates apart: every one reproduces it exactly. The same
     style made on other identities can, since each predicts it differently. The candidates
     are the copy and ``HybridTransfer`` with each of ``settings``; the one with the lowest
-    mean error over the validation pairs wins. Measured with ``benchmarks/priors.py`` on
-    ``lego.exemplar.validation_exemplars``'s three identities, then on 10 held-out faces:
-    it chose the hybrid for all five named styles (the 5x5x5 grid of centres for all but the
-    alien), at settings that leave 0.109 / 0.127 of the style (neutral / with expressions) where
-    the field's defaults leave 0.140 / 0.160, and the copy for 19 of the 20 random warps (there
-    the chosen transfer leaves 0.155, the copy 0.154).
+    mean error over the validation pairs wins. ``benchmarks/priors.py`` measures what it chooses
+    on the named styles and on random warps.
 
     Args:
         model: the morphable model (the field's landmarks).
@@ -86,8 +82,7 @@ def choose_prior(model: MorphableModel, source: np.ndarray | torch.Tensor, targe
             ``(K, N, 3)`` on K other identities.
         settings: the hybrid's ``LandmarkField`` settings to try (at least one), each a dict
             of some of ``FIELD_SETTINGS`` (a missing one is the field's default); ``({},)`` tries
-            its defaults only. About 7 s on one core for ``HYBRID_SETTINGS`` and three pairs,
-            most of it the 5x5x5 grids (the 3x3x3 ones alone: 1.4 s; ``benchmarks/field_speed.py``).
+            its defaults only (``benchmarks/field_speed.py`` times them).
 
     Raises:
         ValueError: shapes or topology, no settings, a validation identity equal to the

@@ -74,12 +74,8 @@ class LandmarkField(Transfer):
     exemplar (the residual) is added vertex by vertex, as the copy would. So the
     transfer onto M_S gives M_T exactly, and ``ridge -> inf`` gives the copy.
 
-    Measured on the true faces against style(X), 10 held-out faces, neutral: the
-    five named styles leave 0.143 on average (the copy 0.179), and no style is
-    worse than the copy. On 20 random warps of ``lego.styles.random_style_warp``
-    (mostly bumps that ride on a vertex) it leaves 0.236 against the copy's 0.154,
-    and it loses on every warp. Which prior is right depends on how the style was
-    made, and one exemplar cannot tell (``benchmarks/baselines.py --random-warps``).
+    Which prior is right, the copy's or this one, depends on how the style was made, and one
+    exemplar cannot tell (``benchmarks/baselines.py --random-warps`` measures both families).
 
     Args:
         model: the morphable model (regions and landmarks).
@@ -92,7 +88,7 @@ class LandmarkField(Transfer):
 
     Attributes:
         explained: how much of the exemplar's displacement the field carries, ``1 - RMS(residual) /
-            RMS(M_T - M_S)`` (the rest is copied): 0.19 for the alien, 0.35-0.64 for the other styles.
+            RMS(M_T - M_S)`` (the rest is copied).
     """
 
     def __init__(self, model: MorphableModel, source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor,

@@ -38,11 +38,7 @@ class HybridTransfer(Transfer):
     over each vertex and its neighbours so the blend has no seams. Both transfers give
     M_T on M_S, so the hybrid does too; a neutral pair changes nothing.
 
-    Measured on the true faces (``benchmarks/priors.py``, 10 held-out faces): it beats
-    both the copy and Deformation Transfer on all five named styles, neutral and with
-    expressions (mean 0.140 / 0.160; the field 0.143 / 0.159, DT 0.178 / 0.208). On the
-    alien, whose cranium term the field hardly fits, it leaves 0.105 (DT 0.108, the copy
-    and the field 0.126). On random surface-riding warps it loses to the copy, as the field does.
+    ``benchmarks/priors.py`` measures it against the copy, Deformation Transfer and the field.
 
     Args:
         model: the morphable model (landmarks, triangles).
