@@ -171,14 +171,16 @@ def render_studio(session: StudioSession, weights: Sequence[float], expression: 
     return render_mesh(verts, faces, size=size, azimuth=azimuth)
 
 
-def style_studio(stylizer=None, styles: Sequence[str] = ("goblin", "elf", "cartoon"), *, n_expr: int = 4,
-                 size: int = 256, seed: int = 0):
+def style_studio(stylizer: Stylizer | None = None, styles: Sequence[str] = ("goblin", "elf", "cartoon"), *,
+                 n_expr: int | None = None, size: int = 256, seed: int = 0):
     """The style studio: pick a face, blend up to three styles, drive expressions and the jaw, export.
 
     Controls: a seed (random identity) or a file path (OBJ/PLY/GLB, any
-    topology); one weight slider per style; the first ``n_expr`` expression
-    sliders and the jaw; the output topology; an export button writing the
-    current face to ``studio_face.obj`` (or the path typed beside it).
+    topology); one weight slider per style, with the normalized weights shown under the
+    picture; the first ``n_expr`` expression sliders (None: every expression of the model)
+    and the jaw; the output topology; an export button writing the current face to
+    ``studio_face.obj`` (or the path typed beside it). A new face or file says it is working
+    while it renders. The picture is shown at ``size`` x ``size`` pixels, as rendered.
     Returns an ``ipywidgets`` box; the update logic is :meth:`StudioSession.update`.
     """
     import io
@@ -197,38 +199,49 @@ def style_studio(stylizer=None, styles: Sequence[str] = ("goblin", "elf", "carto
     load_button = w.Button(description="load file")
     weights = [w.FloatSlider(1.0 if i == 0 else 0.0, min=0, max=1, step=0.05, description=s, style=lay)
                for i, s in enumerate(styles)]
-    expr = [w.FloatSlider(0.0, min=-3, max=3, step=0.1, description=names[i], style=lay)
-            for i in range(min(n_expr, model.n_expr))]
+    count = model.n_expr if n_expr is None else min(n_expr, model.n_expr)
+    expr = [w.FloatSlider(0.0, min=-3, max=3, step=0.1, description=names[i], style=lay) for i in range(count)]
     jaw = w.FloatSlider(0.0, min=0.0, max=0.4, step=0.02, description="jaw (rad)", style=lay)
     topology = w.ToggleButtons(options=["template", "input"], description="output", style=lay)
     azimuth = w.FloatSlider(25.0, min=-90, max=90, step=5, description="camera azimuth", style=lay)
     out_box = w.Text("studio_face.obj", description="export to", style=lay)
     export_button = w.Button(description="export")
     status = w.HTML("")
-    image = w.Image(format="png", width=size, height=size)
+    # A fixed box: inside the controls' row a flex item would stretch to the controls' height.
+    image = w.Image(format="png", width=size, height=size,
+                    layout=w.Layout(width=f"{size}px", height=f"{size}px", object_fit="contain"))
+    mixture = w.HTML("")
 
     def values():
         ws = [s.value for s in weights]
         return (ws if sum(ws) > 0 else [1.0] + [0.0] * (len(ws) - 1)), [s.value for s in expr], jaw.value, topology.value
 
     def update(*_):
+        ws = values()[0]
+        mixture.value = "style mix: " + ", ".join(f"{name} {x / sum(ws):.0%}" for name, x in zip(styles, ws) if x)
         pic = render_studio(session, *values(), azimuth=azimuth.value, size=size)
         buf = io.BytesIO()
         Image.fromarray(pic).save(buf, format="PNG")
         image.value = buf.getvalue()
 
+    def busy(what: str) -> None:
+        status.value = f"<i>{what}...</i>"
+
     def on_seed(change):
+        busy(f"making face {change['new']}")
         session.random_face(change["new"])
         update()
+        status.value = ""
 
     def on_load(_):
+        busy(f"reading {path_box.value}")
         try:
             session.set_face(load_mesh(path_box.value))
-            status.value = f"loaded {path_box.value}"
         except (ValueError, FileNotFoundError) as exc:
             status.value = f"<span style='color:#b00'>{exc}</span>"
             return
         update()
+        status.value = f"loaded {path_box.value}"
 
     def on_export(_):
         verts, faces = session.update(*values())
@@ -241,9 +254,10 @@ def style_studio(stylizer=None, styles: Sequence[str] = ("goblin", "elf", "carto
         s.observe(update, names="value")
     update()
     controls = w.VBox([w.HTML("<b>face</b>"), seed_box, w.HBox([path_box, load_button]),
-                       w.HTML("<b>style weights</b> (normalized)"), *weights,
+                       w.HTML("<b>style weights</b> (normalized to sum 1)"), *weights,
                        w.HTML("<b>expression</b>"), *expr, jaw, topology, azimuth,
                        w.HBox([out_box, export_button]), status])
-    panel = w.HBox([controls, image])
+    panel = w.HBox([controls, w.VBox([image, mixture], layout=w.Layout(align_items="flex-start"))],
+                   layout=w.Layout(align_items="flex-start"))
     panel.session = session  # for tests and for users who want the numbers behind the picture
     return panel

@@ -81,11 +81,15 @@ def test_style_studio_panel_builds_updates_and_exports(tmp_path):
     from lego.widgets import style_studio
 
     panel = style_studio(styles=("goblin", "elf"), n_expr=2, size=64)
-    controls, image = panel.children
+    controls, picture = panel.children
+    image, mixture = picture.children
+    assert (image.layout.width, image.layout.height) == ("64px", "64px")  # shown as rendered, never stretched
+    assert mixture.value == "style mix: goblin 100%"
     first = image.value
     sliders = {getattr(c, "description", ""): c for c in controls.children}
     sliders["elf"].value = 0.7
     assert image.value != first and image.value[:4] == b"\x89PNG"
+    assert mixture.value == "style mix: goblin 59%, elf 41%"
     second = image.value
     sliders["jaw (rad)"].value = 0.3
     assert image.value != second
@@ -96,6 +100,10 @@ def test_style_studio_panel_builds_updates_and_exports(tmp_path):
     from lego.mesh import load_mesh
 
     assert load_mesh(tmp_path / "mine.obj").verts.shape == (2289, 3)
+    # By default every expression of the model has its slider (the tiny head's twelve).
+    every = style_studio(styles=("goblin",), size=64).children[0]
+    expressions = panel.session.stylizer.model.component_names["expression"]
+    assert sum(getattr(c, "description", "") in expressions for c in every.children) == len(expressions) == 12
 
 
 def test_studio_blends_weights_that_do_not_round_to_one():

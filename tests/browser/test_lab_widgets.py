@@ -177,6 +177,9 @@ def test_studio_sliders_change_the_picture(lab, browser):
     errors = browser.find_elements(By.CSS_SELECTOR, '[data-mime-type="application/vnd.jupyter.error"]')
     assert not errors, f"a cell shows an error: {errors[0].text[:300]}"
     first = _wait(lambda: _studio_image(browser), 60, "the studio's picture")
+    shown = browser.find_elements(By.CSS_SELECTOR, ".widget-image")[-1].size
+    assert abs(shown["width"] - 256) <= 2 and abs(shown["height"] - 256) <= 2, \
+        f"the studio's 256 x 256 picture is shown at {shown['width']} x {shown['height']} px"
     _set_slider(browser, "elf", 0.8)
     second = _wait(lambda: (s := _studio_image(browser)) != first and s, 60, "the picture to follow the style slider")
     _set_slider(browser, "jaw open", 2.5)
