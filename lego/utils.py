@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, TypeVar
 
 import numpy as np
+import threadpoolctl
 import torch
 
 __all__ = [
@@ -53,17 +54,20 @@ def step_generator(seed: int, step: int) -> torch.Generator:
 
 
 def apply_thread_setting() -> int:
-    """Set torch's intra-op threads from ``LEGO_THREADS`` (unset: what torch picks); return the count.
+    """Set torch's intra-op threads and the BLAS pools numpy and scipy use (OpenBLAS, MKL, through
+    threadpoolctl) from ``LEGO_THREADS`` (unset: what each picks); return torch's count.
 
     On a busy or shared 2-core machine, 2 threads can run slower than 1
     (measured: 10 fine-tuning steps 37 s with 2 threads against 16 s with 1
-    while another job ran), so such machines should set ``LEGO_THREADS=1``.
+    while another job ran), so such machines should set ``LEGO_THREADS=1``. BLAS counts
+    too: the eigen-solves and the landmark field's ridge fits are numpy's.
     """
     value = os.environ.get("LEGO_THREADS", "").strip()
     if value:
         if not value.isdigit() or int(value) < 1:
             raise ValueError(f"LEGO_THREADS must be a positive integer, got {value!r}")
         torch.set_num_threads(int(value))
+        threadpoolctl.threadpool_limits(limits=int(value))  # process-wide, as torch's setting is
     return torch.get_num_threads()
 
 

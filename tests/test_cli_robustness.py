@@ -474,3 +474,12 @@ def test_vertices_used_by_no_face_are_ignored_with_a_warning(head, tmp_path):
     with pytest.warns(UserWarning, match="1 of the face's 2290 vertices are used by no triangle"):
         z = stylizer.encode(verts, head.faces.numpy())
     torch.testing.assert_close(z, stylizer.encode(head.v_template.numpy(), head.faces.numpy()))
+
+
+def test_lego_threads_caps_torch_and_blas():
+    code = ("import lego, threadpoolctl, torch; "
+            "print(torch.get_num_threads(), sorted({i['num_threads'] for i in threadpoolctl.threadpool_info()}))")
+    proc = subprocess.run([sys.executable, "-c", code], env={**os.environ, "LEGO_THREADS": "1"},
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["1", "[1]"], proc.stdout
