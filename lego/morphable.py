@@ -31,13 +31,17 @@ from lego.flame_pickle import read_flame_pickle
 from lego.utils import atomic_path
 
 __all__ = ["FLAME_JOINTS", "STAGE_REGIONS", "REQUIRED_REGIONS", "batch_rodrigues", "MorphableModel", "flame_regions",
-           "MAX_COEFFICIENT", "MAX_JAW_RADIANS", "check_coefficients"]
+           "MAX_COEFFICIENT", "MAX_JAW_RADIANS", "EXPRESSION_PRIORS", "BLENDSHAPE_ACTIVE", "check_coefficients"]
 
 #: The largest identity or expression coefficient lego takes, in the model's standard deviations
 #: (its coefficients are drawn N(0, 1)): beyond it a face is no longer one the model describes.
 MAX_COEFFICIENT = 5.0
 #: The largest jaw opening lego takes, radians (about 57 degrees).
 MAX_JAW_RADIANS = 1.0
+#: How a model's expression coefficients are distributed (``MorphableModel.expression_prior``).
+EXPRESSION_PRIORS = ("normal", "blendshape")
+#: Under the ``"blendshape"`` prior, the chance that a sampled face uses each shape.
+BLENDSHAPE_ACTIVE = 0.2
 
 #: Joint order of FLAME's kinematic tree.
 FLAME_JOINTS = ("global", "neck", "jaw", "left_eye", "right_eye")
@@ -107,6 +111,9 @@ class MorphableModel(nn.Module):
         name: a label stored with the model.
         component_names: optional ``{"identity": [...], "expression": [...]}``
             labels of the basis columns (the synthetic head names its own).
+        expression_prior: how :meth:`sample_coefficients` draws expressions (``EXPRESSION_PRIORS``):
+            ``"normal"``, zero-mean normals in the model's standard deviations (FLAME's PCA, the
+            tiny head); ``"blendshape"``, blend weights in [0, 1] (ICT's ARKit shapes).
     """
 
     def __init__(
@@ -123,6 +130,7 @@ class MorphableModel(nn.Module):
         landmarks: Mapping[str, int] | None = None,
         name: str = "model",
         component_names: Mapping[str, list[str]] | None = None,
+        expression_prior: str = "normal",
     ) -> None:
         super().__init__()
         f32 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
@@ -140,6 +148,9 @@ class MorphableModel(nn.Module):
         self.register_buffer("kintree_table", kintree_table)
         self.n_shape = int(n_shape)
         self.n_expr = int(shapedirs.shape[2] - n_shape)
+        if expression_prior not in EXPRESSION_PRIORS:
+            raise ValueError(f"expression_prior must be one of {EXPRESSION_PRIORS}, got {expression_prior!r}")
+        self.expression_prior = expression_prior
         self.name = name
         self.component_names = {k: list(v) for k, v in (component_names or {}).items()}
         self.regions: dict[str, Tensor] = {}
@@ -326,9 +337,17 @@ class MorphableModel(nn.Module):
         self, batch: int, *, shape_std: float = 1.0, expression_std: float = 1.0,
         generator: torch.Generator | None = None,
     ) -> tuple[Tensor, Tensor]:
-        """Random ``(beta (B,S), psi (B,E))`` from zero-mean normals."""
+        """Random ``(beta (B,S), psi (B,E))``: identities from zero-mean normals (``shape_std``), expressions
+        by the model's ``expression_prior``: normals (``expression_std``), or for blend weights each shape
+        active with probability ``BLENDSHAPE_ACTIVE`` at a weight ~ U(0, ``expression_std``), clipped to 1
+        (``expression_std=0``: neutral faces either way)."""
         beta = torch.randn(batch, self.n_shape, generator=generator) * shape_std
-        psi = torch.randn(batch, self.n_expr, generator=generator) * expression_std
+        if self.expression_prior == "normal":
+            psi = torch.randn(batch, self.n_expr, generator=generator) * expression_std
+        else:
+            weight = torch.rand(batch, self.n_expr, generator=generator) * expression_std
+            active = torch.rand(batch, self.n_expr, generator=generator) < BLENDSHAPE_ACTIVE
+            psi = weight.clamp(max=1.0) * active
         return beta.to(self.v_template.device), psi.to(self.v_template.device)
 
     def region_centre(self, name: str, verts: Tensor | None = None) -> Tensor:
@@ -347,6 +366,8 @@ class MorphableModel(nn.Module):
             arrays[f"region__{key}"] = idx.cpu().numpy()
         meta = {"format": _FORMAT, "name": self.name, "n_shape": self.n_shape, "landmarks": self.landmarks,
                 "component_names": self.component_names}
+        if self.expression_prior != "normal":  # written only when set: older files read as "normal"
+            meta["expression_prior"] = self.expression_prior
         arrays["meta"] = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8)
         return arrays
 
@@ -376,7 +397,8 @@ class MorphableModel(nn.Module):
         regions = {k[len("region__"):]: v for k, v in arrays.items() if k.startswith("region__")}
         return cls(arrays["v_template"], arrays["faces"], arrays["shapedirs"], meta["n_shape"],
                    arrays["posedirs"], arrays["J_regressor"], arrays["weights"], arrays["kintree_table"],
-                   regions, meta.get("landmarks"), meta.get("name", "model"), meta.get("component_names"))
+                   regions, meta.get("landmarks"), meta.get("name", "model"), meta.get("component_names"),
+                   meta.get("expression_prior", "normal"))
 
     @classmethod
     def from_flame(cls, path: str | PathLike, n_shape: int = 300, n_expr: int = 100,

@@ -100,3 +100,19 @@ def test_rebuilding_from_the_source_gives_the_shipped_head(tmp_path, capsys):
             "neutral_face_rms_mm"]
     assert main(["build-data", "--model", "ict", "--from", str(SOURCE), "--out", str(tmp_path)]) == 2
     assert "--force" in capsys.readouterr().err
+
+
+def test_ict_expressions_are_sampled_as_blend_weights(ict, tmp_path):
+    from lego.morphable import BLENDSHAPE_ACTIVE, MorphableModel
+
+    assert ict.expression_prior == "blendshape" and load_model("tiny").expression_prior == "normal"
+    beta, psi = ict.sample_coefficients(400, generator=torch.Generator().manual_seed(1))
+    assert float(psi.min()) >= 0.0 and float(psi.max()) <= 1.0
+    assert abs(float((psi > 0).float().mean()) - BLENDSHAPE_ACTIVE) < 0.02
+    assert float(beta.std()) == pytest.approx(1.0, abs=0.05)
+    assert not ict.sample_coefficients(3, expression_std=0.0)[1].any()  # neutral faces, as for every model
+    ict.save(tmp_path / "ict.npz")
+    assert MorphableModel.load(tmp_path / "ict.npz").expression_prior == "blendshape"
+    with pytest.raises(ValueError, match="expression_prior must be one of"):
+        MorphableModel(ict.v_template, ict.faces, ict.shapedirs, ict.n_shape, ict.posedirs, ict.J_regressor,
+                       ict.weights, ict.kintree_table, ict.regions, expression_prior="uniform")

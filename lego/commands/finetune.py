@@ -11,7 +11,7 @@ from typing import Any
 from lego.assets import HEADS, head_files, load_encoder, load_exemplar, load_model
 from lego.checkpoints import load_network
 from lego.encoders.clip import OpenCLIPEncoder
-from lego.exemplar import load_exemplar_pair, validation_exemplars
+from lego.exemplar import check_style_name, load_exemplar_pair, validation_exemplars
 from lego.finetune import trainable_parameters
 from lego.metrics import stylization_errors
 from lego.pretrain import check_finished
@@ -34,9 +34,11 @@ def _check_arguments(style: str | None, exemplar: list[Path] | None, preset: str
         raise ValueError("--clip-model needs --clip-weights FILE: a CLIP with random weights stylizes nothing")
     if clip_weights is not None and not Path(clip_weights).is_file():
         raise FileNotFoundError(f"--clip-weights {clip_weights} does not exist (a local CLIP checkpoint expected)")
+    if style is not None:
+        check_style_name(style)  # a path given as a style is told about --exemplar first
     if style is not None and (model_spec not in HEADS or style not in HEADS[model_spec].styles):
         shipped = HEADS[model_spec].styles if model_spec in HEADS else ()
-        raise ValueError(f"--style {style}: the {model_spec} model ships "
+        raise ValueError(f"unknown style {style!r}: the {model_spec} model ships "
                          + (f"the styles {', '.join(shipped)}" if shipped else "no styles")
                          + "; give your own pair with --exemplar IDENTITY.obj STYLE.obj")
     if model_spec not in HEADS and ds_path is None:

@@ -16,7 +16,8 @@ turns it into a :class:`~lego.morphable.MorphableModel`:
   53 expressions with their ARKit names (blend weights, ICT's range [0, 1]);
 * regions found geometrically around the nose tip (``lego.morphable.flame_regions``: ICT shares
   FLAME's frame convention and an adult's proportions), and the 68 landmarks as ``multipie_NN``;
-* no skinning: one root joint. The jaw opens through the ``jawOpen`` blendshape.
+* no skinning: one root joint. The jaw opens through the ``jawOpen`` blendshape;
+* expressions sampled as blend weights in [0, 1] (``expression_prior="blendshape"``).
 
 ``build_report`` measures what the decimation loses: the distance of the original surface's
 face-region vertices to the decimated surface, in mm, for the neutral and for random faces.
@@ -119,7 +120,7 @@ def build_ict_head(source: str | PathLike, *, vertices: int = DEFAULT_VERTICES,
     return MorphableModel(template.astype(np.float32), df, dirs.astype(np.float32), identity_modes,
                           np.zeros((n, 3, 0), np.float32), np.full((1, n), 1.0 / n, np.float32),
                           np.ones((n, 1), np.float32), np.array([[-1], [0]]), flame_regions(template), landmarks,
-                          name="ict-face-model-light", component_names=names)
+                          name="ict-face-model-light", component_names=names, expression_prior="blendshape")
 
 
 def build_report(source: str | PathLike, model: MorphableModel, *, faces: int = 8, seed: int = 0) -> dict[str, Any]:
