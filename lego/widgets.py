@@ -171,6 +171,31 @@ def render_studio(session: StudioSession, weights: Sequence[float], expression: 
     return render_mesh(verts, faces, size=size, azimuth=azimuth)
 
 
+def _studio_picture(size: int):
+    """The studio's picture and the style-mix line under it. The picture is a fixed ``size`` px box:
+    as a flex item of the controls' row it would stretch to the controls' height."""
+    import ipywidgets as w
+
+    image = w.Image(format="png", width=size, height=size,
+                    layout=w.Layout(width=f"{size}px", height=f"{size}px", object_fit="contain"))
+    return image, w.HTML("")
+
+
+def _style_mix(styles: Sequence[str], weights: Sequence[float]) -> str:
+    """``"style mix: goblin 59%, elf 41%"``: the weights as the blend uses them, normalized to sum 1."""
+    return "style mix: " + ", ".join(f"{name} {x / sum(weights):.0%}" for name, x in zip(styles, weights) if x)
+
+
+def _png(picture: np.ndarray) -> bytes:
+    import io
+
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(picture).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
 def style_studio(stylizer: Stylizer | None = None, styles: Sequence[str] = ("goblin", "elf", "cartoon"), *,
                  n_expr: int | None = None, size: int = 256, seed: int = 0):
     """The style studio: pick a face, blend up to three styles, drive expressions and the jaw, export.
@@ -183,10 +208,7 @@ def style_studio(stylizer: Stylizer | None = None, styles: Sequence[str] = ("gob
     while it renders. The picture is shown at ``size`` x ``size`` pixels, as rendered.
     Returns an ``ipywidgets`` box; the update logic is :meth:`StudioSession.update`.
     """
-    import io
-
     import ipywidgets as w
-    from PIL import Image
 
     stylizer = stylizer or Stylizer.default()
     session = StudioSession(stylizer, styles)
@@ -207,34 +229,24 @@ def style_studio(stylizer: Stylizer | None = None, styles: Sequence[str] = ("gob
     out_box = w.Text("studio_face.obj", description="export to", style=lay)
     export_button = w.Button(description="export")
     status = w.HTML("")
-    # A fixed box: inside the controls' row a flex item would stretch to the controls' height.
-    image = w.Image(format="png", width=size, height=size,
-                    layout=w.Layout(width=f"{size}px", height=f"{size}px", object_fit="contain"))
-    mixture = w.HTML("")
+    image, mixture = _studio_picture(size)
 
     def values():
         ws = [s.value for s in weights]
         return (ws if sum(ws) > 0 else [1.0] + [0.0] * (len(ws) - 1)), [s.value for s in expr], jaw.value, topology.value
 
     def update(*_):
-        ws = values()[0]
-        mixture.value = "style mix: " + ", ".join(f"{name} {x / sum(ws):.0%}" for name, x in zip(styles, ws) if x)
-        pic = render_studio(session, *values(), azimuth=azimuth.value, size=size)
-        buf = io.BytesIO()
-        Image.fromarray(pic).save(buf, format="PNG")
-        image.value = buf.getvalue()
-
-    def busy(what: str) -> None:
-        status.value = f"<i>{what}...</i>"
+        mixture.value = _style_mix(styles, values()[0])
+        image.value = _png(render_studio(session, *values(), azimuth=azimuth.value, size=size))
 
     def on_seed(change):
-        busy(f"making face {change['new']}")
+        status.value = f"<i>making face {change['new']}...</i>"  # shown while it renders
         session.random_face(change["new"])
         update()
         status.value = ""
 
     def on_load(_):
-        busy(f"reading {path_box.value}")
+        status.value = f"<i>reading {path_box.value}...</i>"
         try:
             session.set_face(load_mesh(path_box.value))
         except (ValueError, FileNotFoundError) as exc:
