@@ -46,7 +46,8 @@ from lego.morphable import MorphableModel, check_coefficients
 from lego.nets import SurfaceDeformationNetwork
 from lego.remesh import closest_point
 
-__all__ = ["Stylized", "Stylizer", "blend", "BLEND_WEIGHT_RANGE", "TOPOLOGIES", "locate_points", "displace_points"]
+__all__ = ["Stylized", "Stylizer", "blend", "check_blend_weights", "BLEND_WEIGHT_RANGE", "TOPOLOGIES", "locate_points",
+           "displace_points"]
 
 #: The range of each weight of :func:`blend`: from 0 to 1 interpolates; beyond it, up to one style's length
 #: past either end, extrapolates (weights far outside give networks that no longer make a face).
@@ -78,6 +79,21 @@ class Stylized:
         return Mesh(self.verts, self.faces)
 
 
+def check_blend_weights(weights: Sequence[float], count: int, what: str = "blend") -> list[float]:
+    """``weights`` as floats if they are ``count`` finite numbers in ``BLEND_WEIGHT_RANGE`` summing to 1;
+    else a ``ValueError`` naming ``what`` (the library call, or the command's option)."""
+    if count < 1 or count != len(weights):
+        raise ValueError(f"{what}: give one weight per style, got {count} styles and {len(weights)} weights")
+    w = [float(x) for x in weights]
+    if not all(np.isfinite(w)) or abs(sum(w) - 1.0) > 1e-6:
+        raise ValueError(f"{what}: the weights must be finite and sum to 1, got {w} (sum {sum(w):.6g})")
+    lo, hi = BLEND_WEIGHT_RANGE
+    if not all(lo <= x <= hi for x in w):
+        raise ValueError(f"{what}: the weights must be each in [{lo:g}, {hi:g}] (interpolation, or extrapolation "
+                         f"by up to one style's length), got {w}")
+    return w
+
+
 def blend(dts: Sequence[SurfaceDeformationNetwork], weights: Sequence[float]) -> SurfaceDeformationNetwork:
     """A D_T whose weights are ``sum_i w_i theta_i``: styles interpolated (N-way).
 
@@ -91,15 +107,7 @@ def blend(dts: Sequence[SurfaceDeformationNetwork], weights: Sequence[float]) ->
             non-finite weights, weights that do not sum to 1 or leave ``BLEND_WEIGHT_RANGE``,
             or networks of different configs.
     """
-    if len(dts) < 1 or len(dts) != len(weights):
-        raise ValueError(f"blend: give one weight per D_T, got {len(dts)} networks and {len(weights)} weights")
-    w = [float(x) for x in weights]
-    if not all(np.isfinite(w)) or abs(sum(w) - 1.0) > 1e-6:
-        raise ValueError(f"blend: the weights must be finite and sum to 1, got {w} (sum {sum(w):.6g})")
-    lo, hi = BLEND_WEIGHT_RANGE
-    if not all(lo <= x <= hi for x in w):
-        raise ValueError(f"blend: each weight must lie in [{lo:g}, {hi:g}] (interpolation, or extrapolation by "
-                         f"up to one style's length), got {w}")
+    w = check_blend_weights(weights, len(dts))
     first = dts[0]
     states = [d.state_dict() for d in dts]
     for i, d in enumerate(dts[1:], 1):

@@ -23,7 +23,7 @@ import torch
 __all__ = [
     "T", "seed_everything", "warmup_cosine_lr", "step_generator", "apply_thread_setting", "resolve_device",
     "TrainingInterrupted", "deferred_interrupts", "frozen", "on_device", "default_device", "data_dir", "data_root",
-    "clean_stale_temporaries", "check_writable", "check_number", "atomic_path", "SHIPPED_NOTE", "check_new_output",
+    "clean_stale_temporaries", "check_writable", "check_number", "archive_problem", "atomic_path", "SHIPPED_NOTE", "check_new_output",
     "OUTPUT_MARKER", "check_output_dir", "atomic_dir", "read_format_file", "config_to_dict", "config_from_dict",
 ]
 
@@ -371,28 +371,35 @@ _TORCH_MEMBER = re.compile(r"(data\.pkl|\.format_version|\.storage_alignment|byt
                            r"\.data/serialization_id|data/\d+)")
 
 
-def _check_torch_archive(path: Path, what: str) -> None:
-    """Refuse, before torch unpacks anything, a zip that ``torch.save`` did not write: a member torch does
-    not write, a compressed member (torch stores them; compression is how a small file unpacks to
-    gigabytes), or declared sizes larger than the file."""
-    if not zipfile.is_zipfile(path):
-        return  # not an archive: torch.load refuses it with its own reason
+def archive_problem(path: Path, members: re.Pattern[str] | None = None) -> str | None:
+    """Why a zip written by ``torch.save`` or ``np.savez`` should not be unpacked, or None: a compressed
+    member (both writers store them; compression is how a small file unpacks to gigabytes), declared
+    sizes larger than the file, or, with ``members``, a member whose name below the archive's one
+    top-level folder the pattern does not match. Reads only the archive's directory."""
     try:
         with zipfile.ZipFile(path) as archive:
-            members = archive.infolist()
+            infos = archive.infolist()
     except (zipfile.BadZipFile, OSError, ValueError) as exc:
-        raise ValueError(f"{path} is not {what} (a damaged archive: {exc})") from None
-    prefixes = {m.filename.split("/", 1)[0] for m in members}
-    for m in members:
+        return f"a damaged archive: {exc}"
+    prefixes = {m.filename.split("/", 1)[0] for m in infos}
+    for m in infos:
         rest = m.filename.split("/", 1)[1] if "/" in m.filename else ""
-        if len(prefixes) != 1 or not _TORCH_MEMBER.fullmatch(rest):
-            raise ValueError(f"{path} is not {what}: its archive holds {m.filename!r}, which torch.save never "
-                             "writes; refused before loading")
+        if members is not None and (len(prefixes) != 1 or not members.fullmatch(rest)):
+            return f"its archive holds {m.filename!r}, which its writer never writes"
         if m.compress_type != zipfile.ZIP_STORED:
-            raise ValueError(f"{path} is not {what}: its member {m.filename!r} is compressed, which torch.save "
-                             "never does; refused before loading (it could unpack to any size)")
-    if sum(m.file_size for m in members) > path.stat().st_size:
-        raise ValueError(f"{path} is not {what}: its archive declares more bytes than the file holds")
+            return f"its member {m.filename!r} is compressed, which its writer never does (it could unpack to any size)"
+    if sum(m.file_size for m in infos) > path.stat().st_size:
+        return "its archive declares more bytes than the file holds"
+    return None
+
+
+def _check_torch_archive(path: Path, what: str) -> None:
+    """Refuse, before torch unpacks anything, a zip that ``torch.save`` did not write (``archive_problem``)."""
+    if not zipfile.is_zipfile(path):
+        return  # not an archive: torch.load refuses it with its own reason
+    problem = archive_problem(path, _TORCH_MEMBER)
+    if problem:
+        raise ValueError(f"{path} is not {what}: {problem}; refused before loading")
 
 
 def read_format_file(path: str | os.PathLike, file_format: str, what: str) -> dict:
@@ -434,8 +441,14 @@ def read_format_file(path: str | os.PathLike, file_format: str, what: str) -> di
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:
-    """A config dataclass as plain data (nested configs as dicts): what a checkpoint stores."""
-    return dataclasses.asdict(config)
+    """A config dataclass as plain data, what a checkpoint stores: nested configs as dicts, tuples as lists
+    (as JSON has them; :func:`config_from_dict` turns them back)."""
+    def plain(value: Any) -> Any:
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        return [plain(v) for v in value] if isinstance(value, (list, tuple)) else value
+
+    return plain(dataclasses.asdict(config))
 
 
 def config_from_dict(cls: type[T], data: Mapping[str, Any]) -> T:

@@ -554,6 +554,8 @@ def _cache_case(head, tmp_path):
 
 
 def _same_operators(a, b) -> bool:
+    """Bit-equal operators. Exact by construction: both sides are computed in this process, on this CPU,
+    from the same input with a fixed eigensolver start, or read back from the file that computation wrote."""
     import numpy as np
 
     dense = all(np.array_equal(getattr(a, n), getattr(b, n)) for n in ("mass", "evals", "evecs", "frames"))

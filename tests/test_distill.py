@@ -34,7 +34,7 @@ def test_fit_to_the_copy_approaches_it_and_saves_its_recipe(head, shipped_ds, tm
     assert (extra["method"], extra["recipe"]) == ("distill", "copy")
     assert DistillConfig.from_dict(extra["distill_config"]) == config
     loaded, _ = load_dt(tmp_path / "dt.pt", shipped_ds)
-    assert _gap(loaded, dt, head, z) == 0
+    assert _gap(loaded, dt, head, z) == 0  # exact: the same weights, read back, on the same input
 
 
 def test_fit_to_the_landmark_field_approaches_it(head, shipped_ds):

@@ -74,20 +74,20 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
     _check_arguments(style, exemplar, preset, model_spec, ds_path, clip_model, clip_weights, clip_config,
                      second_exemplars)
     torch_device = resolve_device(device)
+    chosen = recipe(preset)
+    overrides = {"seed": seed, **({} if steps is None else {"steps": steps}),
+                 **({} if train is None else {"train": train}),
+                 **({} if fit_steps is None else {"fit_steps": fit_steps})}
+    dataclasses.replace(chosen.config, **overrides)  # a bad --steps or --train fails here, before any loading
     seed_everything(seed)
     model = load_model(model_spec)
     head = model_spec if model_spec in HEADS else None  # a shipped head: its own D_S, exemplars and folder
     pair = (load_exemplar(style, head) if style is not None
             else load_exemplar_pair(model, exemplar[0], exemplar[1]))
-    chosen = recipe(preset)
     validation = []
     if chosen.validated:
         validation = (validation_exemplars(model, style) if not second_exemplars
                       else [load_exemplar_pair(model, a, b) for a, b in second_exemplars])
-    overrides = {"seed": seed, **({} if steps is None else {"steps": steps}),
-                 **({} if train is None else {"train": train}),
-                 **({} if fit_steps is None else {"fit_steps": fit_steps})}
-    dataclasses.replace(chosen.config, **overrides)  # a bad --steps or --train fails here, before any loading
     ds_path = ds_path or head_files(head or "tiny").ds_path()
     check_finished(ds_path, allow_unfinished=allow_unfinished)
     ds, _ = load_network(ds_path)

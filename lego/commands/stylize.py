@@ -16,7 +16,7 @@ from lego.mage.fit import DEFAULT_REFINE_STEPS
 from lego.mesh import Mesh, load_mesh, save_mesh
 from lego.morphable import check_coefficients
 from lego.nets import SurfaceDeformationNetwork
-from lego.stylize import BLEND_WEIGHT_RANGE, TOPOLOGIES, Stylizer, blend
+from lego.stylize import TOPOLOGIES, Stylizer, blend, check_blend_weights
 from lego.utils import check_new_output
 
 
@@ -67,10 +67,7 @@ def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequ
     w: list[float] | None = None
     if len(styles) > 1:
         w = _parse_floats(weights, "--weights") if isinstance(weights, str) or weights is None else list(weights)
-        w = [1.0 / len(styles)] * len(styles) if w is None else w
-        lo, hi = BLEND_WEIGHT_RANGE
-        if len(w) != len(styles) or abs(sum(w) - 1.0) > 1e-6 or not all(lo <= x <= hi for x in w):
-            raise ValueError(f"--weights must be one per style, each in [{lo:g}, {hi:g}], summing to 1; got {w}")
+        w = check_blend_weights([1.0 / len(styles)] * len(styles) if w is None else w, len(styles), "--weights")
     stylizer = Stylizer.default(DEFAULT_REFINE_STEPS if refine_steps is None else refine_steps, preset=preset)
     style: SurfaceDeformationNetwork
     if w is not None:

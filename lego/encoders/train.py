@@ -17,7 +17,7 @@ Every random draw comes from the project's per-step generator
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from os import PathLike
 from typing import Any, Sequence
 
@@ -29,10 +29,7 @@ from tqdm.auto import tqdm
 from lego.encoders.tiny import TinyEncoderArch, TinyImageEncoder
 from lego.morphable import MorphableModel
 from lego.styles import WarpConfig, random_style_warp
-from lego.utils import (
-    step_generator,
-    warmup_cosine_lr,
-)
+from lego.utils import config_from_dict, config_to_dict, step_generator, warmup_cosine_lr
 
 __all__ = [
     "BankConfig",
@@ -124,22 +121,11 @@ class TinyEncoderConfig:
         return cls(**{**presets[name], **overrides})
 
     def to_dict(self) -> dict[str, Any]:
-        d = {f.name: getattr(self, f.name) for f in fields(self)}
-        d["bank"] = {f.name: getattr(self.bank, f.name) for f in fields(self.bank)}
-        d["bank"]["warp"], d["arch"] = self.bank.warp.to_dict(), self.arch.to_dict()
-        return d
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TinyEncoderConfig:
-        d = dict(d)
-        if "bank" in d:
-            bank = dict(d["bank"])
-            if "warp" in bank:
-                bank["warp"] = WarpConfig.from_dict(bank["warp"])
-            d["bank"] = BankConfig(**bank)
-        if "arch" in d:
-            d["arch"] = TinyEncoderArch.from_dict(d["arch"])
-        return cls(**d)
+        return config_from_dict(cls, d)
 
     def lr_at(self, step: int) -> float:
         """Linear warm-up, then cosine decay from ``lr`` to ``lr_final``."""

@@ -74,8 +74,7 @@ def read_ict(path: str | PathLike) -> dict[str, np.ndarray]:
 def ict_surface(data: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """The face plus head and neck: ``(verts (11248, 3) m, faces (F, 3))``, quads split into two triangles."""
     polygons = data["faces"].astype(np.int64)
-    keep = (polygons[:, :3] < ICT_HEAD_VERTICES).all(1) & ((polygons[:, 3] < 0) | (polygons[:, 3] < ICT_HEAD_VERTICES))
-    polygons = polygons[keep]
+    polygons = polygons[(polygons < ICT_HEAD_VERTICES).all(1)]  # a triangle's -1 fourth index passes too
     quads = polygons[polygons[:, 3] >= 0]
     triangles = np.concatenate([polygons[polygons[:, 3] < 0, :3], quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
     return data["neutral"][:ICT_HEAD_VERTICES].astype(np.float64) * _CM, triangles

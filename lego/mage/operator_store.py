@@ -23,7 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from lego.utils import atomic_path
+from lego.utils import archive_problem, atomic_path
 
 __all__ = ["OPERATOR_VERSION", "SurfaceOperators", "TorchOperators", "default_cache_dir", "clear_operator_cache", "memory_get",
            "memory_put", "disk_load", "disk_save", "frozen_operators"]
@@ -235,13 +235,9 @@ def disk_load(path: Path, key: str, n: int, k: int) -> SurfaceOperators | None:
     its arrays must match their checksum, and the operators must be valid."""
     if not path.is_file():
         return None
+    if archive_problem(path):  # np.savez stores its members; nothing else is unpacked
+        return None
     try:
-        with zipfile.ZipFile(path) as archive:
-            members = archive.infolist()
-        # np.savez stores; a compressed member could unpack to any size before a check sees it.
-        if (any(m.compress_type != zipfile.ZIP_STORED for m in members)
-                or sum(m.file_size for m in members) > path.stat().st_size):
-            return None
         with np.load(path, allow_pickle=False) as z:
             if str(z["version"]) != OPERATOR_VERSION or str(z["key"]) != key:
                 return None
