@@ -13,7 +13,7 @@ TORCH ?= torch==2.14.1 torchvision==0.29.1
 EXTRAS ?= test,clip,lab
 export PYTHONHASHSEED := 0
 
-.PHONY: setup demo test unit notebooks data clean lab browser-test lint
+.PHONY: setup demo test unit notebooks data clean lab browser-test rig-clients lint
 
 setup: $(STAMP)
 
@@ -49,6 +49,26 @@ browser-test: $(STAMP)
 	  else echo "browser-test: chromium/chromedriver missing and not root; the test will be skipped"; fi; \
 	fi
 	$(BIN)/python -m pytest -q -rs tests/browser
+
+# The rig of `lego export-rig` in the clients animators open it with (tests/test_rig_clients.py):
+# the Khronos glTF validator, from npm into .tools/ (git ignores it), and Debian's Blender 3.4
+# (with python3-numpy, which its glTF importer needs). As root, apt-get installs whichever of
+# blender and npm is missing; a tool that is still missing makes its tests say they were skipped and why.
+GLTF_VALIDATOR ?= gltf-validator@2.0.0-dev.3.10
+rig-clients: $(STAMP)
+	@missing=""; command -v blender >/dev/null || missing="blender python3-numpy"; \
+	command -v npm >/dev/null || missing="$$missing nodejs npm"; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing \
+	      || echo "rig-clients: apt-get could not install $$missing; their tests will be skipped"; \
+	  else echo "rig-clients: $$missing missing and not root; their tests will be skipped"; fi; \
+	fi
+	@if [ ! -f .tools/node_modules/gltf-validator/package.json ] && command -v npm >/dev/null; then \
+	  npm install --prefix .tools --no-audit --no-fund --silent $(GLTF_VALIDATOR) \
+	    || echo "rig-clients: npm could not install $(GLTF_VALIDATOR); its test will be skipped"; \
+	fi
+	$(BIN)/python -m pytest -q -rs -s tests/test_rig_clients.py
 
 # pyflakes and import order (ruff, pinned in the test extra; settings in pyproject.toml).
 lint: $(STAMP)

@@ -80,7 +80,8 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
     p.add_argument("--style", required=True, help="a shipped style or a D_T file")
     p.add_argument("--out", type=Path, required=True, help="output folder (new, empty, or an earlier rig's)")
     p.add_argument("--amplitude", type=float, default=2.0, help="each expression target's coefficient (std units)")
-    p.add_argument("--jaw", type=float, default=0.3, help="the jaw target's opening, radians")
+    p.add_argument("--jaw", type=float, default=0.3,
+                   help="the skinned jaw target's opening, radians (tiny head; ICT's jawOpen is an expression)")
     p.add_argument("--preset", **preset_option)
     p.set_defaults(command_module="export_rig")
 
