@@ -116,7 +116,16 @@ def make_clip(name: str | Any, model: MorphableModel, frames: int = 24) -> Clip:
 
 
 def open_jaw(model: MorphableModel, verts: Tensor, jaw: Tensor | float) -> Tensor:
-    """``(B, N, 3)`` template-topology vertices with the jaw turned by ``jaw`` radians (``(B,)`` or one value)."""
+    """``(B, N, 3)`` template-topology vertices with the jaw turned by ``jaw`` radians (``(B,)`` or one value).
+
+    A model without FLAME's jaw joint (the ICT head has one joint) opens its jaw by a blend
+    shape (``jawOpen``) instead: a zero ``jaw`` leaves ``verts`` as they are, any other is refused.
+    """
+    if model.n_joints <= JAW_JOINT:
+        if bool((torch.as_tensor(jaw) != 0).any()):
+            raise ValueError(f"the model {model.name!r} has no jaw joint (it has {model.n_joints}); its jaw opens "
+                             "through its expressions, not by an angle in radians")
+        return verts
     pose = torch.zeros(len(verts), 3 * model.n_joints)
     pose[:, 3 * JAW_JOINT] = torch.as_tensor(jaw, dtype=pose.dtype)
     return model.pose_vertices(verts, pose)

@@ -13,6 +13,8 @@
                                     the same with a blend of styles
     lego animate FACE --style NAME --clip talk --out OUT.gif
                                     a stylized face driven by an expression clip (GIF, or MP4)
+    lego animate FACE --style NAME --arkit TAKE.csv --model ict --out OUT.gif
+                                    the same driven by ARKit blendshape weights (Live Link Face, MediaPipe)
     lego export-rig FACE --style NAME --out DIR
                                     the stylized neutral and one target per expression (OBJ, GLB morphs)
 
@@ -66,7 +68,14 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
     p = sub.add_parser("animate", help="a stylized face driven by an expression clip, as a GIF or MP4")
     p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
     p.add_argument("--style", required=True, help="a shipped style or a D_T file")
-    p.add_argument("--clip", default="talk", help="talk, smile, surprise, jaw, or a .npy (T, E[+1]) array")
+    source = p.add_mutually_exclusive_group()  # one clip: a named one or an array, or an ARKit take
+    source.add_argument("--clip", default=None,
+                        help="talk (the default), smile, surprise, jaw, or a .npy (T, E[+1]) array")
+    source.add_argument("--arkit", type=Path, default=None, metavar="CSV",
+                        help="instead of --clip: ARKit blendshape weights in [0, 1], one frame per row, as Live "
+                             "Link Face or MediaPipe write them (header EyeBlinkLeft,...,JawOpen,... in any case); "
+                             "drives a head with ARKit's expression names (--model ict); browInnerUp and "
+                             "cheekPuff drive both of ICT's halves, tongueOut nothing")
     p.add_argument("--out", type=Path, required=True, help="output .gif (or .mp4 with imageio-ffmpeg)")
     p.add_argument("--frames", type=int, default=24, help="frames of a named clip")
     p.add_argument("--size", type=int, default=256, help="picture size in pixels")

@@ -1,4 +1,9 @@
-"""``lego animate``: a face file in any topology, stylized and driven by an expression clip, to a GIF or MP4."""
+"""``lego animate``: a face file in any topology, stylized and driven by an expression clip, to a GIF or MP4.
+
+The clip is a named one, a ``.npy`` array (``--clip``), or a take of ARKit blendshape weights
+(``--arkit``: a Live Link Face or MediaPipe CSV, :mod:`lego.arkit`), which drives a head whose
+expressions carry ARKit's names (``--model ict``).
+"""
 
 from __future__ import annotations
 
@@ -11,6 +16,8 @@ from typing import Any
 import numpy as np
 
 from lego.animate import CLIPS, animate, make_clip, require_mp4_writer, write_video
+from lego.arkit import load_arkit
+from lego.assets import load_model
 from lego.mesh import load_mesh, save_mesh
 from lego.stylize import Stylizer
 from lego.utils import atomic_dir, check_new_output, check_number, check_output_dir
@@ -20,17 +27,22 @@ from lego.viz import render_mesh
 MIN_PICTURE_PX, MAX_PICTURE_PX, MAX_FRAMES = 16, 2048, 10_000
 
 
-def run_animation(input_path: str | PathLike, out: str | PathLike, *, style: str, clip: str, frames: int = 24,
-                  size: int = 256, fps: float = 12, meshes_dir: str | PathLike | None = None, force: bool = False,
-                  preset: str | None = None) -> dict[str, Any]:
+def run_animation(input_path: str | PathLike, out: str | PathLike, *, style: str, clip: str | None = None,
+                  frames: int = 24, size: int = 256, fps: float = 12, meshes_dir: str | PathLike | None = None,
+                  force: bool = False, preset: str | None = None,
+                  arkit: str | PathLike | None = None) -> dict[str, Any]:
     """Stylize the face in ``input_path`` and animate it with ``clip``; write ``out`` (``.gif`` or ``.mp4``).
 
     ``clip`` is a name of :data:`lego.animate.CLIPS` or a ``.npy`` file of a ``(T, E)`` or
-    ``(T, E + 1)`` array (see :func:`lego.animate.make_clip`). ``meshes_dir`` also writes each
+    ``(T, E + 1)`` array (see :func:`lego.animate.make_clip`); None: ``"talk"``. ``arkit``, instead
+    of ``clip``, is a CSV of ARKit blendshape weights, one frame per row (:func:`lego.arkit.load_arkit`),
+    for a head with ARKit's expression names (``"ict"``). ``meshes_dir`` also writes each
     frame as an OBJ. A style name loads ``preset``'s shipped D_T (default
     ``lego.assets.DEFAULT_STYLE_PRESET``). Inputs and outputs are checked before any work.
     """
     start = time.perf_counter()
+    if clip is not None and arkit is not None:
+        raise ValueError("give --clip or --arkit, not both: each is a whole clip")
     check_number(size, "--size", MIN_PICTURE_PX, MAX_PICTURE_PX, integer=True)
     check_number(fps, "--fps", 0.1, 120)
     check_number(frames, "--frames", 1, MAX_FRAMES, integer=True)
@@ -42,8 +54,16 @@ def run_animation(input_path: str | PathLike, out: str | PathLike, *, style: str
     if meshes_dir is not None:
         check_output_dir(Path(meshes_dir), owner="lego animate", option="--meshes")
     face = load_mesh(input_path)
+    psi = None
+    if arkit is not None:  # the take and the head's names are checked before D_S and MAGE load
+        psi = load_arkit(arkit, load_model())
+        if len(psi) > MAX_FRAMES:
+            raise ValueError(f"--arkit {arkit}: {len(psi)} frames; lego animate takes at most {MAX_FRAMES}")
+    clip = "talk" if clip is None and psi is None else clip
     stylizer = Stylizer.default(preset=preset)
-    if clip in CLIPS:
+    if psi is not None:
+        the_clip = make_clip(psi, stylizer.model)
+    elif clip in CLIPS:
         the_clip = make_clip(clip, stylizer.model, frames=frames)
     elif Path(clip).suffix == ".npy" and Path(clip).is_file():
         the_clip = make_clip(np.load(clip, allow_pickle=False), stylizer.model)
@@ -63,5 +83,5 @@ def run_animation(input_path: str | PathLike, out: str | PathLike, *, style: str
 def main(args: argparse.Namespace) -> None:
     report = run_animation(args.input, args.out, style=args.style, clip=args.clip, frames=args.frames,
                            size=args.size, fps=args.fps, meshes_dir=args.meshes, force=args.force,
-                           preset=args.preset)
+                           preset=args.preset, arkit=args.arkit)
     print(f"wrote {report['path']} ({report['frames']} frames) in {report['seconds']} s")
