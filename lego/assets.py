@@ -32,9 +32,11 @@ from lego.recipes import RECIPES, SHIPPED_RECIPES
 from lego.styles import STYLES
 from lego.utils import data_dir, data_root
 
-__all__ = ["Head", "HEADS", "head_files", "dt_path", "load_model", "load_ds", "load_style", "load_encoder", "load_mage",
+__all__ = ["DEFAULT_HEAD", "Head", "HEADS", "head_files", "dt_path", "load_model", "load_ds", "load_style", "load_encoder", "load_mage",
            "load_exemplar", "DEFAULT_STYLE_PRESET", "STYLE_PRESETS", "SHIPPED_PRESETS"]
 
+#: The head the main job (demo, stylize, blend, animate, export-rig, reconstruct) runs on.
+DEFAULT_HEAD = "tiny"
 #: The preset of the shipped D_T files a style name loads.
 DEFAULT_STYLE_PRESET = "auto"
 #: Every preset a D_T file may be named after (``dt_STYLE_PRESET.pt``): each recipe of ``lego.recipes``.
@@ -54,6 +56,7 @@ class Head:
             None: the head renders like the tiny one and shares its image encoder).
         styles: the named styles whose exemplar pairs and D_T files ship.
         rebuild: the command that regenerates a missing model file.
+        ds_preset: the ``lego pretrain --preset`` its shipped D_S was trained with.
     """
 
     name: str
@@ -64,6 +67,7 @@ class Head:
     encoder_file: str | None
     styles: tuple[str, ...]
     rebuild: str
+    ds_preset: str = "tiny"
 
     @property
     def model_path(self) -> Path:
@@ -94,10 +98,10 @@ class Head:
 HEADS: dict[str, Head] = {
     "tiny": Head("tiny", data_dir, "tiny_head.npz", "ds_tiny.pt", "mage_tiny.pt", "tiny_encoder.pt",
                  tuple(STYLES), "lego build-data"),
-    # The ICT Face Model Light (lego.heads.ict). Its model ships; its D_S, MAGE and styles are to come
-    # (issue 29), and their loaders say so.
-    "ict": Head("ict", lambda: data_root() / "ict", "ict_head.npz", "ds_tiny.pt", "mage_tiny.pt", None, (),
-                "lego build-data --model ict --from PATH/TO/ict_face_model_light.npz"),
+    # The ICT Face Model Light (lego.heads.ict): real faces. It renders like the tiny head (the same
+    # cameras and shading), so it shares the tiny head's image encoder.
+    "ict": Head("ict", lambda: data_root() / "ict", "ict_head.npz", "ds.pt", "mage.pt", None, tuple(STYLES),
+                "lego build-data --model ict --from PATH/TO/ict_face_model_light.npz", ds_preset="face"),
 }
 
 
@@ -145,10 +149,11 @@ def load_ds(head_name: str = "tiny") -> SurfaceDeformationNetwork:
     Raises:
         FileNotFoundError: the file is missing (says how to restore or retrain it).
     """
-    path = head_files(head_name).ds_path()
+    entry = head_files(head_name)
+    path = entry.ds_path()
     if not path.is_file():
         raise FileNotFoundError(f"the {head_name} head's D_S is missing ({path}); restore it from git or train it "
-                                f"with `lego pretrain --model {head_name} --preset tiny --force`")
+                                f"with `lego pretrain --model {head_name} --preset {entry.ds_preset} --out {path}`")
     return load_network(path)[0]
 
 

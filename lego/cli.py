@@ -9,6 +9,8 @@
     lego train-mage                 train MAGE, the any-topology encoder (data/synthetic/mage_tiny.pt)
     lego stylize FACE --style NAME --out OUT.obj [--topology template|input|FILE]
                                     a face in any topology (mesh or point cloud), stylized
+    lego reconstruct FACE --out OUT.obj [--align]
+                                    the 3DMM fit of a face in any topology, in the template's topology
     lego blend FACE --styles A,B --weights 0.5,0.5 --out OUT.obj
                                     the same with a blend of styles
     lego animate FACE --style NAME --clip talk --out OUT.gif
@@ -31,7 +33,7 @@ import importlib
 import sys
 from pathlib import Path
 
-from lego.assets import SHIPPED_PRESETS
+from lego.assets import DEFAULT_HEAD, HEADS, SHIPPED_PRESETS
 from lego.finetune import TRAINABLE
 from lego.recipes import RECIPES
 from lego.utils import TrainingInterrupted, apply_thread_setting
@@ -41,6 +43,9 @@ __all__ = ["build_parser", "main"]
 
 def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -> None:
     """The commands of the main job: stylize, blend, animate, export-rig."""
+    model_option = dict(choices=sorted(HEADS), default=DEFAULT_HEAD,
+                        help=f"the shipped head to run on (default {DEFAULT_HEAD}): ict, the ICT Face Model Light "
+                             "(real faces); tiny, the procedural head")
     preset_option = dict(choices=SHIPPED_PRESETS, default=None,
                          help="which shipped D_T a style name loads (default auto): "
                               + "; ".join(f"{r.name}: {r.summary}" for r in RECIPES.values() if r.shipped))
@@ -58,13 +63,31 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
         p.add_argument("--topology", default="template",
                        help="template (default), input (the face's own vertices), or a mesh file on the template")
         p.add_argument("--expression", default=None, help="psi coefficients, comma-separated, replacing the face's")
-        p.add_argument("--align", action="store_true", help="first align the face to the template (other frame or unit)")
+        p.add_argument("--align", action="store_true",
+                       help="first align the face to the template (another frame or unit); the output comes back "
+                            "in the input's own frame and units")
         p.add_argument("--refine-steps", type=int, default=None,
                        help="steps fitting MAGE's latent to the face itself (default: lego.mage.DEFAULT_REFINE_STEPS; "
                             "0: MAGE alone, faster and about 5x less accurate)")
+        p.add_argument("--model", **model_option)
         p.add_argument("--preset", **preset_option)
         p.add_argument("--force", action="store_true", help=force_help)
         p.set_defaults(command_module="stylize")
+    p = sub.add_parser("reconstruct", help="the 3DMM fit of a face in any topology (D_S of its latent), in the "
+                       "template's topology")
+    p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
+    p.add_argument("--out", type=Path, required=True, help="output mesh (.obj, .ply or .glb)")
+    p.add_argument("--topology", default="template",
+                   help="template (default), input (the face's own vertices), or a mesh file on the template")
+    p.add_argument("--expression", default=None, help="psi coefficients, comma-separated, replacing the face's")
+    p.add_argument("--align", action="store_true",
+                   help="first align the face to the template (another frame or unit); the output comes back "
+                        "in the input's own frame and units")
+    p.add_argument("--refine-steps", type=int, default=None,
+                   help="steps fitting MAGE's latent to the face itself (default: lego.mage.DEFAULT_REFINE_STEPS)")
+    p.add_argument("--model", **model_option)
+    p.add_argument("--force", action="store_true", help=force_help)
+    p.set_defaults(command_module="reconstruct")
     p = sub.add_parser("animate", help="a stylized face driven by an expression clip, as a GIF or MP4")
     p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
     p.add_argument("--style", required=True, help="a shipped style or a D_T file")
@@ -81,6 +104,7 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
     p.add_argument("--size", type=int, default=256, help="picture size in pixels")
     p.add_argument("--fps", type=float, default=12)
     p.add_argument("--meshes", type=Path, default=None, help="also write every frame as OBJ into this folder")
+    p.add_argument("--model", **model_option)
     p.add_argument("--preset", **preset_option)
     p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(command_module="animate")
@@ -88,9 +112,12 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
     p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
     p.add_argument("--style", required=True, help="a shipped style or a D_T file")
     p.add_argument("--out", type=Path, required=True, help="output folder (new, empty, or an earlier rig's)")
-    p.add_argument("--amplitude", type=float, default=2.0, help="each expression target's coefficient (std units)")
+    p.add_argument("--amplitude", type=float, default=None,
+                   help="each expression target's coefficient (default: 1, a full blend shape, on a head whose "
+                        "expressions are blend weights such as ICT's; 2 std on a head of normal coefficients)")
     p.add_argument("--jaw", type=float, default=0.3,
                    help="the skinned jaw target's opening, radians (tiny head; ICT's jawOpen is an expression)")
+    p.add_argument("--model", **model_option)
     p.add_argument("--preset", **preset_option)
     p.set_defaults(command_module="export_rig")
 
@@ -100,7 +127,8 @@ def _add_training_parsers(sub: argparse._SubParsersAction, force_help: str, mode
     """The commands that train the shipped networks: pretrain, train-encoder, train-mage."""
     p = sub.add_parser("pretrain", help="train the surface deformation network D_S on a morphable model")
     p.add_argument("--model", default="tiny", help=model_help)
-    p.add_argument("--preset", choices=["tiny", "paper"], default="tiny")
+    p.add_argument("--preset", choices=["tiny", "face", "paper"], default="tiny",
+                   help="tiny: the procedural head on a CPU; face: a real face (ICT) on a CPU in an hour; paper: LeGO's sizes")
     p.add_argument("--sampler", choices=["sims", "hybrid", "vertex"], default="sims")
     p.add_argument("--conditioning", choices=["hyper", "film"], default="hyper")
     p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
@@ -121,6 +149,7 @@ def _add_training_parsers(sub: argparse._SubParsersAction, force_help: str, mode
     p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(command_module="train_encoder")
     p = sub.add_parser("train-mage", help="train MAGE, the encoder from a face in any topology to D_S's latent")
+    p.add_argument("--model", choices=sorted(HEADS), default="tiny", help="the shipped head whose D_S MAGE encodes for")
     p.add_argument("--steps", type=int, default=None, help="override the tiny preset's number of steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None, help="weights path (default data/synthetic/mage_tiny.pt)")
@@ -148,6 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(command_module="build_data")
     p = sub.add_parser("demo", help="the main job on the shipped models: unseen faces in three topologies, five styles, "
                        "a blend, a talking GIF, index.html")
+    p.add_argument("--model", choices=sorted(HEADS), default=DEFAULT_HEAD,
+                   help=f"the shipped head to run on (default {DEFAULT_HEAD})")
     p.add_argument("--out", type=Path, default=Path("demo_out"),
                    help="output folder: new, empty, or an earlier demo's (replaced atomically)")
     p.add_argument("--seed", type=int, default=0)

@@ -1,4 +1,4 @@
-"""``lego demo``: the main job on the shipped tiny models, written to one folder with an index page.
+"""``lego demo``: the main job on a shipped head's models (``--model``), written to one folder with an index page.
 
 Three faces that no training step has seen, each given in another topology
 (the template's mesh, a 25 % simplification, a 3k-point cloud), go through
@@ -10,10 +10,12 @@ shipped D_T. The folder gets:
 * ``blend.png``: a strip between two styles by weight blending (:func:`lego.stylize.blend`);
 * ``talk.gif``: one stylized face driven by the ``talk`` clip (:mod:`lego.animate`);
 * ``topologies.png``: the template in four topologies (what D_T can be evaluated on);
+* ``rig/``: face 0's stylized blend-shape rig (:mod:`lego.export`: one OBJ and one GLB morph target
+  per expression, named as the model names them: ARKit's names on the ICT head);
 * ``summary.json``: timings, and the ground-truth error of every stylized face
   (against the procedural style applied to the true face), in mm and as a
   fraction of the style's own displacement;
-* ``index.html``: all of it on one page, with captions.
+* ``index.html``: all of it on one page, with captions, and a link to every file.
 
 The folder is staged and moved into place only when everything succeeded
 (:func:`lego.utils.atomic_dir`), and only over a folder a demo wrote.
@@ -30,6 +32,8 @@ import numpy as np
 import torch
 
 from lego.animate import animate, make_clip
+from lego.assets import DEFAULT_HEAD
+from lego.export import export_blendshapes
 from lego.mage.quality import evaluation_inputs
 from lego.mesh import Mesh, save_mesh
 from lego.metrics import held_out_coefficients
@@ -134,6 +138,13 @@ def _talk_gif(stylizer, out: _Writer, z: torch.Tensor, style: str, frames: int, 
              "and the jaw by the model's skinning.")
 
 
+def _rig(stylizer, out: _Writer, z: torch.Tensor, style: str) -> None:
+    """Face 0's stylized blend-shape rig (``rig/``: OBJ targets, ``rig.glb`` with morph targets)."""
+    rig = export_blendshapes(stylizer, None, style, out.stage / "rig", z=z)
+    for name in rig["files"]:
+        out._add(f"rig/{name}", None)
+
+
 def _topologies(model, out: _Writer, size: int) -> None:
 
     tiles, labels, remeshed = [], [], {}
@@ -149,8 +160,8 @@ def _topologies(model, out: _Writer, size: int) -> None:
 
 
 def write_demo(out: Path, *, seed: int = 0, size: int = 256, blend_pair: tuple[str, str] = ("goblin", "elf"),
-               gif_frames: int = 24) -> dict:
-    """Run the main job and write ``out/`` (see the module docstring); return the summary.
+               gif_frames: int = 24, head: str = DEFAULT_HEAD) -> dict:
+    """Run the main job on the shipped head ``head`` and write ``out/`` (see the module docstring); return the summary.
 
     ``out`` must be new, empty, or an earlier demo's folder (checked before any work);
     anything else of the user's is left alone.
@@ -160,11 +171,11 @@ def write_demo(out: Path, *, seed: int = 0, size: int = 256, blend_pair: tuple[s
     check_output_dir(out, owner=DEMO_OWNER)
     start = time.perf_counter()
     seed_everything(seed)
-    stylizer = Stylizer.default()
+    stylizer = Stylizer.default(head=head)
     styles = list(STYLES)
     for name in (*styles, *blend_pair):
         stylizer.style(name)  # every D_T loads (and is checked against D_S) before any output
-    summary: dict = {"model": stylizer.model.name, "vertices": stylizer.model.n_verts, "styles": styles,
+    summary: dict = {"model": head, "model_name": stylizer.model.name, "vertices": stylizer.model.n_verts, "styles": styles,
                      "seed": seed, "renderer": "pyrender" if gl_available() else "matplotlib", "files": [],
                      "faces": [], "seconds": {}}
     with atomic_dir(out, owner=DEMO_OWNER) as stage:
@@ -180,6 +191,7 @@ def write_demo(out: Path, *, seed: int = 0, size: int = 256, blend_pair: tuple[s
         timed("blend", lambda: _blend_strip(stylizer, writer, latents[0], blend_pair, size))
         timed("animate", lambda: _talk_gif(stylizer, writer, latents[0], blend_pair[0], gif_frames, size))
         timed("topologies", lambda: _topologies(stylizer.model, writer, size))
+        timed("rig", lambda: _rig(stylizer, writer, latents[0], blend_pair[0]))
         errors = [s["fraction"] for f in summary["faces"] for s in f["styles"].values()]
         summary["mean_fraction_of_style"] = round(float(np.mean(errors)), 3)
         summary["seconds"]["total"] = round(time.perf_counter() - start, 2)
@@ -196,16 +208,21 @@ def _index_html(summary: dict, captions: list[tuple[str, str]]) -> str:
     head = "".join(f"<th>{html.escape(s)}</th>" for s in summary["styles"])
     figures = "".join(f'<figure><img src="{html.escape(name)}" alt="{html.escape(name)}">'
                       f"<figcaption>{html.escape(text)}</figcaption></figure>" for name, text in captions)
+    # Every file the demo wrote, not only the pictures: the meshes and the rig are what a user takes away.
+    files = "".join(f'<li><a href="{html.escape(name)}">{html.escape(name)}</a></li>'
+                    for name in [*summary["files"], "summary.json"])
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>lego demo</title>
 <style>body{{font-family:sans-serif;max-width:1400px;margin:2em auto;padding:0 1em}}
 img{{max-width:100%}}figure{{margin:2em 0}}figcaption{{color:#444}}
 table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:4px 8px;text-align:right}}</style></head>
 <body><h1>lego demo: one-shot stylized faces from any topology</h1>
-<p>Model {html.escape(summary['model'])} ({summary['vertices']} vertices), renderer {summary['renderer']},
+<p>Model {html.escape(summary['model'])}: {html.escape(summary['model_name'])} ({summary['vertices']} vertices), renderer {summary['renderer']},
 {summary['seconds']['total']} s in all. Ground-truth error of each stylized face (RMS over the template's
 vertices, and as a fraction of the style's own displacement; mean {summary['mean_fraction_of_style']:.0%}):</p>
 <table><tr><th>face</th>{head}</tr>{rows}</table>
 {figures}
+<h2>Files</h2>
+<ul>{files}</ul>
 </body></html>
 """

@@ -41,7 +41,7 @@ from lego.stylize import Stylizer
 from lego.utils import atomic_dir, check_output_dir
 
 __all__ = ["RIG_OWNER", "JAW_TARGET", "jaw_target_name", "target_file_names", "vertex_normals", "rig_glb",
-           "read_rig_glb", "export_blendshapes"]
+           "read_rig_glb", "default_amplitude", "export_blendshapes"]
 
 RIG_OWNER = "lego export-rig"
 #: The skinned jaw's target name: ARKit's, so a client retargeting ARKit weights drives it.
@@ -167,7 +167,13 @@ def read_rig_glb(path: str | Path) -> dict[str, Any]:
             "target_normals": target_normals}
 
 
-def export_blendshapes(stylizer: Stylizer, face: Any, style: Any, out: str | Path, *, amplitude: float = 2.0,
+def default_amplitude(model: MorphableModel) -> float:
+    """An expression target's default coefficient: 1 (the whole blend shape) on a head whose expressions
+    are blend weights in [0, 1] (ICT's ARKit shapes), 2 std on a head of zero-mean normal coefficients."""
+    return 1.0 if model.expression_prior == "blendshape" else 2.0
+
+
+def export_blendshapes(stylizer: Stylizer, face: Any, style: Any, out: str | Path, *, amplitude: float | None = None,
                        jaw_angle: float = 0.3, z: torch.Tensor | None = None) -> dict[str, Any]:
     """Write a stylized blend-shape rig of ``face`` in ``style`` to the folder ``out`` (see the module docstring).
 
@@ -190,6 +196,7 @@ def export_blendshapes(stylizer: Stylizer, face: Any, style: Any, out: str | Pat
     """
     out = Path(out)
     check_output_dir(out, owner=RIG_OWNER)
+    amplitude = default_amplitude(stylizer.model) if amplitude is None else amplitude
     check_coefficients(amplitude, "the amplitude (--amplitude)")
     check_coefficients(jaw_angle, "the jaw angle (--jaw)", MAX_JAW_RADIANS)
     model = stylizer.model

@@ -46,7 +46,7 @@ def _checked_int(name: str, value: Any, lo: int, hi: int) -> int:
 
 @dataclass(frozen=True)
 class NetConfig:
-    """Sizes of D_S. ``preset("tiny" | "paper", n_shape, n_expr)`` gives the two presets."""
+    """Sizes of D_S. ``preset("tiny" | "face" | "paper", n_shape, n_expr)`` gives the presets."""
 
     n_shape: int
     n_expr: int
@@ -91,10 +91,14 @@ class NetConfig:
 
     @classmethod
     def preset(cls, name: str, n_shape: int, n_expr: int, **overrides: Any) -> "NetConfig":
-        """``tiny``: CPU-sized; ``paper``: LeGO's sizes (z_s 256 via 512-256-256 from 300 beta,
+        """``tiny``: CPU-sized for the procedural head; ``face``: CPU-sized for a real face (the ICT
+        head: 40 identity modes and 53 expressions need wider codes than the tiny head's, z_s 64 and
+        z_e 64, and a hypernetwork of rank 96 >= the 93 coefficients, with the tiny SIREN: 0.93 M
+        weights, 3.7 MB, so that a D_T per style still ships); ``paper``: LeGO's sizes (z_s 256 via 512-256-256 from 300 beta,
         z_e 64 via 128-64-64 from 100 psi, SIREN width 256 with 3 hidden layers, hypernetwork hidden 256)."""
         presets = {
             "tiny": dict(),
+            "face": dict(z_shape=64, z_expr=64, shape_hidden=(128,), expr_hidden=(128,), hyper_hidden=96),
             "paper": dict(z_shape=256, z_expr=64, shape_hidden=(512, 256), expr_hidden=(128, 64),
                           siren_width=256, siren_hidden_layers=3, hyper_hidden=256, hyper_hidden_layers=1),
         }

@@ -42,7 +42,7 @@ __all__ = ["PretrainConfig", "unfinished_steps", "check_finished", "pretrain", "
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    """Pretraining schedule. ``preset("tiny" | "paper")``."""
+    """Pretraining schedule. ``preset("tiny" | "face" | "paper")``."""
 
     steps: int = 12000
     batch_size: int = 16
@@ -68,6 +68,8 @@ class PretrainConfig:
     def preset(cls, name: str, **overrides: Any) -> "PretrainConfig":
         presets = {
             "tiny": dict(),
+            # A real face (the ICT head) on a CPU within an hour: about 140 ms a step on one busy core.
+            "face": dict(steps=22_000, warmup_steps=200, checkpoint_every=1000),
             # The paper's sizes: FLAME's 5,023 vertices give a SIMS pool of about 20k points.
             "paper": dict(steps=100_000, batch_size=16, points_per_face=16384, lr=1e-4, lr_final=1e-5,
                           warmup_steps=500, checkpoint_every=5000, log_every=50),

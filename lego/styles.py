@@ -32,7 +32,8 @@ from lego.morphable import MorphableModel
 
 __all__ = [
     "gaussian_falloff", "radial_scaling", "gaussian_bumps", "ANCHOR_REGIONS", "Anchors", "big_eyed_cartoon",
-    "long_nosed_goblin", "broad_ogre", "tall_alien", "sharp_chinned_elf", "Style", "STYLES", "apply_style",
+    "long_nosed_goblin", "broad_ogre", "tall_alien", "sharp_chinned_elf", "Style", "STYLES", "STYLE_STRENGTHS",
+    "apply_style",
     "linear_fit_residual", "WarpConfig", "random_style_warp",
 ]
 
@@ -125,7 +126,7 @@ def _ears_pointed(p: Tensor, a: Anchors, height: float, back: float) -> Tensor:
 
 
 def big_eyed_cartoon(p: Tensor, a: Anchors) -> Tensor:
-    """Huge eyes, a small nose, a rounder cranium."""
+    """Huge eyes, a small nose, a rounder cranium (no strengths: it reads at its one size on every head)."""
     d = radial_scaling(p, a.left_eye, 0.36 * a.unit, 1.3) + radial_scaling(p, a.right_eye, 0.36 * a.unit, 1.3)
     d = d + radial_scaling(p, a.nose, 0.3 * a.unit, -0.5)
     # softplus, not relu: a kink in the gain would crease the forehead.
@@ -133,22 +134,26 @@ def big_eyed_cartoon(p: Tensor, a: Anchors) -> Tensor:
     return d + 0.4 * top * (p - a.forehead) * _vec(p, 1.0, 0.6, 0.3)
 
 
-def long_nosed_goblin(p: Tensor, a: Anchors) -> Tensor:
-    """A long, drooping, pointed nose and pointed ears."""
+def long_nosed_goblin(p: Tensor, a: Anchors, nose: float = 1.0, root: float = 0.0, ears: float = 1.0) -> Tensor:
+    """A long, drooping, pointed nose and pointed ears.
+
+    Strengths: ``nose`` scales the nose's growth, which starts ``root`` eye distances behind the
+    nose region's centre (a real nose's centre sits close to its tip); ``ears`` the ears' tips.
+    """
     w = gaussian_falloff(p, a.nose_tip, 0.45 * a.unit)
-    forward = torch.relu(p[..., 2:3] - a.nose[..., 2:3]) / (0.3 * a.unit)  # grows toward the tip
-    d = w * forward.square() * _vec(p, 0.0, -0.12, 0.35) * a.unit
-    return d + _ears_pointed(p, a, height=0.55, back=0.35)
+    forward = torch.relu(p[..., 2:3] - (a.nose[..., 2:3] - root * a.unit)) / (0.3 * a.unit)  # grows toward the tip
+    d = nose * w * forward.square() * _vec(p, 0.0, -0.12, 0.35) * a.unit
+    return d + _ears_pointed(p, a, height=0.55 * ears, back=0.35 * ears)
 
 
-def broad_ogre(p: Tensor, a: Anchors) -> Tensor:
-    """A wide, heavy jaw, a jutting brow and small eyes."""
+def broad_ogre(p: Tensor, a: Anchors, jaw: float = 1.0, brow: float = 1.0) -> Tensor:
+    """A wide, heavy jaw, a jutting brow and small eyes (strengths ``jaw`` and ``brow``)."""
     d = torch.zeros_like(p)
     for s in (1.0, -1.0):  # heavy jaw corners bulging out and down
         corner = a.mouth + _vec(p, 0.75 * s, -0.45, -0.55) * a.unit
-        d = d + gaussian_falloff(p, corner, 0.38 * a.unit) * _vec(p, 0.22 * s, -0.08, 0.0) * a.unit
-    brow = 0.5 * (a.left_eye + a.right_eye) + _vec(p, 0.0, 1.0, 0.6) * 0.35 * a.unit
-    d = d + gaussian_falloff(p, brow, 0.45 * a.unit) * _vec(p, 0.0, 0.0, 0.16) * a.unit
+        d = d + jaw * gaussian_falloff(p, corner, 0.38 * a.unit) * _vec(p, 0.22 * s, -0.08, 0.0) * a.unit
+    centre = 0.5 * (a.left_eye + a.right_eye) + _vec(p, 0.0, 1.0, 0.6) * 0.35 * a.unit
+    d = d + brow * gaussian_falloff(p, centre, 0.45 * a.unit) * _vec(p, 0.0, 0.0, 0.16) * a.unit
     d = d + radial_scaling(p, a.left_eye, 0.3 * a.unit, -0.4) + radial_scaling(p, a.right_eye, 0.3 * a.unit, -0.4)
     # A flat, broad nose: widen only across, more at the base than at the bridge.
     base = a.nose_tip + _vec(p, 0.0, -0.1, -0.25) * a.unit
@@ -168,13 +173,13 @@ def tall_alien(p: Tensor, a: Anchors) -> Tensor:
     return d + below * gaussian_falloff(p, a.chin, 0.8 * a.unit) * narrow
 
 
-def sharp_chinned_elf(p: Tensor, a: Anchors) -> Tensor:
-    """A long pointed chin, tall pointed ears and high cheekbones."""
+def sharp_chinned_elf(p: Tensor, a: Anchors, chin: float = 1.0, ears: float = 1.0) -> Tensor:
+    """A long pointed chin, tall pointed ears and high cheekbones (strengths ``chin`` and ``ears``)."""
     w = gaussian_falloff(p, a.chin, 0.45 * a.unit)
     down = torch.relu(a.mouth[..., 1:2] - p[..., 1:2]) / (0.6 * a.unit)
-    d = w * down.square() * _vec(p, 0.0, -0.12, 0.1) * a.unit
+    d = chin * w * down.square() * _vec(p, 0.0, -0.12, 0.1) * a.unit
     d = d + w * (p - a.chin) * _vec(p, -0.25, 0.0, 0.0)
-    d = d + _ears_pointed(p, a, height=0.65, back=0.2)
+    d = d + _ears_pointed(p, a, height=0.65 * ears, back=0.2 * ears)
     for s, eye in ((1.0, a.left_eye), (-1.0, a.right_eye)):
         cheek = eye + _vec(p, 0.2 * s, -0.45, 0.0) * a.unit
         d = d + gaussian_falloff(p, cheek, 0.3 * a.unit) * _vec(p, 0.1 * s, 0.06, 0.05) * a.unit
@@ -185,7 +190,7 @@ def sharp_chinned_elf(p: Tensor, a: Anchors) -> Tensor:
 class Style:
     name: str
     description: str
-    displacement: Callable[[Tensor, Anchors], Tensor]
+    displacement: Callable[..., Tensor]  # (p, anchors, **strengths) -> displacement
 
 
 STYLES: dict[str, Style] = {s.name: s for s in (
@@ -195,6 +200,19 @@ STYLES: dict[str, Style] = {s.name: s for s in (
     Style("alien", "tall-craniumed alien: tall cranium, large eyes, narrow chin", tall_alien),
     Style("elf", "sharp-chinned elf: pointed chin, tall pointed ears, high cheekbones", sharp_chinned_elf),
 )}
+
+
+#: Each style's strengths on a head whose proportions the defaults (the tiny head's) under-read, by
+#: the model's name. A real face (ICT) has a shorter nose, smaller ears and a flatter jaw than the
+#: procedural head, so the same gains move it 1 to 2 mm and the style is hard to see; these make
+#: each style as readable on it (README's "The five styles on the ICT head" gives the sizes).
+STYLE_STRENGTHS: dict[str, dict[str, dict[str, float]]] = {
+    "ict-face-model-light": {
+        "goblin": {"nose": 1.3, "root": 0.2, "ears": 2.2},
+        "ogre": {"jaw": 2.0, "brow": 1.8},
+        "elf": {"chin": 2.2, "ears": 2.6},
+    },
+}
 
 
 def apply_style(name: str, model: MorphableModel, verts: Tensor) -> Tensor:
@@ -212,7 +230,8 @@ def apply_style(name: str, model: MorphableModel, verts: Tensor) -> Tensor:
     if verts.shape[-2:] != model.v_template.shape:
         raise ValueError(f"style needs meshes in template topology {tuple(model.v_template.shape)}, "
                          f"got {tuple(verts.shape)}")
-    return verts + STYLES[name].displacement(verts, Anchors.of(model, verts))
+    strengths = STYLE_STRENGTHS.get(model.name, {}).get(name, {})
+    return verts + STYLES[name].displacement(verts, Anchors.of(model, verts), **strengths)
 
 
 def linear_fit_residual(model: MorphableModel, source: Tensor, stylized: Tensor) -> float:

@@ -38,7 +38,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lego.assets import DEFAULT_STYLE_PRESET, SHIPPED_PRESETS, STYLE_PRESETS, load_ds, load_mage, load_model, load_style
+from lego.assets import (
+    DEFAULT_HEAD,
+    DEFAULT_STYLE_PRESET,
+    SHIPPED_PRESETS,
+    STYLE_PRESETS,
+    load_ds,
+    load_mage,
+    load_model,
+    load_style,
+)
 from lego.mage.fit import DEFAULT_REFINE_STEPS, refine_latent
 from lego.mage.model import MAGE
 from lego.mesh import Mesh, load_mesh
@@ -161,7 +170,7 @@ class Stylizer:
 
     @classmethod
     def default(cls, refine_steps: int = DEFAULT_REFINE_STEPS, preset: str | None = None,
-                head: str = "tiny") -> Stylizer:
+                head: str = DEFAULT_HEAD) -> Stylizer:
         """A shipped head's model, D_S and MAGE (``lego.assets``); style names load ``preset``'s D_T
         (None: ``DEFAULT_STYLE_PRESET``)."""
         model = load_model(head)  # first: a missing data folder is reported with how to rebuild it
@@ -244,6 +253,12 @@ class Stylizer:
         timings["dt"] = time.perf_counter() - t0
         out.timings = timings
         return out
+
+    def reconstruct(self, face: Mesh | str | PathLike, *, topology: str | Mesh = "template",
+                    expression: Any = None, z: Tensor | None = None) -> Stylized:
+        """The 3DMM fit of a face in any topology: ``D_S(template; z)`` with ``z`` MAGE's latent of the
+        face, refined on it. The same arguments and result as :meth:`stylize`, with D_S for D_T."""
+        return self.stylize(face, self.ds, topology=topology, expression=expression, z=z)
 
     def _move_input(self, face: Mesh, dt: SurfaceDeformationNetwork, z: Tensor) -> np.ndarray:
         """The input's vertices plus the style displacement at their closest points on ``D_S(template; z)``."""

@@ -91,10 +91,10 @@ def shipped_ds():
 
 @pytest.fixture(scope="session")
 def stylizer():
-    """The shipped pipeline (``Stylizer.default()``): head, D_S, MAGE, D_T loaded on demand."""
+    """The tiny head's shipped pipeline: head, D_S, MAGE, D_T loaded on demand."""
     from lego.stylize import Stylizer
 
-    return Stylizer.default()
+    return Stylizer.default(head="tiny")
 
 
 @pytest.fixture(scope="session")

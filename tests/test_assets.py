@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import pytest
 import torch
 
@@ -39,11 +41,16 @@ def test_the_tiny_head_and_every_file_it_ships():
     assert DEFAULT_STYLE_PRESET in SHIPPED_PRESETS and STYLE_PRESETS == tuple(RECIPES)
 
 
-def test_the_ict_head_ships_its_model_and_says_what_is_still_to_come():
+def test_the_ict_head_ships_its_model_and_exemplars(tmp_path, monkeypatch):
     ict = head_files("ict")
-    assert ict.model_path.is_file() and ict.styles == ()
+    assert ict.model_path.is_file() and ict.styles == tuple(STYLES)
+    assert all((ict.exemplar_dir / f"{style}.npz").is_file() for style in STYLES)
     assert ict.encoder_path == head_files("tiny").encoder_path  # it renders like the tiny head, shares its encoder
-    assert load_model("ict").n_verts == 5026
+    assert load_model("ict").n_verts == 5268
+    # A data folder without the D_S says how to get it back.
+    (tmp_path / "ict").mkdir()
+    shutil.copy(ict.model_path, tmp_path / "ict" / ict.model_file)
+    monkeypatch.setenv("LEGO_DATA_ROOT", str(tmp_path))
     with pytest.raises(FileNotFoundError, match="the ict head's D_S is missing.*lego pretrain --model ict"):
         load_ds("ict")
 

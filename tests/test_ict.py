@@ -32,7 +32,7 @@ def ict():
 
 
 def test_the_shipped_ict_head_is_a_real_head_in_metres(ict):
-    assert (ict.n_verts, ict.n_shape, ict.n_expr) == (5026, 40, 53)
+    assert (ict.n_verts, ict.n_shape, ict.n_expr) == (5268, 40, 53)  # the head's 5,026 and two eyeballs
     assert ict.expression_names[:2] == ("browDown_L", "browDown_R") and "jawOpen" in ict.expression_names
     assert len(set(ict.expression_names)) == 53
     v = ict.v_template
@@ -42,6 +42,12 @@ def test_the_shipped_ict_head_is_a_real_head_in_metres(ict):
     needed = {r for names in STAGE_REGIONS.values() for r in names} | set(ANCHOR_REGIONS)
     assert needed <= set(ict.regions)
     assert sum(k.startswith("multipie_") for k in ict.landmarks) == 68
+    assert ict.landmarks["nose_tip"] == ict.landmarks["multipie_30"]
+    for side, sign in (("left_eye", 1), ("right_eye", -1)):  # each eyeball lies in its own eye's region
+        eyeball = torch.arange(5026, ict.n_verts)[sign * ict.v_template[5026:, 0] > 0]
+        assert len(eyeball) > 50 and set(eyeball.tolist()) <= set(ict.regions[side].tolist())
+    assert {"scalp", "neck"} <= set(ict.regions)
+    assert float(ict.v_template[ict.regions["scalp"], 1].min()) > float(ict.v_template[ict.regions["neck"], 1].max())
     folder = head_files("ict").folder()
     assert (folder / "LICENSE-ICT-FaceKit").read_text().startswith("MIT License")
 

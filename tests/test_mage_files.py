@@ -107,8 +107,9 @@ def test_align_recovers_a_rotated_scaled_face(setup, face):
     # The same face given in the head's frame lands in the same place: the fit is equivariant.
     direct = align_to_template(face, model)
     assert np.sqrt(((fit.verts - direct.verts) ** 2).sum(1).mean()) < 2e-4
-    # A similarity fit onto the template also absorbs part of the face's own size: a few mm.
-    assert np.sqrt(((fit.verts - face) ** 2).sum(1).mean()) < 0.006
+    # With the model in the loop the face's own shape no longer pulls the pose: the face comes back.
+    assert np.sqrt(((fit.verts - face) ** 2).sum(1).mean()) < 5e-4 and fit.rms < 5e-4
+    assert abs(fit.rotation_degrees - np.degrees(Rotation.from_matrix(r).magnitude())) < 0.5
     template = model.v_template.double().numpy()
     fit_t = align_to_template(template @ r.T * 2.0 + 1.0, model)
     assert np.abs(fit_t.verts - template).max() < 5e-4  # the template itself: to ICP's stopping tolerance

@@ -17,7 +17,7 @@ import numpy as np
 
 from lego.animate import CLIPS, animate, make_clip, require_mp4_writer, write_video
 from lego.arkit import load_arkit
-from lego.assets import load_model
+from lego.assets import DEFAULT_HEAD, load_model
 from lego.mesh import load_mesh, save_mesh
 from lego.stylize import Stylizer
 from lego.utils import atomic_dir, check_new_output, check_number, check_output_dir
@@ -29,7 +29,7 @@ MIN_PICTURE_PX, MAX_PICTURE_PX, MAX_FRAMES = 16, 2048, 10_000
 
 def run_animation(input_path: str | PathLike, out: str | PathLike, *, style: str, clip: str | None = None,
                   frames: int = 24, size: int = 256, fps: float = 12, meshes_dir: str | PathLike | None = None,
-                  force: bool = False, preset: str | None = None,
+                  force: bool = False, preset: str | None = None, model: str = DEFAULT_HEAD,
                   arkit: str | PathLike | None = None) -> dict[str, Any]:
     """Stylize the face in ``input_path`` and animate it with ``clip``; write ``out`` (``.gif`` or ``.mp4``).
 
@@ -37,7 +37,7 @@ def run_animation(input_path: str | PathLike, out: str | PathLike, *, style: str
     ``(T, E + 1)`` array (see :func:`lego.animate.make_clip`); None: ``"talk"``. ``arkit``, instead
     of ``clip``, is a CSV of ARKit blendshape weights, one frame per row (:func:`lego.arkit.load_arkit`),
     for a head with ARKit's expression names (``"ict"``). ``meshes_dir`` also writes each
-    frame as an OBJ. A style name loads ``preset``'s shipped D_T (default
+    frame as an OBJ. ``model`` is the shipped head (``lego.assets.HEADS``). A style name loads ``preset``'s shipped D_T (default
     ``lego.assets.DEFAULT_STYLE_PRESET``). Inputs and outputs are checked before any work.
     """
     start = time.perf_counter()
@@ -56,11 +56,11 @@ def run_animation(input_path: str | PathLike, out: str | PathLike, *, style: str
     face = load_mesh(input_path)
     psi = None
     if arkit is not None:  # the take and the head's names are checked before D_S and MAGE load
-        psi = load_arkit(arkit, load_model())
+        psi = load_arkit(arkit, load_model(model))
         if len(psi) > MAX_FRAMES:
             raise ValueError(f"--arkit {arkit}: {len(psi)} frames; lego animate takes at most {MAX_FRAMES}")
     clip = "talk" if clip is None and psi is None else clip
-    stylizer = Stylizer.default(preset=preset)
+    stylizer = Stylizer.default(preset=preset, head=model)
     if psi is not None:
         the_clip = make_clip(psi, stylizer.model)
     elif clip in CLIPS:
@@ -83,5 +83,5 @@ def run_animation(input_path: str | PathLike, out: str | PathLike, *, style: str
 def main(args: argparse.Namespace) -> None:
     report = run_animation(args.input, args.out, style=args.style, clip=args.clip, frames=args.frames,
                            size=args.size, fps=args.fps, meshes_dir=args.meshes, force=args.force,
-                           preset=args.preset, arkit=args.arkit)
+                           preset=args.preset, model=args.model, arkit=args.arkit)
     print(f"wrote {report['path']} ({report['frames']} frames) in {report['seconds']} s")

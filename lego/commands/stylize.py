@@ -11,12 +11,13 @@ from typing import Any
 
 import numpy as np
 
-from lego.mage.align import align_to_template
+from lego.assets import DEFAULT_HEAD
+from lego.mage.align import Alignment, align_to_template
 from lego.mage.fit import DEFAULT_REFINE_STEPS
 from lego.mesh import Mesh, load_mesh, save_mesh
-from lego.morphable import check_coefficients
+from lego.morphable import MorphableModel, check_coefficients
 from lego.nets import SurfaceDeformationNetwork
-from lego.stylize import TOPOLOGIES, Stylizer, blend, check_blend_weights
+from lego.stylize import TOPOLOGIES, Stylized, Stylizer, blend, check_blend_weights
 from lego.utils import check_new_output
 
 
@@ -36,9 +37,11 @@ def _parse_floats(text: str | None, what: str) -> list[float] | None:
 def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequence[str],
                 weights: Sequence[float] | str | None = None, topology: str = "template",
                 expression: str | None = None, align: bool = False, force: bool = False,
-                refine_steps: int | None = None, preset: str | None = None) -> dict[str, Any]:
+                refine_steps: int | None = None, preset: str | None = None,
+                model: str = DEFAULT_HEAD) -> dict[str, Any]:
     """Stylize the face in ``input_path`` with one style, or a blend of several, and write ``out``.
 
+    ``model`` names the shipped head (``lego.assets.HEADS``) whose D_S, MAGE and styles run.
     ``preset`` picks which shipped D_T a style name loads (``lego.assets.SHIPPED_PRESETS``;
     default ``DEFAULT_STYLE_PRESET``).
 
@@ -49,6 +52,28 @@ def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequ
         A report: the output path, its vertex count, the topology, seconds per stage.
     """
     start = time.perf_counter()
+    out, face, target, psi = read_job(input_path, out, topology, expression, force=force)
+    w: list[float] | None = None
+    if len(styles) > 1:
+        w = _parse_floats(weights, "--weights") if isinstance(weights, str) or weights is None else list(weights)
+        w = check_blend_weights([1.0 / len(styles)] * len(styles) if w is None else w, len(styles), "--weights")
+    stylizer = Stylizer.default(DEFAULT_REFINE_STEPS if refine_steps is None else refine_steps, preset=preset,
+                                head=model)
+    style: SurfaceDeformationNetwork
+    if w is not None:
+        style = blend([stylizer.style(s) for s in styles], w)
+    else:
+        style = stylizer.style(styles[0])
+    load_time = time.perf_counter() - start
+    face, fit = align_input(face, stylizer.model, input_path) if align else (face, None)
+    result = stylizer.stylize(face, style, topology=target, expression=psi)
+    return write_result(out, result, fit, {"load": load_time})
+
+
+def read_job(input_path: str | PathLike, out: str | PathLike, topology: str, expression: str | None, *,
+             force: bool) -> tuple[Path, Mesh, str | Mesh, list[float] | None]:
+    """The checks and reads every mesh command shares, before any work: the output (new or ``force``;
+    .obj, .ply or .glb), the input face, the desired topology (a name or a mesh file) and ``psi``."""
     out = check_new_output(Path(out), force=force, what="output mesh")
     if out.suffix.lower() not in (".obj", ".ply", ".glb"):
         raise ValueError(f"{out}: the output must end in .obj, .ply or .glb")
@@ -64,29 +89,31 @@ def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequ
     psi = _parse_floats(expression, "--expression")
     if psi is not None:
         check_coefficients(psi, "--expression")
-    w: list[float] | None = None
-    if len(styles) > 1:
-        w = _parse_floats(weights, "--weights") if isinstance(weights, str) or weights is None else list(weights)
-        w = check_blend_weights([1.0 / len(styles)] * len(styles) if w is None else w, len(styles), "--weights")
-    stylizer = Stylizer.default(DEFAULT_REFINE_STEPS if refine_steps is None else refine_steps, preset=preset)
-    style: SurfaceDeformationNetwork
-    if w is not None:
-        style = blend([stylizer.style(s) for s in styles], w)
-    else:
-        style = stylizer.style(styles[0])
-    load_time = time.perf_counter() - start
-    if align:
-        fit = align_to_template(face.verts, stylizer.model)
-        if not fit.converged:
-            raise ValueError(f"{input_path}: could not align the input to the template ({fit.rms * 1000:.1f} mm "
-                             "RMS after ICP); is it a head?")
-        face = Mesh(fit.verts, face.faces)
-    result = stylizer.stylize(face, style, topology=target, expression=psi)
+    return out, face, target, psi
+
+
+def align_input(face: Mesh, model: MorphableModel, input_path: str | PathLike) -> tuple[Mesh, Alignment]:
+    """The face moved into the head's frame (``--align``), with the similarity found; refused when the
+    alignment does not converge."""
+    fit = align_to_template(face.verts, model)
+    if not fit.converged:
+        raise ValueError(f"{input_path}: could not align the input to the template ({fit.rms * 1000:.1f} mm "
+                         "RMS after ICP); is it a head?")
+    return Mesh(fit.verts, face.faces), fit
+
+
+def write_result(out: Path, result: Stylized, fit: Alignment | None, timings: dict[str, float]) -> dict[str, Any]:
+    """Write a result mesh, back in the input's own frame and units when it was aligned; the report."""
     t0 = time.perf_counter()
-    save_mesh(out, result.verts, result.faces)
-    timings = {"load": load_time, **result.timings, "write": time.perf_counter() - t0}
-    return {"path": str(out), "vertices": int(len(result.verts)), "topology": result.topology,
-            "seconds": {k: round(v, 3) for k, v in timings.items()}}
+    verts = result.verts if fit is None else fit.to_input(result.verts)
+    save_mesh(out, verts, result.faces)
+    timings = {**timings, **result.timings, "write": time.perf_counter() - t0}
+    report: dict[str, Any] = {"path": str(out), "vertices": int(len(verts)), "topology": result.topology,
+                              "seconds": {k: round(v, 3) for k, v in timings.items()}}
+    if fit is not None:
+        report["alignment"] = {"scale": fit.scale, "rotation_degrees": round(fit.rotation_degrees, 3),
+                               "residual_mm": round(fit.rms * 1000, 3), "summary": fit.summary()}
+    return report
 
 
 def main(args: argparse.Namespace) -> None:
@@ -101,6 +128,13 @@ def main(args: argparse.Namespace) -> None:
         styles, weights = [args.style or str(args.dt)], None
     report = run_stylize(args.input, args.out, styles=styles, weights=weights, topology=args.topology,
                          expression=args.expression, align=args.align, force=args.force,
-                         refine_steps=args.refine_steps, preset=args.preset)
+                         refine_steps=args.refine_steps, preset=args.preset, model=args.model)
+    print_report(report)
+
+
+def print_report(report: dict[str, Any]) -> None:
+    """What a mesh command prints: the alignment found (with ``--align``), the file, its timings."""
+    if "alignment" in report:
+        print(report["alignment"]["summary"] + "; the output is in the input's frame and units")
     secs = ", ".join(f"{k} {v:.2f} s" for k, v in report["seconds"].items())
     print(f"wrote {report['path']} ({report['vertices']} vertices, {report['topology']} topology; {secs})")

@@ -20,8 +20,9 @@ from lego.utils import check_new_output, seed_everything
 
 def run_mage_training(out: str | PathLike | None, steps: int | None, seed: int, *, force: bool = False,
                       ds_path: str | PathLike | None = None, warm_start: int | None = None,
-                      progress: bool = True, allow_unfinished: bool = False) -> dict[str, Any]:
-    """Train MAGE and save it; ``out`` defaults to the shipped file, replaced only with ``force``.
+                      progress: bool = True, allow_unfinished: bool = False, head: str = "tiny") -> dict[str, Any]:
+    """Train MAGE for a shipped head's D_S (or ``ds_path``) and save it; ``out`` defaults to the head's
+    shipped file, replaced only with ``force``.
 
     Returns a report: the path, seconds, the held-out ``L_enc`` after training and the
     ridge warm start's ``L_enc`` on its own faces.
@@ -29,12 +30,15 @@ def run_mage_training(out: str | PathLike | None, steps: int | None, seed: int, 
     seed_everything(seed)
     if (steps is not None and steps < 1) or (warm_start is not None and warm_start < 0):
         raise ValueError(f"train-mage: --steps must be >= 1 and --warm-start >= 0, got {steps} and {warm_start}")
-    tiny = head_files("tiny")
-    out = check_new_output(Path(out) if out else tiny.mage_path, force=force, what="MAGE file")
-    ds_file = Path(ds_path) if ds_path else tiny.ds_path()
+    entry = head_files(head)
+    out = check_new_output(Path(out) if out else entry.mage_path, force=force, what="MAGE file")
+    ds_file = Path(ds_path) if ds_path else entry.ds_path()
     check_finished(ds_file, allow_unfinished=allow_unfinished)
     ds, _ = load_network(ds_file)
-    model = load_model("tiny")
+    model = load_model(head)
+    if (ds.cfg.n_shape, ds.cfg.n_expr) != (model.n_shape, model.n_expr):
+        raise ValueError(f"{ds_file}: D_S takes {ds.cfg.n_shape}/{ds.cfg.n_expr} coefficients, the {head} head "
+                         f"{model.n_shape}/{model.n_expr}: give the D_S of that head")
     overrides: dict[str, Any] = {"seed": seed}
     if steps is not None:
         overrides["steps"] = steps
@@ -55,6 +59,7 @@ def run_mage_training(out: str | PathLike | None, steps: int | None, seed: int, 
 
 def main(args: argparse.Namespace) -> None:
     report = run_mage_training(args.out, args.steps, args.seed, force=args.force, ds_path=args.ds,
-                               warm_start=args.warm_start, allow_unfinished=args.allow_unfinished)
+                               warm_start=args.warm_start, allow_unfinished=args.allow_unfinished,
+                               head=args.model)
     print(f"wrote {report['path']} in {report['seconds']} s; held-out L_enc {report['held_out_l_enc']:.4f} "
           f"(ridge warm start alone {report['warm_start_l_enc']:.4f} on its own faces)")

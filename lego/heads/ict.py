@@ -6,16 +6,19 @@ polygons, 100 identity modes, 53 expressions, the Multi-PIE 68 landmarks). :func
 turns it into a :class:`~lego.morphable.MorphableModel`:
 
 * the face and the head and neck submeshes (ICT's vertices ``[0, 11248)``), quads split into
-  triangles; the mouth and eye sockets, teeth, eyeballs and lashes are left out;
+  triangles, and the two eyeballs (ICT's inner eyeball spheres, ``[22221, 23021)`` and
+  ``[23791, 24591)``; the outer ones are the corneas): without them a render shows empty eye
+  holes. The mouth and eye sockets, teeth, corneas and lashes are left out;
 * metres, in ICT's own frame: y up, the face toward +z, the origin of ICT's model space
   (about the centre of the head, behind the nose);
-* decimated to ``vertices`` vertices by quadric decimation, each new vertex moved onto the
-  original surface and every shape (the neutral, each identity mode, each expression) resampled
+* decimated part by part (the head to ``vertices`` vertices, each eyeball to
+  ``EYEBALL_VERTICES``) by quadric decimation, each new vertex moved onto its part's original
+  surface and every shape (the neutral, each identity mode, each expression) resampled
   there barycentrically, so the model is the original one evaluated at those surface points;
 * the first ``identity_modes`` identity modes (coefficients ~ N(0, 1), as ICT draws them) and all
   53 expressions with their ARKit names (blend weights, ICT's range [0, 1]);
 * regions found geometrically around the nose tip (``lego.morphable.flame_regions``: ICT shares
-  FLAME's frame convention and an adult's proportions), and the 68 landmarks as ``multipie_NN``;
+  FLAME's frame convention and an adult's proportions), and the 68 landmarks as ``multipie_NN`` (``nose_tip``: ``multipie_30``);
 * no skinning: one root joint. The jaw opens through the ``jawOpen`` blendshape;
 * expressions sampled as blend weights in [0, 1] (``expression_prior="blendshape"``).
 
@@ -34,11 +37,15 @@ import numpy as np
 from lego.morphable import MorphableModel, flame_regions
 from lego.remesh import closest_point, decimate
 
-__all__ = ["ICT_HEAD_VERTICES", "ICT_FACE_VERTICES", "DEFAULT_VERTICES", "DEFAULT_IDENTITY_MODES", "read_ict",
-           "ict_surface", "build_ict_head", "build_report"]
+__all__ = ["ICT_HEAD_VERTICES", "ICT_FACE_VERTICES", "ICT_EYEBALLS", "EYEBALL_VERTICES", "DEFAULT_VERTICES", "DEFAULT_IDENTITY_MODES", "read_ict",
+           "ict_parts", "ict_surface", "ict_regions", "build_ict_head", "build_report"]
 
 #: ICT's submeshes by vertex range: the face is [0, 9409), the head and neck [9409, 11248).
 ICT_FACE_VERTICES, ICT_HEAD_VERTICES = 9409, 11248
+#: ICT's inner eyeball spheres (left of the face, right of the face), by vertex range.
+ICT_EYEBALLS = ((22221, 23021), (23791, 24591))
+#: Each eyeball's vertex count after decimation: a sphere reads as one at this size.
+EYEBALL_VERTICES = 120
 #: The lego head's size: about FLAME's 5,023 vertices, which keeps CPU training practical.
 DEFAULT_VERTICES = 5000
 #: Identity modes kept: the first 40 hold 97 % of the identity variance on the face (ICT's README).
@@ -71,19 +78,53 @@ def read_ict(path: str | PathLike) -> dict[str, np.ndarray]:
     return data
 
 
+def _triangles(polygons: np.ndarray) -> np.ndarray:
+    """ICT's polygons ``(F, 4)`` (a triangle's 4th index -1) as triangles, each quad split in two."""
+    quads = polygons[polygons[:, 3] >= 0]
+    return np.concatenate([polygons[polygons[:, 3] < 0, :3], quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+
+
+def ict_parts(data: dict[str, np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The parts lego keeps, each as ``(vertex ids into ICT's model (N,), faces (F, 3) into those ids)``:
+    the face plus head and neck, then the two eyeballs."""
+    polygons = data["faces"].astype(np.int64)
+    parts = []
+    for lo, hi in ((0, ICT_HEAD_VERTICES), *ICT_EYEBALLS):
+        corners = np.where(polygons < 0, lo, polygons)  # a triangle's -1 fourth index passes the test
+        inside = polygons[((corners >= lo) & (corners < hi)).all(1)]
+        parts.append((np.arange(lo, hi), np.where(inside < 0, -1, inside - lo)))
+    return [(ids, _triangles(f)) for ids, f in parts]
+
+
 def ict_surface(data: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """The face plus head and neck: ``(verts (11248, 3) m, faces (F, 3))``, quads split into two triangles."""
-    polygons = data["faces"].astype(np.int64)
-    polygons = polygons[(polygons < ICT_HEAD_VERTICES).all(1)]  # a triangle's -1 fourth index passes too
-    quads = polygons[polygons[:, 3] >= 0]
-    triangles = np.concatenate([polygons[polygons[:, 3] < 0, :3], quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
-    return data["neutral"][:ICT_HEAD_VERTICES].astype(np.float64) * _CM, triangles
+    ids, faces = ict_parts(data)[0]
+    return data["neutral"][ids].astype(np.float64) * _CM, faces
 
 
 def _resample(shapes: np.ndarray, faces: np.ndarray, face_id: np.ndarray, bary: np.ndarray) -> np.ndarray:
     """``(K, N, 3)`` shapes on the original vertices -> ``(K, P, 3)`` at the surface points ``(face_id, bary)``."""
     corners = faces[face_id]  # (P, 3)
     return np.einsum("kpjc,pj->kpc", shapes[:, corners], bary)
+
+
+def ict_regions(template: np.ndarray, head_vertices: int) -> dict[str, np.ndarray]:
+    """Named regions of the lego ICT head ``(P, 3)`` m (the head's ``head_vertices`` first, then the eyeballs).
+
+    ``flame_regions``' geometric regions (ICT shares FLAME's frame convention and an adult's
+    proportions), each eye's region holding its whole eyeball, plus ``scalp`` (the head above the
+    forehead's top and behind the hairline) and ``neck`` (below the chin and behind the jaw).
+    """
+    regions = flame_regions(template[:head_vertices])
+    tip = template[regions["nose"]].mean(0)
+    eyeballs = np.arange(head_vertices, len(template))
+    for key, sign in (("left_eye", 1.0), ("right_eye", -1.0)):
+        own = eyeballs[sign * template[eyeballs, 0] > 0]
+        regions[key] = np.union1d(regions[key], own)
+    y, z = template[:head_vertices, 1], template[:head_vertices, 2]
+    regions["scalp"] = np.flatnonzero((y > tip[1] + 0.07) & (z < tip[2] - 0.06))
+    regions["neck"] = np.flatnonzero((y < tip[1] - 0.08) & (z < tip[2] - 0.06))
+    return regions
 
 
 def build_ict_head(source: str | PathLike, *, vertices: int = DEFAULT_VERTICES,
@@ -103,22 +144,31 @@ def build_ict_head(source: str | PathLike, *, vertices: int = DEFAULT_VERTICES,
     data = read_ict(source)
     if not 1 <= identity_modes <= len(data["identity"]):
         raise ValueError(f"identity_modes must be from 1 to {len(data['identity'])}, got {identity_modes}")
-    v, f = ict_surface(data)
-    dv, df = decimate(v, f, vertex_count=vertices)
-    _, face_id, bary, _ = closest_point(v, f, dv)
-    shapes = np.concatenate([data["neutral"][None, :ICT_HEAD_VERTICES], data["identity"][:identity_modes, :ICT_HEAD_VERTICES],
-                             data["expression"][:, :ICT_HEAD_VERTICES]]).astype(np.float64) * _CM
-    resampled = _resample(shapes, f, face_id, bary)  # (1 + S + E, P, 3) metres
+    shapes = np.concatenate([data["neutral"][None], data["identity"][:identity_modes],
+                             data["expression"]]).astype(np.float64) * _CM  # (1 + S + E, 26719, 3) metres
+    pieces, faces, offset = [], [], 0
+    for k, (ids, f) in enumerate(ict_parts(data)):
+        v = shapes[0, ids]
+        dv, df = decimate(v, f, vertex_count=vertices if k == 0 else EYEBALL_VERTICES)
+        _, face_id, bary, _ = closest_point(v, f, dv)  # each part onto its own surface: no lid-to-eyeball snaps
+        pieces.append(_resample(shapes[:, ids], f, face_id, bary))
+        faces.append(df + offset)
+        offset += len(dv)
+    resampled = np.concatenate(pieces, 1)  # (1 + S + E, P, 3)
     template, dirs = resampled[0], resampled[1:].transpose(1, 2, 0)  # (P, 3), (P, 3, S + E)
+    df = np.concatenate(faces)
+    head = len(pieces[0][0])  # the head's vertices come first, the eyeballs after
+    v = shapes[0, :ICT_HEAD_VERTICES]
     n = len(template)
     landmarks = {}
     for i, idx in enumerate(data["landmarks_multipie68"].astype(np.int64)):
-        landmarks[f"multipie_{i:02d}"] = int(np.argmin(np.square(template - v[idx]).sum(1)))
+        landmarks[f"multipie_{i:02d}"] = int(np.argmin(np.square(template[:head] - v[idx]).sum(1)))
+    landmarks["nose_tip"] = landmarks["multipie_30"]  # the 68-point markup's nose tip: the styles' anchor
     names = {"identity": [f"identity{i:03d}" for i in range(identity_modes)],
              "expression": [str(x) for x in data["expression_names"]]}
     return MorphableModel(template.astype(np.float32), df, dirs.astype(np.float32), identity_modes,
                           np.zeros((n, 3, 0), np.float32), np.full((1, n), 1.0 / n, np.float32),
-                          np.ones((n, 1), np.float32), np.array([[-1], [0]]), flame_regions(template), landmarks,
+                          np.ones((n, 1), np.float32), np.array([[-1], [0]]), ict_regions(template, head), landmarks,
                           name="ict-face-model-light", component_names=names, expression_prior="blendshape")
 
 

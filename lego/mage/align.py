@@ -12,10 +12,15 @@ that ends closest::
     fit = align_to_template(scan_verts, model)
     z = mage.encode(fit.verts, scan_faces)
 
-The fit is rigid plus scale, so it cannot remove a face's own shape: what is
-left (``fit.rms``) is the face's difference from the template plus any
-misfit; a result far above a face's usual few millimetres means a failed
-alignment (``fit.converged`` is False beyond ``max_rms``).
+A face is not the template: matched to the template alone, a face's own shape
+pulls the pose off (a face turned 20 degrees came back turned 5, with 7 mm left
+over, reported as a success). So the winner is refined with the model in the
+loop: each round solves for a small similarity and the model's coefficients at
+once (closest-point correspondences, one linear least-squares step: the model is
+linear in its coefficients), so pose and shape stop trading against each other.
+What is left (``fit.rms``) is the distance to that fitted surface: a face the
+model explains sits within a millimetre or two; a result far above that means a
+failed alignment (``fit.converged`` is False beyond ``max_rms``).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from typing import Any
 
 import numpy as np
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from lego.mesh import validate_mesh
 from lego.morphable import MorphableModel
@@ -38,8 +44,10 @@ __all__ = ["Alignment", "align_to_template"]
 SEARCH_POINTS = 600
 #: Template surface samples the search aligns to.
 TEMPLATE_SAMPLES = 8000
-#: ICP iterations of the final refinement on the template mesh (exact closest points, slower).
-REFINE_ITERATIONS = 10
+#: Rounds of the model-in-the-loop refinement (similarity, then coefficients), and the points they use.
+MODEL_ROUNDS, MODEL_POINTS = 15, 2000
+#: The ridge's noise level, meters: coefficients move only as far as this much misfit pays for.
+MODEL_NOISE = 0.001
 
 
 @dataclass(frozen=True)
@@ -50,7 +58,7 @@ class Alignment:
         verts: ``(N, 3)`` the input in the head's frame, meters.
         matrix: ``(4, 4)`` the similarity taking input coordinates to the head's frame.
         scale: its uniform scale factor (1000 x 0.001: millimetres to meters).
-        rms: meters, RMS distance from the aligned points to the template surface.
+        rms: meters, RMS distance from the aligned points to the model's surface fitted to them.
         converged: ``rms <= max_rms`` (what the caller asked for).
     """
 
@@ -59,6 +67,25 @@ class Alignment:
     scale: float
     rms: float
     converged: bool
+    coefficients: np.ndarray | None = None  # (S + E,) the model fit the refinement ended with
+
+    @property
+    def rotation_degrees(self) -> float:
+        """The angle of the similarity's rotation, degrees (0 to 180)."""
+        r = self.matrix[:3, :3] / self.scale
+        return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0))))
+
+    def to_input(self, points: Any) -> np.ndarray:
+        """Points ``(P, 3)`` in the head's frame (meters) back in the input's own frame and units:
+        the inverse of the similarity, so a result lands on the input as the user gave it."""
+        p = np.asarray(points, dtype=np.float64)
+        inverse = np.linalg.inv(self.matrix)
+        return p @ inverse[:3, :3].T + inverse[:3, 3]
+
+    def summary(self) -> str:
+        """One line for a command's output: the scale, rotation and residual found."""
+        return (f"aligned to the template: scale {self.scale:.6g}, rotation {self.rotation_degrees:.1f} deg, "
+                f"residual {self.rms * 1000:.2f} mm RMS")
 
 
 def _principal_axes(p: np.ndarray) -> np.ndarray:
@@ -78,9 +105,55 @@ def _candidate_rotations(src: np.ndarray, dst: np.ndarray) -> list[np.ndarray]:
     return rotations
 
 
-def _rms_to_surface(mesh: trimesh.Trimesh, points: np.ndarray) -> float:
-    _, _, _, dist = closest_point(mesh.vertices, mesh.faces, points)
-    return float(np.sqrt(np.mean(dist ** 2)))
+def _skew(q: np.ndarray) -> np.ndarray:
+    """``(P, 3) -> (P, 3, 3)``: the matrices ``[q]_x`` with ``[q]_x w = q x w``."""
+    z = np.zeros(len(q))
+    return np.stack([np.stack([z, -q[:, 2], q[:, 1]], -1), np.stack([q[:, 2], z, -q[:, 0]], -1),
+                     np.stack([-q[:, 1], q[:, 0], z], -1)], 1)
+
+
+def _model_refine(p: np.ndarray, model: MorphableModel, matrix: np.ndarray,
+                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
+    """Fit the similarity and the model's coefficients together (``MODEL_ROUNDS`` Gauss-Newton rounds).
+
+    Each round takes the aligned points' closest points on the model's current surface and solves
+    one linear least-squares problem, point to plane, for a small rotation, scale and translation
+    about the points' centroid and the coefficients at once (a ridge on the coefficients, of
+    ``MODEL_NOISE``): solved apart, pose and shape trade against each other and the pose creeps. Returns
+    ``(matrix (4, 4), coefficients (K,), rms m over every point)``.
+    """
+    faces = model.faces.cpu().numpy()
+    template = model.v_template.detach().cpu().double().numpy()
+    dirs = model.shapedirs.detach().cpu().double().numpy()  # (N, 3, K)
+    k = dirs.shape[2]
+    sub = p[rng.choice(len(p), MODEL_POINTS, replace=False)] if len(p) > MODEL_POINTS else p
+    coef = np.zeros(k)
+    ridge = np.zeros(7 + k)
+    ridge[7:] = MODEL_NOISE ** 2  # a N(0, 1) prior on each coefficient against MODEL_NOISE of misfit
+    for _ in range(MODEL_ROUNDS):
+        moved = sub @ matrix[:3, :3].T + matrix[:3, 3]
+        surface = template + dirs @ coef
+        _, face_id, bary, _ = closest_point(surface, faces, moved)
+        corners = faces[face_id]
+        tri = surface[corners]
+        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True) + 1e-30
+        basis = np.einsum("pj,pjck->pck", bary, dirs[corners])  # (P, 3, K)
+        base = np.einsum("pj,pjc->pc", bary, template[corners])
+        centre = moved.mean(0)
+        q = moved - centre
+        jac = np.concatenate([-_skew(q), q[:, :, None], np.broadcast_to(np.eye(3), (len(q), 3, 3)), -basis], 2)
+        # Point to plane: only the gap along the surface normal counts, so the points slide along the
+        # surface freely and a turn converges in a few rounds, not dozens.
+        a = np.einsum("pc,pcu->pu", normal, jac)
+        x = np.linalg.solve(a.T @ a + np.diag(ridge), a.T @ np.einsum("pc,pc->p", normal, base - moved))
+        step = np.eye(4)
+        step[:3, :3] = (1 + x[3]) * Rotation.from_rotvec(x[:3]).as_matrix()
+        step[:3, 3] = centre + x[4:7] - step[:3, :3] @ centre
+        matrix, coef = step @ matrix, x[7:]
+    moved = p @ matrix[:3, :3].T + matrix[:3, 3]
+    _, _, _, dist = closest_point(template + dirs @ coef, faces, moved)
+    return matrix, coef, float(np.sqrt(np.mean(dist ** 2)))
 
 
 def align_to_template(verts: Any, model: MorphableModel, *, faces: Any = None, max_iterations: int = 40,
@@ -135,9 +208,8 @@ def align_to_template(verts: Any, model: MorphableModel, *, faces: Any = None, m
             if best is None or cost < best[0]:
                 best = (cost, matrix)
     assert best is not None
-    matrix, moved, _ = trimesh.registration.icp(p, template, initial=best[1], max_iterations=REFINE_ITERATIONS,
-                                                reflection=False, scale=True)
-    final = _rms_to_surface(template, moved)
+    matrix, coef, final = _model_refine(p, model, best[1], rng)
+    moved = p @ matrix[:3, :3].T + matrix[:3, 3]
     scale = float(np.cbrt(np.linalg.det(matrix[:3, :3])))
     return Alignment(verts=np.asarray(moved), matrix=np.asarray(matrix), scale=scale, rms=final,
-                     converged=final <= max_rms)
+                     converged=final <= max_rms, coefficients=coef)
