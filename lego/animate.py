@@ -69,7 +69,9 @@ def make_clip(name: str | Any, model: MorphableModel, frames: int = 24) -> Clip:
     Args:
         name: ``"talk"`` (the mouth and jaw open and close three times),
             ``"smile"``, ``"surprise"`` (brows up, jaw drops), ``"jaw"`` (the jaw
-            alone, by skinning); or an array ``(T, E)`` of psi, or ``(T, E + 1)``
+            alone, by skinning; by ``jawOpen`` on a head without a jaw joint); each
+            drives the tiny head's components by their names and ICT's ARKit shapes
+            by theirs; or an array ``(T, E)`` of psi, or ``(T, E + 1)``
             whose last column is the jaw in radians.
         frames: frames of a named clip.
 
@@ -93,26 +95,40 @@ def make_clip(name: str | Any, model: MorphableModel, frames: int = 24) -> Clip:
     envelope = torch.sin(math.pi * t)  # starts and ends at rest, so the clip loops
     psi, jaw = torch.zeros(frames, e), torch.zeros(frames)
 
-    def drive(component: str, curve: Tensor) -> None:
-        i = _component(model, component)
-        if i is not None:
-            psi[:, i] = curve
+    def drive(components: str | tuple[str, ...], curve: Tensor) -> None:
+        for component in (components,) if isinstance(components, str) else components:
+            i = _component(model, component)
+            if i is not None:
+                psi[:, i] = curve
 
+    # The same clip on a head of PCA expressions (the tiny head's names, in std units, plus the
+    # skinned jaw) and on a head of ARKit blend shapes (ICT: weights in [0, 1], the jaw a shape).
+    skinned = model.n_joints > JAW_JOINT
     if name == "talk":
         syllables = torch.sin(3 * 2 * math.pi * t).abs()
+        pucker = torch.sin(3 * 2 * math.pi * t + 1.0) * envelope
         drive("jaw open", 1.0 * syllables)
-        drive("pucker", 0.8 * torch.sin(3 * 2 * math.pi * t + 1.0) * envelope)
+        drive("pucker", 0.8 * pucker)
+        drive("jawOpen", 0.45 * syllables)
+        drive(("mouthPucker", "mouthFunnel"), 0.5 * pucker.clamp(min=0))
         jaw[:] = 0.06 * syllables
     elif name == "smile":
         drive("smile", 2.5 * envelope)
         drive("squint", 0.8 * envelope)
+        drive(("mouthSmile_L", "mouthSmile_R"), 0.9 * envelope)
+        drive(("cheekSquint_L", "cheekSquint_R", "eyeSquint_L", "eyeSquint_R"), 0.4 * envelope)
     elif name == "surprise":
         drive("brow raise", 2.5 * envelope)
         drive("jaw open", 1.5 * envelope)
+        drive(("browInnerUp_L", "browInnerUp_R", "browOuterUp_L", "browOuterUp_R"), 0.9 * envelope)
+        drive(("eyeWide_L", "eyeWide_R"), 0.7 * envelope)
+        drive("jawOpen", 0.5 * envelope)
         jaw[:] = 0.15 * envelope
-    else:  # jaw
+    elif skinned:  # jaw
         jaw[:] = 0.3 * envelope
-    return Clip(psi, jaw)
+    else:
+        drive("jawOpen", 0.8 * envelope)
+    return Clip(psi, jaw if skinned else torch.zeros(frames))
 
 
 def open_jaw(model: MorphableModel, verts: Tensor, jaw: Tensor | float) -> Tensor:

@@ -76,7 +76,8 @@ _SURFACE_KINDS = ("D_S", "D_T")
 _REQUIRED_HEAD = {"kind": (str,), "id": (str,), "net_config": (Mapping,)}
 _REQUIRED_TAIL = {"state_dict": (Mapping,)}
 # Entries with a default when absent.
-_OPTIONAL = {"base_id": ((str, type(None)), lambda: None), "extra": ((Mapping,), dict)}
+_OPTIONAL = {"base_id": ((str, type(None)), lambda: None), "extra": ((Mapping,), dict),
+             "delta_dtype": ((str, type(None)), lambda: None)}
 _SURFACE_FIELDS = {"frame": (Mapping,)}
 
 
@@ -100,7 +101,7 @@ def weights_id(module: nn.Module) -> str:
 
 def save_module(path: str | PathLike, module: nn.Module, *, kind: str, config: Mapping[str, Any],
                 extra: Mapping[str, Any] | None = None, base: nn.Module | None = None,
-                fields: Mapping[str, Any] | None = None) -> Path:
+                fields: Mapping[str, Any] | None = None, half_delta: bool = False) -> Path:
     """Write ``module``'s weights with its ``kind``, ``config`` and id atomically; return the path.
 
     Args:
@@ -112,21 +113,41 @@ def save_module(path: str | PathLike, module: nn.Module, *, kind: str, config: M
         base: store only the tensors of ``module`` that differ from ``base`` (same
             tensor names and shapes); loading then needs ``base`` again, checked by id.
         fields: the kind's own top-level entries (D_S/D_T: ``frame``).
+        half_delta: with ``base``, store each changed tensor as its difference from ``base`` in
+            float16 (half the bytes: a D_T of the ICT head's D_S is 1.9 MB, not 3.7). ``module`` is
+            rounded in place to exactly what the file loads back (base + the float16 difference, a
+            few micrometres of deformation), so the id and every figure measured after are the file's.
     """
     state = {k: v.detach().cpu() for k, v in module.state_dict().items()}
     base_id = None
     if base is not None:
-        ref = base.state_dict()
+        ref = {k: v.detach().cpu() for k, v in base.state_dict().items()}
         if set(ref) != set(state) or any(ref[k].shape != v.shape for k, v in state.items()):
             raise ValueError("a delta checkpoint needs a base network of the same architecture")
-        state = {k: v for k, v in state.items() if not torch.equal(v, ref[k].cpu())}
+        state = {k: v for k, v in state.items() if not torch.equal(v, ref[k])}
+        if half_delta:
+            state = {k: _half_difference(k, v, ref[k]) for k, v in state.items()}
+            with torch.no_grad():
+                module.load_state_dict({**module.state_dict(), **{k: ref[k] + d.float() for k, d in state.items()}})
         base_id = weights_id(base)
+    elif half_delta:
+        raise ValueError("half_delta stores differences from a base network: give base")
     payload = {"format": FORMAT, "kind": kind, "id": weights_id(module), "net_config": dict(config),
-               **dict(fields or {}), "state_dict": state, "base_id": base_id, "extra": dict(extra or {})}
+               **dict(fields or {}), "state_dict": state, "base_id": base_id, "extra": dict(extra or {}),
+               **({"delta_dtype": "float16"} if half_delta else {})}
     path = Path(path)
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
     return path
+
+
+def _half_difference(name: str, value: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """``value - ref`` in float16; refused where float16 cannot hold it (a difference beyond 6e4)."""
+    difference = (value.float() - ref.float()).half()
+    if not torch.isfinite(difference).all():
+        raise ValueError(f"tensor {name!r} moved too far from its base for a float16 difference; save without "
+                         "half_delta")
+    return difference
 
 
 def read_module(path: str | PathLike, *, kind: str | Collection[str] | None = None,
@@ -210,7 +231,12 @@ def load_state(path: str | PathLike, module: nn.Module, payload: Mapping[str, An
         if base is None or weights_id(base) != payload["base_id"]:
             raise ValueError(f"{path} is stored as its difference from the network with id "
                              f"{payload['base_id']!r}: load it together with that network")
-        state = {**{k: v.cpu() for k, v in base.state_dict().items()}, **state}
+        base_state = {k: v.detach().cpu() for k, v in base.state_dict().items()}
+        if payload.get("delta_dtype") == "float16":  # differences from the base, not the weights themselves
+            state = {k: base_state[k] + v.float() for k, v in state.items()}
+        elif payload.get("delta_dtype") is not None:
+            raise ValueError(f"{path}: unknown delta_dtype {payload['delta_dtype']!r} (not written by this lego?)")
+        state = {**base_state, **state}
     try:
         module.load_state_dict(state)
     except RuntimeError as exc:  # not expected after check_state; kept so a user never sees a traceback
@@ -248,7 +274,8 @@ def _check_entry(path: str | PathLike, payload: dict[str, Any], name: str, types
 
 
 def save_checkpoint(path: str | PathLike, net: SurfaceDeformationNetwork, *, kind: str = "D_S",
-                    extra: dict[str, Any] | None = None, base: SurfaceDeformationNetwork | None = None) -> Path:
+                    extra: dict[str, Any] | None = None, base: SurfaceDeformationNetwork | None = None,
+                    half_delta: bool = False) -> Path:
     """Write ``net`` with its config, frame and id (plus ``extra``) atomically.
 
     Returns the path. ``extra`` may hold training state (optimizer state dict,
@@ -259,7 +286,7 @@ def save_checkpoint(path: str | PathLike, net: SurfaceDeformationNetwork, *, kin
     if base is not None and base.cfg != net.cfg:
         raise ValueError("a delta checkpoint needs a base network of the same config")
     return save_module(path, net, kind=kind, config=net.cfg.to_dict(), extra=extra, base=base,
-                       fields={"frame": net.frame})
+                       fields={"frame": net.frame}, half_delta=half_delta)
 
 
 def read_checkpoint(path: str | PathLike) -> dict[str, Any]:
@@ -327,9 +354,10 @@ def load_network(path: str | PathLike, *, expect_config: NetConfig | None = None
 def save_dt(path: str | PathLike, dt: SurfaceDeformationNetwork, ds: SurfaceDeformationNetwork, *,
             method: str, recipe: str | None, config: Mapping[str, Any], style: str,
             history: Mapping[str, list[float]], z_ref: torch.Tensor) -> Path:
-    """Save a D_T as its difference from ``ds``, with ``ds``'s id (so :func:`load_dt` refuses another D_S),
-    the ``method`` that made it (``"finetune"`` or ``"distill"``) and its config as ``METHOD_config``."""
-    return save_checkpoint(path, dt, kind="D_T", base=ds, extra={
+    """Save a D_T as its difference from ``ds`` in float16 (``dt`` is rounded in place to what the file
+    holds; see :func:`save_module`), with ``ds``'s id (so :func:`load_dt` refuses another D_S), the
+    ``method`` that made it (``"finetune"`` or ``"distill"``) and its config as ``METHOD_config``."""
+    return save_checkpoint(path, dt, kind="D_T", base=ds, half_delta=True, extra={
         "source_id": weights_id(ds), "method": method, "recipe": recipe or "custom", f"{method}_config": dict(config),
         "style": style, "history": dict(history), "z_ref": z_ref.detach().cpu()})
 

@@ -63,3 +63,17 @@ def test_user_array_clip_and_bad_clips(setup):
         make_clip(np.zeros((3, e + 2)), s.model)
     with pytest.raises(ValueError, match="finite"):
         Clip(torch.full((2, e), float("nan")), torch.zeros(2))
+
+
+@pytest.mark.parametrize("name", CLIPS)
+def test_named_clips_drive_the_ict_heads_arkit_shapes_not_a_jaw_angle(name):
+    from lego.assets import load_model
+
+    ict = load_model("ict")  # ARKit blend shapes, weights in [0, 1]; no jaw joint
+    clip = make_clip(name, ict, frames=12)
+    driven = [ict.expression_names[i] for i in torch.flatnonzero(clip.psi.abs().sum(0))]
+    assert driven and float(clip.psi.min()) >= 0 and float(clip.psi.max()) <= 1  # within the shapes' range
+    assert torch.count_nonzero(clip.jaw) == 0  # the jaw opens through jawOpen, not by an angle
+    assert torch.allclose(clip.psi[0], torch.zeros(ict.n_expr), atol=1e-6)  # starts at rest
+    expected = {"talk": "jawOpen", "smile": "mouthSmile_L", "surprise": "browInnerUp_R", "jaw": "jawOpen"}[name]
+    assert expected in driven

@@ -33,6 +33,7 @@ from lego.checkpoints import (
     load_state,
     read_checkpoint,
     read_module,
+    save_dt,
     save_module,
     weights_id,
 )
@@ -300,6 +301,27 @@ def test_delta_d_t_without_its_d_s_says_how_to_load_it(ds, tmp_path):
             r"shipped D_S.*not from the given D_S")
     dt, _ = load_dt(DT, ds)  # and the right way still works
     assert dt.cfg == ds.cfg
+
+
+def test_a_d_t_stored_as_a_float16_difference_loads_back_exactly_what_was_kept(ds, tmp_path):
+    dt = copy.deepcopy(ds)
+    with torch.no_grad():
+        for p in dt.deform.parameters():
+            p.add_(1e-3 * torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
+    before = {k: v.clone() for k, v in dt.state_dict().items()}
+    full = save_module(tmp_path / "full.pt", copy.deepcopy(dt), kind="D_T", config=ds.cfg.to_dict(), base=ds,
+                       fields={"frame": ds.frame}, extra={"source_id": weights_id(ds)})
+    half = save_dt(tmp_path / "half.pt", dt, ds, method="distill", recipe="copy", config={}, style="x",
+                   history={}, z_ref=torch.zeros(1, ds.cfg.z_dim))
+    assert half.stat().st_size < 0.6 * full.stat().st_size  # half the bytes of the weights
+    moved = max(float((dt.state_dict()[k] - before[k]).abs().max()) for k in before)
+    assert 0 < moved < 4e-6  # rounded in place, by half of float16's step at differences up to about 5e-3
+    loaded, payload = load_dt(half, ds)
+    assert payload["delta_dtype"] == "float16" and weights_id(loaded) == weights_id(dt)  # exactly what was kept
+    bad = read_module(half, kind="D_T")
+    bad["delta_dtype"] = "int4"
+    torch.save(bad, tmp_path / "bad.pt")
+    refused(lambda: load_dt(tmp_path / "bad.pt", ds), tmp_path / "bad.pt", "unknown delta_dtype")
 
 
 # -- 5: bad --clip-weights files ----------------------------------------------------------------

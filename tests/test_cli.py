@@ -27,13 +27,15 @@ def test_build_data_reproduces_the_shipped_file(tmp_path, capsys):
 
 def test_demo_runs_the_main_job(tmp_path):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--size", "96"]) == 0
+    assert main(["demo", "--model", "tiny", "--out", str(out), "--size", "96"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["vertices"] == 2289 and len(summary["styles"]) == 5
     for name in summary["files"]:
         assert (out / name).stat().st_size > 0, name
     names = set(summary["files"])
-    assert {"styles.png", "blend.png", "talk.gif", "topologies.png", "face2_input_cloud.ply", "face1_goblin.obj"} <= names
+    assert {"styles.png", "blend.png", "talk.gif", "topologies.png", "face2_input_cloud.ply", "face1_goblin.obj",
+            "rig/rig.glb", "rig/rig.json", "rig/neutral.obj"} <= names
+    assert summary["model"] == "tiny" and summary["model_name"] == "tiny-synthetic-head"
     assert [f["input"] for f in summary["faces"]] == ["template", "simplified", "cloud"]
     from lego.mesh import load_mesh
 
@@ -46,12 +48,13 @@ def test_demo_runs_the_main_job(tmp_path):
     assert sum(fractions) / len(fractions) < 0.5
     page = (out / "index.html").read_text()
     assert all(f'src="{name}"' in page for name in ("styles.png", "blend.png", "talk.gif", "topologies.png"))
+    assert all(f'href="{name}"' in page for name in [*summary["files"], "summary.json"])  # every file, linked
 
 
 def test_failed_demo_leaves_nothing_behind(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("LEGO_DATA", str(tmp_path / "no-data-here"))
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out)]) == 2
+    assert main(["demo", "--model", "tiny", "--out", str(out)]) == 2
     assert "build-data" in capsys.readouterr().err
     assert not out.exists()
     assert [p.name for p in tmp_path.iterdir()] == []  # no staging folder left either
@@ -62,7 +65,7 @@ def test_failed_demo_keeps_an_earlier_result(tmp_path, monkeypatch):
     out.mkdir()
     (out / "summary.json").write_text("{}")
     monkeypatch.setenv("LEGO_DATA", str(tmp_path / "no-data-here"))
-    assert main(["demo", "--out", str(out)]) == 2
+    assert main(["demo", "--model", "tiny", "--out", str(out)]) == 2
     assert (out / "summary.json").read_text() == "{}"
 
 

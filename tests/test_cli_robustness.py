@@ -63,14 +63,14 @@ def test_demo_leaves_a_users_file_and_folder_alone(tmp_path, capsys, monkeypatch
     (tmp_path / "notes.txt").write_text("mine")
     (tmp_path / "work").mkdir()
     (tmp_path / "work" / "thesis.txt").write_text("years")
-    assert main(["demo", "--out", str(tmp_path / "notes.txt")]) == 2
+    assert main(["demo", "--model", "tiny", "--out", str(tmp_path / "notes.txt")]) == 2
     assert "not a folder" in capsys.readouterr().err
-    assert main(["demo", "--out", str(tmp_path / "work")]) == 2
+    assert main(["demo", "--model", "tiny", "--out", str(tmp_path / "work")]) == 2
     assert "did not write" in capsys.readouterr().err
     monkeypatch.chdir(tmp_path / "work")
-    assert main(["demo", "--out", "."]) == 2
+    assert main(["demo", "--model", "tiny", "--out", "."]) == 2
     assert "working folder" in capsys.readouterr().err
-    assert main(["demo", "--out", ".."]) == 2
+    assert main(["demo", "--model", "tiny", "--out", ".."]) == 2
     assert (tmp_path / "notes.txt").read_text() == "mine"
     assert (tmp_path / "work" / "thesis.txt").read_text() == "years"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt", "work"]  # no staging left
@@ -362,7 +362,7 @@ def test_coefficients_beyond_the_range_are_refused_by_the_library_too(head):
     from lego.morphable import MAX_COEFFICIENT
     from lego.stylize import Stylizer, blend
 
-    stylizer = Stylizer.default(refine_steps=0)
+    stylizer = Stylizer.default(refine_steps=0, head="tiny")
     with pytest.raises(ValueError, match="within"):
         stylizer.expression_latent([MAX_COEFFICIENT * 2])
     stylizer.expression_latent([MAX_COEFFICIENT])  # the edge of the range is allowed
@@ -399,11 +399,11 @@ def test_disk_errors_and_a_bad_thread_count_are_messages_not_tracebacks(head, tm
 
     monkeypatch.setattr(lego.commands.stylize, "save_mesh", full_disk)
     out = tmp_path / "out.obj"
-    assert main(["stylize", str(face), "--style", "goblin", "--refine-steps", "0", "--out", str(out)]) == 2
+    assert main(["stylize", "--model", "tiny", str(face), "--style", "goblin", "--refine-steps", "0", "--out", str(out)]) == 2
     assert "lego stylize: error: [Errno 28] No space left on device" in capsys.readouterr().err
     assert not out.exists()
     monkeypatch.setenv("LEGO_THREADS", "abc")
-    assert main(["stylize", str(face), "--style", "goblin", "--out", str(out)]) == 2
+    assert main(["stylize", "--model", "tiny", str(face), "--style", "goblin", "--out", str(out)]) == 2
     assert "LEGO_THREADS must be a positive integer, got 'abc'" in capsys.readouterr().err
     # import lego with it warns instead of failing (a notebook keeps working)
     proc = subprocess.run([sys.executable, "-c", "import lego"], env={**os.environ, "LEGO_THREADS": "abc"},
@@ -414,7 +414,7 @@ def test_disk_errors_and_a_bad_thread_count_are_messages_not_tracebacks(head, tm
 def test_a_dangling_symlink_at_out_is_not_replaced_without_force(head, tmp_path, capsys):
     out = tmp_path / "out.obj"
     out.symlink_to(tmp_path / "missing-target.obj")
-    assert main(["stylize", str(_face(head, tmp_path)), "--style", "goblin", "--out", str(out)]) == 2
+    assert main(["stylize", "--model", "tiny", str(_face(head, tmp_path)), "--style", "goblin", "--out", str(out)]) == 2
     assert "already exists" in capsys.readouterr().err and out.is_symlink()
 
 
@@ -460,7 +460,7 @@ def test_an_unfinished_pretraining_is_refused_downstream_unless_allowed(tmp_path
 
 def test_a_face_off_the_template_frame_is_pointed_at_align(head, tmp_path, capsys):
     face = save_mesh(tmp_path / "cm.obj", head.v_template.numpy() * 100, head.faces.numpy())
-    assert main(["stylize", str(face), "--style", "goblin", "--out", str(tmp_path / "o.obj")]) == 2
+    assert main(["stylize", "--model", "tiny", str(face), "--style", "goblin", "--out", str(tmp_path / "o.obj")]) == 2
     assert "--align" in capsys.readouterr().err
 
 
@@ -470,7 +470,7 @@ def test_vertices_used_by_no_face_are_ignored_with_a_warning(head, tmp_path):
     from lego.stylize import Stylizer
 
     verts = np.concatenate([head.v_template.numpy(), [[0.0, 0.0, 0.0]]])
-    stylizer = Stylizer.default(refine_steps=0)
+    stylizer = Stylizer.default(refine_steps=0, head="tiny")
     with pytest.warns(UserWarning, match="1 of the face's 2290 vertices are used by no triangle"):
         z = stylizer.encode(verts, head.faces.numpy())
     torch.testing.assert_close(z, stylizer.encode(head.v_template.numpy(), head.faces.numpy()))

@@ -114,22 +114,22 @@ def test_animate_and_export_rig_commands(setup, tmp_path, capsys):
     s, face = setup
     src = save_mesh(tmp_path / "face.obj", face.verts, face.faces)
     gif = tmp_path / "talk.gif"
-    assert main(["animate", str(src), "--style", "goblin", "--clip", "talk", "--frames", "4", "--size", "64",
+    assert main(["animate", "--model", "tiny", str(src), "--style", "goblin", "--clip", "talk", "--frames", "4", "--size", "64",
                  "--out", str(gif), "--meshes", str(tmp_path / "frames")]) == 0
     assert gif.read_bytes()[:3] == b"GIF" and len(list((tmp_path / "frames").glob("frame_*.obj"))) == 4
     own = np.zeros((3, s.model.n_expr), np.float32)
     own[1, 5] = 2.0
     np.save(tmp_path / "clip.npy", own)
-    assert main(["animate", str(src), "--style", "elf", "--clip", str(tmp_path / "clip.npy"), "--size", "64",
+    assert main(["animate", "--model", "tiny", str(src), "--style", "elf", "--clip", str(tmp_path / "clip.npy"), "--size", "64",
                  "--out", str(tmp_path / "own.gif")]) == 0
-    assert main(["export-rig", str(src), "--style", "ogre", "--out", str(tmp_path / "rig")]) == 0
+    assert main(["export-rig", "--model", "tiny", str(src), "--style", "ogre", "--out", str(tmp_path / "rig")]) == 0
     assert "morph targets" in capsys.readouterr().out
-    assert main(["export-rig", str(src), "--style", "ogre", "--preset", "copy", "--out", str(tmp_path / "rig_c")]) == 0
+    assert main(["export-rig", "--model", "tiny", str(src), "--style", "ogre", "--preset", "copy", "--out", str(tmp_path / "rig_c")]) == 0
     default_neutral, copy_neutral = (load_mesh(tmp_path / d / "neutral.obj").verts for d in ("rig", "rig_c"))
     assert np.abs(default_neutral - copy_neutral).max() > 1e-3  # the copy preset's D_T, not the default's
-    assert main(["animate", str(src), "--style", "goblin", "--clip", "dance", "--out", str(tmp_path / "x.gif")]) == 2
-    assert main(["animate", str(src), "--style", "goblin", "--out", str(tmp_path / "x.avi")]) == 2
-    assert main(["export-rig", str(tmp_path / "missing.obj"), "--style", "ogre", "--out", str(tmp_path / "r2")]) == 2
+    assert main(["animate", "--model", "tiny", str(src), "--style", "goblin", "--clip", "dance", "--out", str(tmp_path / "x.gif")]) == 2
+    assert main(["animate", "--model", "tiny", str(src), "--style", "goblin", "--out", str(tmp_path / "x.avi")]) == 2
+    assert main(["export-rig", "--model", "tiny", str(tmp_path / "missing.obj"), "--style", "ogre", "--out", str(tmp_path / "r2")]) == 2
     assert not any((tmp_path / n).exists() for n in ("x.gif", "x.avi", "r2"))
 
 
@@ -137,7 +137,7 @@ def test_mp4_needs_its_writer_or_says_so(setup, tmp_path, capsys):
     s, face = setup
     src = save_mesh(tmp_path / "face.obj", face.verts, face.faces)
     out = tmp_path / "talk.mp4"
-    code = main(["animate", str(src), "--style", "goblin", "--frames", "3", "--size", "64", "--out", str(out)])
+    code = main(["animate", "--model", "tiny", str(src), "--style", "goblin", "--frames", "3", "--size", "64", "--out", str(out)])
     try:
         import imageio_ffmpeg  # noqa: F401
     except ImportError:

@@ -143,28 +143,28 @@ def test_stylize_and_blend_commands(stylizer, faces, tmp_path, capsys):
     truth, _ = faces
     src = save_mesh(tmp_path / "face.ply", truth[0], stylizer.model.faces)
     out = tmp_path / "goblin.obj"
-    assert main(["stylize", str(src), "--style", "goblin", "--out", str(out)]) == 0
+    assert main(["stylize", "--model", "tiny", str(src), "--style", "goblin", "--out", str(out)]) == 0
     assert "template topology" in capsys.readouterr().out
     assert load_mesh(out).verts.shape == truth[0].shape
-    assert main(["stylize", str(src), "--style", "goblin", "--out", str(out)]) == 2  # exists: --force
-    assert main(["blend", str(src), "--styles", "goblin,elf", "--weights", "0.3,0.7", "--topology", "input",
+    assert main(["stylize", "--model", "tiny", str(src), "--style", "goblin", "--out", str(out)]) == 2  # exists: --force
+    assert main(["blend", "--model", "tiny", str(src), "--styles", "goblin,elf", "--weights", "0.3,0.7", "--topology", "input",
                  "--out", str(tmp_path / "blend.glb")]) == 0
     capsys.readouterr()
     mm = save_mesh(tmp_path / "mm.obj", truth[0] * 1000, stylizer.model.faces)
-    assert main(["stylize", str(mm), "--style", "goblin", "--out", str(tmp_path / "mm_out.obj")]) == 2
+    assert main(["stylize", "--model", "tiny", str(mm), "--style", "goblin", "--out", str(tmp_path / "mm_out.obj")]) == 2
     assert "align" in capsys.readouterr().err and not (tmp_path / "mm_out.obj").exists()
-    assert main(["stylize", str(mm), "--style", "goblin", "--align", "--out", str(tmp_path / "mm_out.obj")]) == 0
+    assert main(["stylize", "--model", "tiny", str(mm), "--style", "goblin", "--align", "--out", str(tmp_path / "mm_out.obj")]) == 0
     (tmp_path / "garbage.obj").write_text("v 1 2\nf 1 2 3\n")
-    assert main(["stylize", str(tmp_path / "garbage.obj"), "--style", "goblin", "--out", str(tmp_path / "g.obj")]) == 2
-    assert main(["blend", str(src), "--styles", "goblin", "--out", str(tmp_path / "b.obj")]) == 2
-    assert main(["stylize", str(src), "--style", "goblin", "--dt", "x.pt", "--out", str(tmp_path / "c.obj")]) == 2
+    assert main(["stylize", "--model", "tiny", str(tmp_path / "garbage.obj"), "--style", "goblin", "--out", str(tmp_path / "g.obj")]) == 2
+    assert main(["blend", "--model", "tiny", str(src), "--styles", "goblin", "--out", str(tmp_path / "b.obj")]) == 2
+    assert main(["stylize", "--model", "tiny", str(src), "--style", "goblin", "--dt", "x.pt", "--out", str(tmp_path / "c.obj")]) == 2
     capsys.readouterr()
     refused = tmp_path / "r.obj"
-    assert main(["stylize", str(src), "--style", "goblin", "--refine-steps", "-1", "--out", str(refused)]) == 2
+    assert main(["stylize", "--model", "tiny", str(src), "--style", "goblin", "--refine-steps", "-1", "--out", str(refused)]) == 2
     assert "refine_steps" in capsys.readouterr().err
     assert not any((tmp_path / n).exists() for n in ("g.obj", "b.obj", "c.obj", "r.obj"))
     unrefined = tmp_path / "m.obj"
-    assert main(["stylize", str(src), "--style", "goblin", "--refine-steps", "0", "--out", str(unrefined)]) == 0
+    assert main(["stylize", "--model", "tiny", str(src), "--style", "goblin", "--refine-steps", "0", "--out", str(unrefined)]) == 0
     assert load_mesh(unrefined).verts.shape == truth[0].shape
 
 
@@ -174,7 +174,7 @@ def test_the_preset_option_loads_that_presets_shipped_dt(stylizer, faces, tmp_pa
 
     truth, _ = faces
     src = save_mesh(tmp_path / "face.obj", truth[0], stylizer.model.faces)
-    args = ["stylize", str(src), "--style", "goblin", "--refine-steps", "0"]
+    args = ["stylize", str(src), "--model", "tiny", "--style", "goblin", "--refine-steps", "0"]
     assert main(args + ["--out", str(tmp_path / "default.obj")]) == 0
     assert main(args + ["--preset", "copy", "--out", str(tmp_path / "copy.obj")]) == 0
     for preset, name in ((DEFAULT_STYLE_PRESET, "default.obj"), ("copy", "copy.obj")):

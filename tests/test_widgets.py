@@ -39,7 +39,7 @@ def test_studio_session_updates_are_the_library_results():
     from lego.stylize import Stylizer, blend
     from lego.widgets import StudioSession
 
-    s = Stylizer.default()
+    s = Stylizer.default(head="tiny")
     session = StudioSession(s, ["goblin", "elf"])
     session.random_face(3)
     verts, faces = session.update([1.0, 0.0])
@@ -64,7 +64,7 @@ def test_studio_rejects_bad_settings():
     from lego.stylize import Stylizer
     from lego.widgets import StudioSession
 
-    s = Stylizer.default()
+    s = Stylizer.default(head="tiny")
     with pytest.raises(ValueError, match="one to three"):
         StudioSession(s, ["goblin", "elf", "ogre", "alien"])
     session = StudioSession(s, ["goblin"])
@@ -110,7 +110,7 @@ def test_studio_blends_weights_that_do_not_round_to_one():
     from lego.stylize import Stylizer
     from lego.widgets import StudioSession
 
-    session = StudioSession(Stylizer.default(), ["goblin", "elf", "cartoon"])
+    session = StudioSession(Stylizer.default(head="tiny"), ["goblin", "elf", "cartoon"])
     session.random_face(0)
     verts, _ = session.update([0.5, 0.5, 0.1])  # normalized: 0.4545..., rounded keys sum to 0.9999
     assert np.isfinite(verts).all()
