@@ -104,6 +104,7 @@ def make_clip(name: str | Any, model: MorphableModel, frames: int = 24) -> Clip:
     # The same clip on a head of PCA expressions (the tiny head's names, in std units, plus the
     # skinned jaw) and on a head of ARKit blend shapes (ICT: weights in [0, 1], the jaw a shape).
     skinned = model.n_joints > JAW_JOINT
+    weight = envelope.clamp(min=0)  # blend weights stay in [0, 1]: sin(pi) is -9e-8 in float32
     if name == "talk":
         syllables = torch.sin(3 * 2 * math.pi * t).abs()
         pucker = torch.sin(3 * 2 * math.pi * t + 1.0) * envelope
@@ -115,19 +116,19 @@ def make_clip(name: str | Any, model: MorphableModel, frames: int = 24) -> Clip:
     elif name == "smile":
         drive("smile", 2.5 * envelope)
         drive("squint", 0.8 * envelope)
-        drive(("mouthSmile_L", "mouthSmile_R"), 0.9 * envelope)
-        drive(("cheekSquint_L", "cheekSquint_R", "eyeSquint_L", "eyeSquint_R"), 0.4 * envelope)
+        drive(("mouthSmile_L", "mouthSmile_R"), 0.9 * weight)
+        drive(("cheekSquint_L", "cheekSquint_R", "eyeSquint_L", "eyeSquint_R"), 0.4 * weight)
     elif name == "surprise":
         drive("brow raise", 2.5 * envelope)
         drive("jaw open", 1.5 * envelope)
-        drive(("browInnerUp_L", "browInnerUp_R", "browOuterUp_L", "browOuterUp_R"), 0.9 * envelope)
-        drive(("eyeWide_L", "eyeWide_R"), 0.7 * envelope)
-        drive("jawOpen", 0.5 * envelope)
+        drive(("browInnerUp_L", "browInnerUp_R", "browOuterUp_L", "browOuterUp_R"), 0.9 * weight)
+        drive(("eyeWide_L", "eyeWide_R"), 0.7 * weight)
+        drive("jawOpen", 0.5 * weight)
         jaw[:] = 0.15 * envelope
     elif skinned:  # jaw
         jaw[:] = 0.3 * envelope
     else:
-        drive("jawOpen", 0.8 * envelope)
+        drive("jawOpen", 0.8 * weight)
     return Clip(psi, jaw if skinned else torch.zeros(frames))
 
 

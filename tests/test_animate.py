@@ -71,7 +71,7 @@ def test_named_clips_drive_the_ict_heads_arkit_shapes_not_a_jaw_angle(name):
 
     ict = load_model("ict")  # ARKit blend shapes, weights in [0, 1]; no jaw joint
     clip = make_clip(name, ict, frames=12)
-    driven = [ict.expression_names[i] for i in torch.flatnonzero(clip.psi.abs().sum(0))]
+    driven = [ict.expression_names[i] for i in torch.nonzero(clip.psi.abs().sum(0)).flatten().tolist()]
     assert driven and float(clip.psi.min()) >= 0 and float(clip.psi.max()) <= 1  # within the shapes' range
     assert torch.count_nonzero(clip.jaw) == 0  # the jaw opens through jawOpen, not by an angle
     assert torch.allclose(clip.psi[0], torch.zeros(ict.n_expr), atol=1e-6)  # starts at rest
