@@ -203,6 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None, help="override the recipe's steps (a fit to a transfer: its fitting steps)")
     p.add_argument("--fit-steps", type=int, default=None, metavar="N",
                    help="steps fitting z_ref to your --exemplar identity through D_S (default 300)")
+    p.add_argument("--pool", type=int, default=None, metavar="N",
+                   help="a fitting recipe's pool of the model's faces with their transfers computed once "
+                        "(auto: 3000; fewer fit faster)")
     p.add_argument("--train", choices=TRAINABLE, default=None, help="which part of D_T trains (default: the preset's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--image-size", type=int, default=64, help="rig render size in pixels")

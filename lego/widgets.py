@@ -17,7 +17,17 @@ from lego.morphable import MorphableModel
 from lego.stylize import Stylizer, blend, displace_points, locate_points
 from lego.viz import render_mesh, render_points
 
-__all__ = ["morphable_face", "render_morphable", "morphable_panel", "StudioSession", "render_studio", "style_studio"]
+__all__ = ["expression_slider_range", "morphable_face", "render_morphable", "morphable_panel", "StudioSession",
+           "render_studio", "style_studio"]
+
+#: FLAME's joints (global, neck, jaw, ...): the neck and jaw sliders need at least the jaw.
+_NECK, _JAW = 1, 2
+
+
+def expression_slider_range(model: MorphableModel) -> tuple[float, float, float]:
+    """``(min, max, step)`` of an expression slider: a blend weight in [0, 1] on a head whose expressions
+    are blend shapes (ICT's ARKit shapes), +-3 std on a head of zero-mean normal coefficients."""
+    return (0.0, 1.0, 0.05) if model.expression_prior == "blendshape" else (-3.0, 3.0, 0.1)
 
 
 def morphable_face(
@@ -38,8 +48,11 @@ def morphable_face(
     beta = torch.tensor([list(shape)], dtype=torch.float32) if len(shape) else None
     psi = torch.tensor([list(expression)], dtype=torch.float32) if len(expression) else None
     pose = torch.zeros(1, 3 * model.n_joints)
-    pose[0, 3 + 1] = float(neck_yaw)
-    pose[0, 6 + 0] = float(jaw)
+    if model.n_joints > _JAW:  # a head without FLAME's joints (ICT) turns and opens by its blend shapes only
+        pose[0, 3 * _NECK + 1] = float(neck_yaw)
+        pose[0, 3 * _JAW] = float(jaw)
+    elif jaw or neck_yaw:
+        raise ValueError(f"the model {model.name!r} has no jaw or neck joint; its jaw opens through its expressions")
     with torch.no_grad():
         return model(beta, psi, pose)[0].numpy()
 
@@ -67,10 +80,13 @@ def morphable_panel(model: MorphableModel, n_shape: int = 6, n_expr: int = 6, si
     style = {"description_width": "120px"}
     id_sliders = [w.FloatSlider(0.0, min=-3, max=3, step=0.1, description=id_names[i], style=style)
                   for i in range(min(n_shape, model.n_shape))]
-    ex_sliders = [w.FloatSlider(0.0, min=-3, max=3, step=0.1, description=ex_names[i], style=style)
+    lo, hi, step = expression_slider_range(model)
+    ex_sliders = [w.FloatSlider(0.0, min=lo, max=hi, step=step, description=ex_names[i], style=style)
                   for i in range(min(n_expr, model.n_expr))]
-    jaw = w.FloatSlider(0.0, min=0.0, max=0.5, step=0.02, description="jaw (rad)", style=style)
-    yaw = w.FloatSlider(0.0, min=-0.8, max=0.8, step=0.05, description="neck yaw (rad)", style=style)
+    jointed = model.n_joints > _JAW
+    jaw = w.FloatSlider(0.0, min=0.0, max=0.5, step=0.02, description="jaw (rad)", style=style, disabled=not jointed)
+    yaw = w.FloatSlider(0.0, min=-0.8, max=0.8, step=0.05, description="neck yaw (rad)", style=style,
+                        disabled=not jointed)
     azimuth = w.FloatSlider(20.0, min=-90, max=90, step=5, description="camera azimuth", style=style)
     image = w.Image(format="png", width=size, height=size)
 
@@ -84,8 +100,9 @@ def morphable_panel(model: MorphableModel, n_shape: int = 6, n_expr: int = 6, si
     for s in (*id_sliders, *ex_sliders, jaw, yaw, azimuth):
         s.observe(update, names="value")
     update()
+    pose = [jaw, yaw] if jointed else []  # no joints to turn: the sliders would do nothing
     controls = w.VBox([w.HTML("<b>identity</b>"), *id_sliders, w.HTML("<b>expression</b>"), *ex_sliders,
-                       w.HTML("<b>pose and view</b>"), jaw, yaw, azimuth])
+                       w.HTML("<b>pose and view</b>"), *pose, azimuth])
     return w.HBox([controls, image])
 
 
@@ -222,8 +239,10 @@ def style_studio(stylizer: Stylizer | None = None, styles: Sequence[str] = ("gob
     weights = [w.FloatSlider(1.0 if i == 0 else 0.0, min=0, max=1, step=0.05, description=s, style=lay)
                for i, s in enumerate(styles)]
     count = model.n_expr if n_expr is None else min(n_expr, model.n_expr)
-    expr = [w.FloatSlider(0.0, min=-3, max=3, step=0.1, description=names[i], style=lay) for i in range(count)]
-    jaw = w.FloatSlider(0.0, min=0.0, max=0.4, step=0.02, description="jaw (rad)", style=lay)
+    lo, hi, step = expression_slider_range(model)
+    expr = [w.FloatSlider(0.0, min=lo, max=hi, step=step, description=names[i], style=lay) for i in range(count)]
+    jointed = model.n_joints > _JAW
+    jaw = w.FloatSlider(0.0, min=0.0, max=0.4, step=0.02, description="jaw (rad)", style=lay, disabled=not jointed)
     topology = w.ToggleButtons(options=["template", "input"], description="output", style=lay)
     azimuth = w.FloatSlider(25.0, min=-90, max=90, step=5, description="camera azimuth", style=lay)
     out_box = w.Text("studio_face.obj", description="export to", style=lay)
@@ -267,7 +286,7 @@ def style_studio(stylizer: Stylizer | None = None, styles: Sequence[str] = ("gob
     update()
     controls = w.VBox([w.HTML("<b>face</b>"), seed_box, w.HBox([path_box, load_button]),
                        w.HTML("<b>style weights</b> (normalized to sum 1)"), *weights,
-                       w.HTML("<b>expression</b>"), *expr, jaw, topology, azimuth,
+                       w.HTML("<b>expression</b>"), *expr, *([jaw] if jointed else []), topology, azimuth,
                        w.HBox([out_box, export_button]), status])
     panel = w.HBox([controls, w.VBox([image, mixture], layout=w.Layout(align_items="flex-start"))],
                    layout=w.Layout(align_items="flex-start"))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from lego.widgets import morphable_face, morphable_panel, render_morphable
@@ -114,3 +115,25 @@ def test_studio_blends_weights_that_do_not_round_to_one():
     session.random_face(0)
     verts, _ = session.update([0.5, 0.5, 0.1])  # normalized: 0.4545..., rounded keys sum to 0.9999
     assert np.isfinite(verts).all()
+
+
+def test_the_ict_heads_sliders_are_blend_weights_and_it_has_no_jaw_slider():
+    from lego.assets import load_model
+    from lego.widgets import expression_slider_range
+
+    ict = load_model("ict")
+    assert expression_slider_range(ict) == (0.0, 1.0, 0.05)  # ARKit weights, not std units
+    panel = morphable_panel(ict, n_shape=1, n_expr=3, size=64)
+    controls, image = panel.children
+    sliders = {c.description: c for c in controls.children if hasattr(c, "max")}
+    assert "jaw (rad)" not in sliders and "neck yaw (rad)" not in sliders  # no joints to turn
+    blink = sliders["browInnerUp_L"]
+    assert (blink.min, blink.max) == (0.0, 1.0)
+    first = image.value
+    blink.value = 1.0
+    assert image.value != first
+    jaw = ict.expression_names.index("jawOpen")
+    opened = morphable_face(ict, expression=[1.0 if i == jaw else 0.0 for i in range(jaw + 1)])
+    assert np.abs(opened - ict.v_template.numpy()).max() > 0.005  # the jaw opens through its blend shape
+    with pytest.raises(ValueError, match="no jaw or neck joint"):
+        morphable_face(ict, jaw=0.2)

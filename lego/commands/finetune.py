@@ -57,7 +57,7 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
                    clip_weights: Path | None = None, clip_config: Path | None = None, device: str = "cpu",
                    force: bool = False, train: str | None = None, model_spec: str = "tiny",
                    fit_steps: int | None = None, second_exemplars: list[list[Path]] | None = None,
-                   allow_unfinished: bool = False) -> dict[str, Any]:
+                   allow_unfinished: bool = False, pool: int | None = None) -> dict[str, Any]:
     """Make a D_T with recipe ``preset`` (``lego.recipes.RECIPES``) from a D_S (the shipped one by default),
     for a procedural style or a user's OBJ pair.
 
@@ -77,7 +77,8 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
     chosen = recipe(preset)
     overrides = {"seed": seed, **({} if steps is None else {"steps": steps}),
                  **({} if train is None else {"train": train}),
-                 **({} if fit_steps is None else {"fit_steps": fit_steps})}
+                 **({} if fit_steps is None else {"fit_steps": fit_steps}),
+                 **({} if pool is None else {"pool": pool})}
     dataclasses.replace(chosen.config, **overrides)  # a bad --steps or --train fails here, before any loading
     seed_everything(seed)
     model = load_model(model_spec)
@@ -129,7 +130,8 @@ def main(args: argparse.Namespace) -> None:
                             args.image_size, ds_path=args.ds, clip_model=args.clip_model,
                             clip_weights=args.clip_weights, clip_config=args.clip_config, device=args.device,
                             force=args.force, train=args.train, model_spec=args.model, fit_steps=args.fit_steps,
-                            second_exemplars=args.second_exemplar, allow_unfinished=args.allow_unfinished)
+                            second_exemplars=args.second_exemplar, allow_unfinished=args.allow_unfinished,
+                            pool=args.pool)
     if "prior_choice" in report:
         choice = report["prior_choice"]
         errors = choice["errors"]
