@@ -13,7 +13,7 @@ TORCH ?= torch==2.14.1 torchvision==0.29.1
 EXTRAS ?= test,clip,lab
 export PYTHONHASHSEED := 0
 
-.PHONY: setup demo test unit notebooks data clean lab browser-test rig-clients lint
+.PHONY: setup demo test unit notebooks data ict-data clean lab browser-test rig-clients lint
 
 setup: $(STAMP)
 
@@ -93,6 +93,19 @@ notebooks: $(STAMP)
 # Regenerate data/synthetic/ (equal to the shipped files to 1e-6 m; --force: it replaces them).
 data: $(STAMP)
 	$(BIN)/lego build-data --force
+
+# Rebuild every shipped file of the ICT head from the packed model (ICT_SOURCE; ICT-FaceKit, MIT):
+# the head and exemplar pairs, D_S (the `face` preset), MAGE and each style's D_T (the auto recipe
+# at CPU size). About 1 h 40 min on 2 cores; it replaces the shipped files (--force).
+ICT_SOURCE ?= ../shared/ict/ict_face_model_light.npz
+ICT_STYLES ?= cartoon goblin ogre alien elf
+ict-data: $(STAMP)
+	$(BIN)/lego build-data --model ict --from $(ICT_SOURCE) --force
+	LEGO_THREADS=1 $(BIN)/lego pretrain --model ict --preset face --out data/ict/ds.pt --force
+	$(BIN)/lego train-mage --model ict --force
+	for s in $(ICT_STYLES); do \
+	  $(BIN)/lego finetune --model ict --style $$s --preset auto --steps 1500 --pool 300 --force || exit 1; \
+	done
 
 clean:
 	rm -rf $(VENV) demo_out

@@ -31,10 +31,11 @@ from typing import Any
 
 import numpy as np
 import trimesh
+from scipy.optimize import lsq_linear
 from scipy.spatial.transform import Rotation
 
 from lego.mesh import validate_mesh
-from lego.morphable import MorphableModel
+from lego.morphable import MAX_COEFFICIENT, MorphableModel
 from lego.remesh import closest_point
 from lego.sampling import sample_point_cloud
 
@@ -48,6 +49,8 @@ TEMPLATE_SAMPLES = 8000
 MODEL_ROUNDS, MODEL_POINTS = 15, 2000
 #: The ridge's noise level, meters: coefficients move only as far as this much misfit pays for.
 MODEL_NOISE = 0.001
+#: The most one round may change the scale (relative): the search's scale is already within a few %.
+MAX_SCALE_STEP = 0.02
 
 
 @dataclass(frozen=True)
@@ -105,6 +108,16 @@ def _candidate_rotations(src: np.ndarray, dst: np.ndarray) -> list[np.ndarray]:
     return rotations
 
 
+def _coefficient_range(model: MorphableModel) -> tuple[np.ndarray, np.ndarray]:
+    """``(low (K,), high (K,))``: the range the refinement keeps each coefficient in: identities within
+    ``MAX_COEFFICIENT`` std, expressions too, or in [0, 1] on a head of blend weights (ICT)."""
+    low = np.full(model.n_shape + model.n_expr, -MAX_COEFFICIENT)
+    high = np.full(model.n_shape + model.n_expr, MAX_COEFFICIENT)
+    if model.expression_prior == "blendshape":
+        low[model.n_shape:], high[model.n_shape:] = 0.0, 1.0
+    return low, high
+
+
 def _skew(q: np.ndarray) -> np.ndarray:
     """``(P, 3) -> (P, 3, 3)``: the matrices ``[q]_x`` with ``[q]_x w = q x w``."""
     z = np.zeros(len(q))
@@ -128,6 +141,7 @@ def _model_refine(p: np.ndarray, model: MorphableModel, matrix: np.ndarray,
     k = dirs.shape[2]
     sub = p[rng.choice(len(p), MODEL_POINTS, replace=False)] if len(p) > MODEL_POINTS else p
     coef = np.zeros(k)
+    low, high = _coefficient_range(model)
     ridge = np.zeros(7 + k)
     ridge[7:] = MODEL_NOISE ** 2  # a N(0, 1) prior on each coefficient against MODEL_NOISE of misfit
     for _ in range(MODEL_ROUNDS):
@@ -146,7 +160,14 @@ def _model_refine(p: np.ndarray, model: MorphableModel, matrix: np.ndarray,
         # Point to plane: only the gap along the surface normal counts, so the points slide along the
         # surface freely and a turn converges in a few rounds, not dozens.
         a = np.einsum("pc,pcu->pu", normal, jac)
-        x = np.linalg.solve(a.T @ a + np.diag(ridge), a.T @ np.einsum("pc,pc->p", normal, base - moved))
+        # Bounded: unbounded, the coefficients can run off while the points shrink to meet them. The
+        # coefficients stay in the model's range, each round's change of scale small; the ridge rows
+        # are the prior.
+        rows = np.concatenate([a, np.diag(np.sqrt(ridge))[7:]])
+        rhs = np.concatenate([np.einsum("pc,pc->p", normal, base - moved), np.zeros(k)])
+        bounds = (np.concatenate([[-np.inf] * 3, [-MAX_SCALE_STEP], [-np.inf] * 3, low]),
+                  np.concatenate([[np.inf] * 3, [MAX_SCALE_STEP], [np.inf] * 3, high]))
+        x = lsq_linear(rows, rhs, bounds=bounds, method="bvls").x
         step = np.eye(4)
         step[:3, :3] = (1 + x[3]) * Rotation.from_rotvec(x[:3]).as_matrix()
         step[:3, 3] = centre + x[4:7] - step[:3, :3] @ centre
