@@ -32,7 +32,8 @@ truth. This is on the true faces, so it measures the transfer alone. The named
 styles are built from Gaussians around landmarks, which is the landmark field's
 prior; the random warps are mostly bumps that ride on a vertex, which is the copy's.
 
-    python benchmarks/baselines.py [--styles goblin,elf] [--area] [--inside] [--random-warps 20] [--out FILE]
+    python benchmarks/baselines.py [--model tiny|ict] [--styles goblin,elf] [--area] [--inside] [--random-warps 20]
+                                   [--out FILE]
 
 About 40 seconds in all on 2 shared CPU cores (no training; Deformation Transfer
 factorizes one sparse 2289 x 2289 system per face, about 40 ms).
@@ -50,7 +51,7 @@ from style_tables import print_mean_over_styles  # benchmarks/style_tables.py, b
 from lego.assets import dt_path, head_files, load_exemplar, load_model
 from lego.checkpoints import load_dt, load_network
 from lego.metrics import HELD_OUT_SEED, held_out_coefficients, random_warp_errors, stylization_errors
-from lego.styles import STYLES, Anchors, apply_style
+from lego.styles import STYLE_STRENGTHS, STYLES, Anchors, apply_style
 from lego.transfers import CopyTransfer, DeformationTransfer, HybridTransfer, LandmarkField, TransferNetwork
 
 
@@ -62,12 +63,14 @@ def main() -> None:
     parser.add_argument("--random-warps", type=int, default=0, metavar="N",
                         help="also compare the transfers on N random warps (true faces, about 1 s a warp)")
     parser.add_argument("--out", default=None, help="also write the table as JSON here")
+    parser.add_argument("--model", default="tiny", choices=("tiny", "ict"),
+                        help="the shipped head (ict: its D_T rows are the presets it ships, auto)")
     args = parser.parse_args()
-    model = load_model("tiny")
-    ds, _ = load_network(head_files("tiny").ds_path())
+    model = load_model(args.model)
+    ds, _ = load_network(head_files(args.model).ds_path())
     table: dict[str, dict[str, dict[str, float]]] = {}
     for style in args.styles.split(","):
-        exemplar = load_exemplar(style)
+        exemplar = load_exemplar(style, args.model)
         methods: dict[str, torch.nn.Module] = {
             "D_S (no style)": ds,
             "copy M_T - M_S": TransferNetwork(ds, CopyTransfer.of(exemplar)),
@@ -77,10 +80,10 @@ def main() -> None:
         }
         if args.area:
             methods["DT area-weighted"] = TransferNetwork(ds, DeformationTransfer.of(exemplar, model.faces, weighting="area"))
-        methods["D_T tiny preset"] = load_dt(dt_path(style, "tiny"), ds)[0]
-        methods["D_T copy preset"] = load_dt(dt_path(style, "copy"), ds)[0]
-        methods["D_T hybrid preset"] = load_dt(dt_path(style, "hybrid"), ds)[0]
-        methods["D_T auto preset"] = load_dt(dt_path(style, "auto"), ds)[0]
+        for preset in ("tiny", "copy", "hybrid", "auto"):
+            path = dt_path(style, preset, args.model)
+            if path.is_file():  # the ICT head ships the auto preset's only
+                methods[f"D_T {preset} preset"] = load_dt(path, ds)[0]
         rows = {}
         for name, net in methods.items():
             start = time.perf_counter()
@@ -129,7 +132,8 @@ def inside_error(net, model, style: str, *, by_points: bool, n_points: int = 500
 
     true = model(beta, psi)
     at = inside(true)
-    truth = at + STYLES[style].displacement(at, Anchors.of(model, true))
+    strengths = STYLE_STRENGTHS.get(model.name, {}).get(style, {})
+    truth = at + STYLES[style].displacement(at, Anchors.of(model, true), **strengths)
     z = net.encode(beta, psi)
     pred = net.deform_mesh(inside(model.v_template[None])[0], z) if by_points else inside(net.deform_template(model, z))
     style_rms = (apply_style(style, model, true) - true).square().sum(-1).mean().sqrt()

@@ -36,7 +36,7 @@ __all__ = ["DEFAULT_HEAD", "Head", "HEADS", "head_files", "dt_path", "load_model
            "load_exemplar", "DEFAULT_STYLE_PRESET", "STYLE_PRESETS", "SHIPPED_PRESETS"]
 
 #: The head the main job (demo, stylize, blend, animate, export-rig, reconstruct) runs on.
-DEFAULT_HEAD = "tiny"
+DEFAULT_HEAD = "ict"
 #: The preset of the shipped D_T files a style name loads.
 DEFAULT_STYLE_PRESET = "auto"
 #: Every preset a D_T file may be named after (``dt_STYLE_PRESET.pt``): each recipe of ``lego.recipes``.

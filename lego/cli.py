@@ -1,7 +1,10 @@
 """The ``lego`` command.
 
     lego build-data [--out DIR]     regenerate data/synthetic/ (head and exemplar pairs, to 1e-6 m)
-    lego demo --out DIR             the main job: unseen faces in three topologies, five styles, a blend, a GIF
+    lego build-data --model ict --from ict_face_model_light.npz
+                                    rebuild data/ict/ (the ICT head and its exemplar pairs)
+    lego demo --out DIR             the main job: unseen faces in three topologies, five styles, a blend, a GIF,
+                                    a rig (on the ICT head; --model tiny for the procedural one)
     lego pretrain --preset tiny     train D_S (default: data/synthetic/ds_tiny.pt)
     lego train-encoder              train the tiny image encoder (data/synthetic/tiny_encoder.pt)
     lego finetune --style NAME | --exemplar IDENTITY.obj STYLE.obj

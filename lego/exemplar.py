@@ -102,17 +102,19 @@ def _procedural_pair(model: MorphableModel, style: str, beta: Tensor, psi: Tenso
     return Exemplar(source, apply_style(style, model, source), beta, psi, style)
 
 
-def write_exemplars(model: MorphableModel, out: str | PathLike) -> list[Path]:
-    """Write ``identity.obj``, ``STYLE.obj`` and ``STYLE.npz`` for every style into ``out`` (deterministic bytes)."""
+def write_exemplars(model: MorphableModel, out: str | PathLike, *, meshes: bool = True) -> list[Path]:
+    """Write ``STYLE.npz`` for every style into ``out`` (deterministic bytes), and with ``meshes`` the pair
+    as ``identity.obj`` and ``STYLE.obj`` too (to look at, or to give ``lego finetune --exemplar``)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     faces = model.faces.numpy()
     written = []
     for style in STYLES:
         ex = make_exemplar(model, style)
-        if not written:
+        if meshes and not written:
             written.append(save_mesh(out / "identity.obj", ex.source.numpy(), faces))
-        written.append(save_mesh(out / f"{style}.obj", ex.target.numpy(), faces))
+        if meshes:
+            written.append(save_mesh(out / f"{style}.obj", ex.target.numpy(), faces))
         path = out / f"{style}.npz"
         with atomic_path(path) as tmp:
             write_npz_deterministic(tmp, {

@@ -1,7 +1,7 @@
 """The main job: a face in any topology, stylized by a D_T, in the topology you want.
 
     from lego.stylize import Stylizer
-    s = Stylizer.default()                       # shipped model, D_S, MAGE
+    s = Stylizer.default()                       # the ICT head's model, D_S, MAGE (head="tiny": the procedural one)
     out = s.stylize(mesh, "goblin")              # the template topology (the paper's output)
     out = s.stylize(mesh, "goblin", topology="input")      # the input's own vertices and faces
     out = s.stylize(mesh, "goblin", topology=loop2_mesh)   # a desired topology on the template surface

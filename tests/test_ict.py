@@ -94,8 +94,12 @@ def test_rebuilding_from_the_source_gives_the_shipped_head(tmp_path, capsys):
     shipped, rebuilt = head_files("ict").folder(), tmp_path
     with np.load(shipped / "ict_head.npz") as a, np.load(rebuilt / "ict_head.npz") as b:
         same_topology = np.array_equal(a["faces"], b["faces"])
-    if same_topology:  # the usual case: to a micrometre, like the tiny head
+    if same_topology:  # the usual case: to a micrometre, like the tiny head, and so are the exemplar pairs
         assert_same_data(rebuilt / "ict_head.npz", shipped / "ict_head.npz")
+        for style in ("goblin", "elf"):
+            assert_same_data(rebuilt / "exemplars" / f"{style}.npz", shipped / "exemplars" / f"{style}.npz")
+    assert sorted(p.name for p in (rebuilt / "exemplars").iterdir()) == sorted(
+        p.name for p in (shipped / "exemplars").iterdir())  # the pairs as npz, no OBJ
     if not same_topology:
         # Quadric decimation may collapse another edge where another CPU rounds a cost differently; then
         # the head is as good, not the same: the same size and the same loss, to a tenth.

@@ -40,7 +40,7 @@ ICT_LICENSE = "LICENSE-ICT-FaceKit"
 
 def build_ict_data(source: Path, out: Path | None = None, *, force: bool = False) -> list[Path]:
     """Write the ICT head (``ict_head.npz``), what its decimation loses (``ict_head.json``), ICT-FaceKit's
-    MIT notice and the five styles' exemplar pairs (``exemplars/``) into ``out`` (default: the ict
+    MIT notice and the five styles' exemplar pairs (``exemplars/STYLE.npz``) into ``out`` (default: the ict
     head's folder, ``data/ict``).
 
     ``source`` is the packed ``ict_face_model_light.npz``; its ``LICENSE-ICT-FaceKit`` must lie beside it.
@@ -55,8 +55,7 @@ def build_ict_data(source: Path, out: Path | None = None, *, force: bool = False
     folder = ict.folder() if out is None else Path(out)
     targets = [folder / ict.model_file, folder / "ict_head.json", folder / ICT_LICENSE]
     exemplars = folder / "exemplars"
-    names = ["identity.obj", *(f"{s}{ext}" for s in STYLES for ext in (".obj", ".npz"))]
-    for path in (*targets, *(exemplars / n for n in names)):
+    for path in (*targets, *(exemplars / f"{s}.npz" for s in STYLES)):
         check_new_output(path, force=force, what="data file")
     model = build_ict_head(source)
     folder.mkdir(parents=True, exist_ok=True)
@@ -67,7 +66,9 @@ def build_ict_data(source: Path, out: Path | None = None, *, force: bool = False
         tmp.write_text(json.dumps(report, indent=1) + "\n")
     with atomic_path(targets[2]) as tmp:
         tmp.write_text(licence.read_text())
-    return [*targets, *write_exemplars(MorphableModel.load(targets[0]), exemplars)]
+    # The pairs as npz only: their OBJ files would take 2.2 MB of the head's 20 (lego.exemplar.read_exemplar
+    # gives the meshes; save them with lego.mesh.save_mesh to look at them).
+    return [*targets, *write_exemplars(MorphableModel.load(targets[0]), exemplars, meshes=False)]
 
 
 def main(args: argparse.Namespace) -> None:

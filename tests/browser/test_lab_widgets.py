@@ -182,7 +182,7 @@ def test_studio_sliders_change_the_picture(lab, browser):
         f"the studio's 256 x 256 picture is shown at {shown['width']} x {shown['height']} px"
     _set_slider(browser, "elf", 0.8)
     second = _wait(lambda: (s := _studio_image(browser)) != first and s, 60, "the picture to follow the style slider")
-    _set_slider(browser, "jaw open", 2.5)
+    _set_slider(browser, "jawOpen", 0.9)  # notebook 06 runs on the ICT head: ARKit blend weights in [0, 1]
     _wait(lambda: (s := _studio_image(browser)) != second and s, 60, "the picture to follow the expression slider")
     assert not browser.find_elements(By.CSS_SELECTOR, '[data-mime-type="application/vnd.jupyter.error"]')
     assert (root / NOTEBOOK).read_bytes() == before, "JupyterLab saved the notebook although autosave is off"
