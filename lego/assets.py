@@ -25,6 +25,7 @@ from lego.checkpoints import load_dt, load_network
 from lego.encoders.tiny import TinyImageEncoder, load_tiny_encoder
 from lego.exemplar import Exemplar, check_style_name, read_exemplar
 from lego.mage.files import load_mage as load_mage_file
+from lego.mage.fit import DEFAULT_REFINE_LR
 from lego.mage.model import MAGE
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
@@ -57,6 +58,10 @@ class Head:
         styles: the named styles whose exemplar pairs and D_T files ship.
         rebuild: the command that regenerates a missing model file.
         ds_preset: the ``lego pretrain --preset`` its shipped D_S was trained with.
+        refine_lr: the learning rate :func:`lego.mage.refine_latent` polishes MAGE's latent with. On the
+            ICT head's D_S (z 64 + 64) the tiny head's 0.02 overshoots and the surface slides: measured on
+            held-out faces with expressions, 0.01 took a 25 % simplification from 5.8 mm (vertex RMS
+            from the true face) to 1.0 mm and the template mesh from 2.2 to 0.8 mm (a 3k cloud: 1.8 to 2.1).
     """
 
     name: str
@@ -68,6 +73,7 @@ class Head:
     styles: tuple[str, ...]
     rebuild: str
     ds_preset: str = "tiny"
+    refine_lr: float = DEFAULT_REFINE_LR
 
     @property
     def model_path(self) -> Path:
@@ -101,7 +107,8 @@ HEADS: dict[str, Head] = {
     # The ICT Face Model Light (lego.heads.ict): real faces. It renders like the tiny head (the same
     # cameras and shading), so it shares the tiny head's image encoder.
     "ict": Head("ict", lambda: data_root() / "ict", "ict_head.npz", "ds.pt", "mage.pt", None, tuple(STYLES),
-                "lego build-data --model ict --from PATH/TO/ict_face_model_light.npz", ds_preset="face"),
+                "lego build-data --model ict --from PATH/TO/ict_face_model_light.npz", ds_preset="face",
+                refine_lr=0.01),
 }
 
 

@@ -43,12 +43,13 @@ from lego.assets import (
     DEFAULT_STYLE_PRESET,
     SHIPPED_PRESETS,
     STYLE_PRESETS,
+    head_files,
     load_ds,
     load_mage,
     load_model,
     load_style,
 )
-from lego.mage.fit import DEFAULT_REFINE_STEPS, refine_latent
+from lego.mage.fit import DEFAULT_REFINE_LR, DEFAULT_REFINE_STEPS, refine_latent
 from lego.mage.model import MAGE
 from lego.mesh import Mesh, load_mesh
 from lego.morphable import MorphableModel, check_coefficients
@@ -150,6 +151,7 @@ class Stylizer:
         refine_steps: steps of :func:`lego.mage.refine_latent` after MAGE (0: MAGE
             alone; ``benchmarks/mage_quality.py`` measures what they buy).
         head: the shipped head (``lego.assets.HEADS``) whose style files a name loads.
+        refine_lr: the refinement's learning rate (``lego.assets.Head.refine_lr`` for a shipped head).
 
     Raises:
         ValueError: a negative ``refine_steps`` or an unknown ``preset``.
@@ -157,7 +159,7 @@ class Stylizer:
 
     def __init__(self, model: MorphableModel, ds: SurfaceDeformationNetwork, mage: MAGE,
                  preset: str = DEFAULT_STYLE_PRESET, refine_steps: int = DEFAULT_REFINE_STEPS,
-                 head: str = "tiny") -> None:
+                 head: str = "tiny", refine_lr: float = DEFAULT_REFINE_LR) -> None:
         if refine_steps < 0:
             raise ValueError(f"refine_steps must be >= 0, got {refine_steps}")
         if preset not in STYLE_PRESETS:
@@ -165,7 +167,7 @@ class Stylizer:
             raise ValueError(f"unknown preset {preset!r}: choose from {', '.join(sorted(STYLE_PRESETS))} "
                              f"(the shipped styles come as {', '.join(SHIPPED_PRESETS)})")
         self.model, self.ds, self.mage, self.preset, self.head = model, ds, mage, preset, head
-        self.refine_steps = refine_steps
+        self.refine_steps, self.refine_lr = refine_steps, refine_lr
         self._styles: dict[str, SurfaceDeformationNetwork] = {}
 
     @classmethod
@@ -176,7 +178,7 @@ class Stylizer:
         model = load_model(head)  # first: a missing data folder is reported with how to rebuild it
         ds = load_ds(head)
         return cls(model, ds.eval(), load_mage(head, ds=ds), preset=preset or DEFAULT_STYLE_PRESET,
-                   refine_steps=refine_steps, head=head)
+                   refine_steps=refine_steps, head=head, refine_lr=head_files(head).refine_lr)
 
     def style(self, name_or_path: str | PathLike | SurfaceDeformationNetwork) -> SurfaceDeformationNetwork:
         """A D_T: a shipped style's name, a D_T file (checked against this D_S), or a network as is."""
@@ -210,7 +212,7 @@ class Stylizer:
         with torch.no_grad():
             z = self.mage.encode(verts, faces)
         if self.refine_steps:
-            z = refine_latent(self.ds, self.model, z, verts, steps=self.refine_steps)
+            z = refine_latent(self.ds, self.model, z, verts, steps=self.refine_steps, lr=self.refine_lr)
         return z if expression is None else self.with_expression(z, expression)
 
     def stylize(self, face: Mesh | str | PathLike, style: Any, *, topology: str | Mesh = "template",

@@ -121,6 +121,21 @@ def test_the_demo_runs_on_the_ict_head(tmp_path):
     assert "rig/rig.glb" in summary["files"] and all((out / name).is_file() for name in summary["files"])
     fractions = [[s["fraction"] for s in f["styles"].values()] for f in summary["faces"]]
     assert [len(f) for f in fractions] == [5, 5, 5]
-    # Measured: the template mesh leaves 0.26-0.43 of each style, the simplified mesh and the cloud more (the
-    # refined latent slides along the surface on a cloud: notebook 06); the mean 0.54.
-    assert max(fractions[0]) < 0.6 and np.mean(fractions) < 0.75
+    # Measured: 0.13-0.22 of each style left from the template mesh, 0.16-0.26 from the simplification,
+    # 0.23-0.38 from the cloud; the mean 0.23 (0.54 at the tiny head's refinement rate).
+    assert max(fractions[0]) < 0.35 and max(max(f) for f in fractions) < 0.6 and np.mean(fractions) < 0.35
+
+
+def test_the_refined_latent_holds_the_vertices_of_a_simplified_real_face(ict_stylizer, real_face):
+    from lego.mage.quality import evaluation_inputs
+    from lego.mesh import Mesh
+
+    verts, faces = real_face
+    model = ict_stylizer.model
+    simplified = evaluation_inputs(model, kinds=("simplified",))["simplified"]
+    face = Mesh(simplified.verts_on(faces, verts), simplified.faces)
+    fit = ict_stylizer.reconstruct(face).verts
+    # Vertex to vertex, not only onto the surface: at the tiny head's learning rate (0.02) the fit slid to
+    # 5.8 mm on such a face; at the ICT head's own (0.01), about 1 mm.
+    assert ict_stylizer.refine_lr == 0.01
+    assert np.sqrt(((fit - verts) ** 2).sum(1).mean()) < 2.5e-3

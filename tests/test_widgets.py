@@ -78,10 +78,17 @@ def test_studio_rejects_bad_settings():
         session.update([1.0], topology="loop2")
 
 
+def _tiny_stylizer():
+    """The tiny head's stylizer: the studio's default is the main job's head, ICT."""
+    from lego.stylize import Stylizer
+
+    return Stylizer.default(head="tiny")
+
+
 def test_style_studio_panel_builds_updates_and_exports(tmp_path):
     from lego.widgets import style_studio
 
-    panel = style_studio(styles=("goblin", "elf"), n_expr=2, size=64)
+    panel = style_studio(_tiny_stylizer(), styles=("goblin", "elf"), n_expr=2, size=64)
     controls, picture = panel.children
     image, mixture = picture.children
     assert (image.layout.width, image.layout.height) == ("64px", "64px")  # shown as rendered, never stretched
@@ -102,7 +109,7 @@ def test_style_studio_panel_builds_updates_and_exports(tmp_path):
 
     assert load_mesh(tmp_path / "mine.obj").verts.shape == (2289, 3)
     # By default every expression of the model has its slider (the tiny head's twelve).
-    every = style_studio(styles=("goblin",), size=64).children[0]
+    every = style_studio(_tiny_stylizer(), styles=("goblin",), size=64).children[0]
     expressions = panel.session.stylizer.model.component_names["expression"]
     assert sum(getattr(c, "description", "") in expressions for c in every.children) == len(expressions) == 12
 

@@ -50,7 +50,7 @@ from lego.morphable import MorphableModel
 from lego.remesh import OneRingClosestPoint
 from lego.utils import frozen
 
-__all__ = ["refine_latent", "MAX_FIT_POINTS", "DEFAULT_REFINE_STEPS"]
+__all__ = ["refine_latent", "MAX_FIT_POINTS", "DEFAULT_REFINE_STEPS", "DEFAULT_REFINE_LR"]
 
 #: At most this many input points take part (a random, seeded subset of larger inputs).
 MAX_FIT_POINTS = 6000
@@ -58,10 +58,13 @@ MAX_FIT_POINTS = 6000
 #: neutral faces: 100 steps left 0.22 / 0.33 / 0.56 mm (template / simplified / crop), 150 steps
 #: 0.20 / 0.31 / 0.37 mm, 250 steps 0.19 / 0.31 / 0.31 mm for two thirds more time.
 DEFAULT_REFINE_STEPS = 150
+#: Adam's learning rate of a refinement, in z's units: the tiny head's D_S. A D_S of wider codes
+#: takes smaller steps (``lego.assets.Head.refine_lr``: the ICT head's 0.01, measured below).
+DEFAULT_REFINE_LR = 0.02
 
 
 def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any, *,
-                  steps: int = DEFAULT_REFINE_STEPS, lr: float = 0.02, match_every: int = 2,
+                  steps: int = DEFAULT_REFINE_STEPS, lr: float = DEFAULT_REFINE_LR, match_every: int = 2,
                   coverage: float = 0.004, prior: float = 0.0, z_std: Tensor | None = None,
                   seed: int = 0) -> Tensor:
     """Polish a latent so that ``D_S(template; z)`` passes through ``points``.
