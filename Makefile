@@ -96,7 +96,7 @@ data: $(STAMP)
 
 # Rebuild every shipped file of the ICT head from the packed model (ICT_SOURCE; ICT-FaceKit, MIT):
 # the head and exemplar pairs, D_S (the `face` preset), MAGE and each style's D_T (the auto recipe
-# at CPU size). About 1 h 40 min on 2 cores; it replaces the shipped files (--force).
+# at CPU size, and the tiny preset's). About 2 h on 2 cores; it replaces the shipped files (--force).
 ICT_SOURCE ?= ../shared/ict/ict_face_model_light.npz
 ICT_STYLES ?= cartoon goblin ogre alien elf
 ict-data: $(STAMP)
@@ -105,6 +105,7 @@ ict-data: $(STAMP)
 	$(BIN)/lego train-mage --model ict --force
 	for s in $(ICT_STYLES); do \
 	  $(BIN)/lego finetune --model ict --style $$s --preset auto --steps 1500 --pool 300 --force || exit 1; \
+	  $(BIN)/lego finetune --model ict --style $$s --preset tiny --force || exit 1; \
 	done
 
 clean:

@@ -43,6 +43,9 @@ def test_the_main_job_runs_on_the_ict_head_by_default():
     entry = head_files("ict")
     for path in (entry.model_path, entry.ds_path(), entry.mage_path, *(entry.dt_path(s, "auto") for s in STYLES)):
         assert path.is_file(), path
+    for style in STYLES:  # LeGO's own losses at CPU size ship too (lego finetune --model ict --preset tiny)
+        assert entry.dt_path(style, "tiny").is_file(), style
+    assert Stylizer.default(head="ict", preset="tiny").style("goblin").cfg == load_ds("ict").cfg
     total = sum(p.stat().st_size for p in entry.folder().rglob("*") if p.is_file())
     assert total < 20e6, f"data/ict/ holds {total / 1e6:.1f} MB"  # the repository stays small
 
