@@ -44,6 +44,21 @@ from lego.utils import TrainingInterrupted, apply_thread_setting
 __all__ = ["build_parser", "main"]
 
 
+def _add_mesh_job_options(p: argparse.ArgumentParser, model_option: dict) -> None:
+    """The options stylize, blend and reconstruct share (lego.commands.stylize.read_job reads them)."""
+    p.add_argument("--out", type=Path, required=True, help="output mesh (.obj, .ply or .glb)")
+    p.add_argument("--topology", default="template",
+                   help="template (default), input (the face's own vertices), or a mesh file on the template")
+    p.add_argument("--expression", default=None, help="psi coefficients, comma-separated, replacing the face's")
+    p.add_argument("--align", action="store_true",
+                   help="first align the face to the template (another frame or unit); the output comes back "
+                        "in the input's own frame and units")
+    p.add_argument("--refine-steps", type=int, default=None,
+                   help="steps fitting MAGE's latent to the face itself (default: lego.mage.DEFAULT_REFINE_STEPS; "
+                        "0: MAGE alone, faster and about 5x less accurate)")
+    p.add_argument("--model", **model_option)
+
+
 def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -> None:
     """The commands of the main job: stylize, blend, animate, export-rig."""
     model_option = dict(choices=sorted(HEADS), default=DEFAULT_HEAD,
@@ -62,33 +77,14 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
         else:
             p.add_argument("--styles", required=True, help="styles or D_T files, comma-separated: goblin,elf")
             p.add_argument("--weights", default=None, help="one weight per style, summing to 1 (default: equal)")
-        p.add_argument("--out", type=Path, required=True, help="output mesh (.obj, .ply or .glb)")
-        p.add_argument("--topology", default="template",
-                       help="template (default), input (the face's own vertices), or a mesh file on the template")
-        p.add_argument("--expression", default=None, help="psi coefficients, comma-separated, replacing the face's")
-        p.add_argument("--align", action="store_true",
-                       help="first align the face to the template (another frame or unit); the output comes back "
-                            "in the input's own frame and units")
-        p.add_argument("--refine-steps", type=int, default=None,
-                       help="steps fitting MAGE's latent to the face itself (default: lego.mage.DEFAULT_REFINE_STEPS; "
-                            "0: MAGE alone, faster and about 5x less accurate)")
-        p.add_argument("--model", **model_option)
+        _add_mesh_job_options(p, model_option)
         p.add_argument("--preset", **preset_option)
         p.add_argument("--force", action="store_true", help=force_help)
         p.set_defaults(command_module="stylize")
     p = sub.add_parser("reconstruct", help="the 3DMM fit of a face in any topology (D_S of its latent), in the "
                        "template's topology")
     p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
-    p.add_argument("--out", type=Path, required=True, help="output mesh (.obj, .ply or .glb)")
-    p.add_argument("--topology", default="template",
-                   help="template (default), input (the face's own vertices), or a mesh file on the template")
-    p.add_argument("--expression", default=None, help="psi coefficients, comma-separated, replacing the face's")
-    p.add_argument("--align", action="store_true",
-                   help="first align the face to the template (another frame or unit); the output comes back "
-                        "in the input's own frame and units")
-    p.add_argument("--refine-steps", type=int, default=None,
-                   help="steps fitting MAGE's latent to the face itself (default: lego.mage.DEFAULT_REFINE_STEPS)")
-    p.add_argument("--model", **model_option)
+    _add_mesh_job_options(p, model_option)
     p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(command_module="reconstruct")
     p = sub.add_parser("animate", help="a stylized face driven by an expression clip, as a GIF or MP4")
