@@ -6,6 +6,15 @@ image encoder, exemplar pairs and D_T per style live, and how they load.
     ds = load_ds("tiny")                          # its pretrained D_S
     dt = load_style("goblin", ds)                 # a shipped style's D_T, checked against that D_S
 
+A head of one's own (a licensed FLAME, say) works the same way: give the model file instead of a
+name (``load_ds("my/generic_model.pkl")``, ``lego stylize --model my/generic_model.pkl``) and its
+networks are read from beside it, in the shipped heads' layout (:func:`user_head`)::
+
+    my/generic_model.pkl            the model (a FLAME pickle, or a lego .npz)
+    my/ds.pt                        lego pretrain --model my/generic_model.pkl --preset paper
+    my/mage.pt                      lego train-mage --model my/generic_model.pkl
+    my/styles/dt_STYLE_PRESET.pt    lego finetune --model my/generic_model.pkl --exemplar A.obj B.obj
+
 This is the one module that knows file names under ``data/``: inference code
 (:mod:`lego.stylize`) loads through it and never imports a trainer, and a second
 head is one more :data:`HEADS` entry. It sits above the methods (it loads their
@@ -25,7 +34,7 @@ from lego.checkpoints import load_dt, load_network
 from lego.encoders.tiny import TinyImageEncoder, load_tiny_encoder
 from lego.exemplar import Exemplar, check_style_name, read_exemplar
 from lego.mage.files import load_mage as load_mage_file
-from lego.mage.fit import DEFAULT_REFINE_LR
+from lego.mage.fit import DEFAULT_REFINE_LR, DEFAULT_REFINE_STEPS, MAX_FIT_POINTS
 from lego.mage.model import MAGE
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
@@ -33,11 +42,13 @@ from lego.recipes import RECIPES, SHIPPED_RECIPES
 from lego.styles import STYLES
 from lego.utils import data_dir, data_root
 
-__all__ = ["DEFAULT_HEAD", "Head", "HEADS", "head_files", "dt_path", "load_model", "load_ds", "load_style", "load_encoder", "load_mage",
+__all__ = ["DEFAULT_HEAD", "Head", "HEADS", "head_files", "user_head", "MODEL_SUFFIXES", "dt_path", "load_model", "load_ds", "load_style", "load_encoder", "load_mage",
            "load_exemplar", "DEFAULT_STYLE_PRESET", "STYLE_PRESETS", "SHIPPED_PRESETS"]
 
 #: The head the main job (demo, stylize, blend, animate, export-rig, reconstruct) runs on.
 DEFAULT_HEAD = "ict"
+#: The files a head of one's own may be given as: a FLAME pickle or a lego model (``MorphableModel.save``).
+MODEL_SUFFIXES = (".pkl", ".npz")
 #: The preset of the shipped D_T files a style name loads.
 DEFAULT_STYLE_PRESET = "auto"
 #: Every preset a D_T file may be named after (``dt_STYLE_PRESET.pt``): each recipe of ``lego.recipes``.
@@ -62,6 +73,12 @@ class Head:
             ICT head's D_S (z 64 + 64) the tiny head's 0.02 overshoots and the surface slides: measured on
             held-out faces with expressions, 0.01 took a 25 % simplification from 5.8 mm (vertex RMS
             from the true face) to 1.0 mm and the template mesh from 2.2 to 0.8 mm (a 3k cloud: 1.8 to 2.1).
+        refine_steps, refine_points: the refinement's Adam steps, and at most how many of the face's points
+            take part. The ICT head's 75 and 4,000 (against 150 and 6,000) keep ``lego stylize`` of a
+            10k-vertex face near 3 s: measured on 4 held-out faces with expressions, the face region's
+            surface error went from 0.596 / 0.686 / 0.580 mm (a 2k decimation / a 4k noisy cloud / a 10k
+            remesh) to 0.615 / 0.681 / 0.597 mm, and the refinement of the 10k mesh from 6.3 to 2.4 s;
+            50 steps gave 0.659 / 0.694 / 0.672 mm, and larger learning rates at fewer steps were worse.
     """
 
     name: str
@@ -74,6 +91,8 @@ class Head:
     rebuild: str
     ds_preset: str = "tiny"
     refine_lr: float = DEFAULT_REFINE_LR
+    refine_steps: int = DEFAULT_REFINE_STEPS
+    refine_points: int = MAX_FIT_POINTS
 
     @property
     def model_path(self) -> Path:
@@ -108,15 +127,43 @@ HEADS: dict[str, Head] = {
     # cameras and shading), so it shares the tiny head's image encoder.
     "ict": Head("ict", lambda: data_root() / "ict", "ict_head.npz", "ds.pt", "mage.pt", None, tuple(STYLES),
                 "lego build-data --model ict --from PATH/TO/ict_face_model_light.npz", ds_preset="face",
-                refine_lr=0.01),
+                refine_lr=0.01, refine_steps=75, refine_points=4000),
 }
 
 
-def head_files(name: str = "tiny") -> Head:
-    """The registry entry of a shipped head; a clear error naming the heads for any other name."""
-    if name not in HEADS:
-        raise ValueError(f"unknown head {name!r}: the shipped heads are {', '.join(sorted(HEADS))}")
-    return HEADS[name]
+def head_files(name: str | PathLike = "tiny") -> Head:
+    """The registry entry of a shipped head, or for a model file (``.pkl``, ``.npz``) the head of one's own
+    it stands for (:func:`user_head`); a clear error naming the choices for anything else."""
+    key = str(name)
+    if key in HEADS:
+        return HEADS[key]
+    if Path(key).suffix in MODEL_SUFFIXES:
+        return user_head(key)
+    raise ValueError(f"unknown head {key!r}: the shipped heads are {', '.join(sorted(HEADS))}, or give a model file "
+                     "(a FLAME generic_model.pkl or a lego .npz) with its ds.pt and mage.pt beside it")
+
+
+def user_head(model_file: str | PathLike) -> Head:
+    """A head of one's own: the model file, and its networks beside it in the shipped layout (``ds.pt``,
+    ``mage.pt``, ``styles/dt_STYLE_PRESET.pt``; the module docstring shows which command writes each).
+
+    Its name is the path as given; its styles are the names of the D_T files in ``styles/``; it renders
+    like the tiny head and shares its image encoder; its refinement runs at
+    :data:`~lego.mage.fit.DEFAULT_REFINE_LR`. The files are looked for when they are loaded, so a missing
+    one is reported with the command that makes it.
+
+    Raises:
+        ValueError: not a ``.pkl`` or ``.npz`` file name.
+    """
+    path = Path(model_file)
+    if path.suffix not in MODEL_SUFFIXES:
+        raise ValueError(f"a head of one's own is given as its model file ({' or '.join(MODEL_SUFFIXES)}), "
+                         f"got {str(model_file)!r}")
+    folder = path.parent
+    # Its styles are the D_T files lego finetune wrote there (dt_STYLE_PRESET.pt; a style's name may hold "_").
+    styles = tuple(sorted({f.stem[3:].rsplit("_", 1)[0] for f in (folder / "styles").glob("dt_*_*.pt")}))
+    return Head(str(model_file), lambda: folder, path.name, "ds.pt", "mage.pt", None, styles,
+                f"lego pretrain --model {model_file}", ds_preset="paper")
 
 
 def dt_path(style: str, preset: str, head_name: str = "tiny") -> Path:
@@ -142,7 +189,7 @@ def load_model(spec: str | PathLike = "tiny", *, n_shape: int = 300, n_expr: int
     path = Path(spec)
     if not path.is_file():
         raise FileNotFoundError(f"--model {spec}: no such file (use {' or '.join(sorted(HEADS))}, "
-                                "or a FLAME generic_model.pkl)")
+                                "or a model file: a FLAME generic_model.pkl or a lego .npz)")
     if path.suffix == ".npz":
         return MorphableModel.load(path)
     if path.suffix != ".pkl":
@@ -151,7 +198,7 @@ def load_model(spec: str | PathLike = "tiny", *, n_shape: int = 300, n_expr: int
 
 
 def load_ds(head_name: str = "tiny") -> SurfaceDeformationNetwork:
-    """A shipped head's pretrained D_S.
+    """A head's pretrained D_S: a shipped head's, or ``ds.pt`` beside a model file of one's own (:func:`user_head`).
 
     Raises:
         FileNotFoundError: the file is missing (says how to restore or retrain it).
@@ -159,14 +206,16 @@ def load_ds(head_name: str = "tiny") -> SurfaceDeformationNetwork:
     entry = head_files(head_name)
     path = entry.ds_path()
     if not path.is_file():
-        raise FileNotFoundError(f"the {head_name} head's D_S is missing ({path}); restore it from git or train it "
+        restore = "restore it from git or " if str(head_name) in HEADS else ""
+        raise FileNotFoundError(f"the {head_name} head's D_S is missing ({path}); {restore}train it "
                                 f"with `lego pretrain --model {head_name} --preset {entry.ds_preset} --out {path}`")
     return load_network(path)[0]
 
 
 def load_style(style: str | PathLike, ds: SurfaceDeformationNetwork, *, preset: str = DEFAULT_STYLE_PRESET,
                head_name: str = "tiny") -> SurfaceDeformationNetwork:
-    """A D_T in eval mode: a shipped style's name (its ``preset`` file) or a D_T file, checked against ``ds``.
+    """A D_T in eval mode: a style's name (its ``preset`` file in the head's ``styles/``) or a D_T file, checked
+    against ``ds``.
 
     Raises:
         ValueError: neither a shipped style nor a ``.pt`` file, or a D_T of another D_S.
@@ -178,7 +227,8 @@ def load_style(style: str | PathLike, ds: SurfaceDeformationNetwork, *, preset: 
     elif Path(key).suffix == ".pt":
         path = Path(key)
     else:
-        raise ValueError(f"unknown style {key!r}: give one of {', '.join(entry.styles)} or a D_T file (.pt)")
+        named = f"one of {', '.join(entry.styles)}" if entry.styles else f"a style in {entry.folder() / 'styles'}"
+        raise ValueError(f"unknown style {key!r}: give {named} or a D_T file (.pt)")
     if not path.is_file():
         raise FileNotFoundError(f"no D_T at {path}; make it with `lego finetune`")
     return load_dt(path, ds)[0].eval()
@@ -191,8 +241,12 @@ def load_encoder(head_name: str = "tiny", *, device: str | torch.device | None =
 
 def load_mage(head_name: str = "tiny", *, ds: SurfaceDeformationNetwork | None = None,
               device: str | torch.device | None = None) -> MAGE:
-    """A shipped head's MAGE, checked against ``ds`` (default: the head's shipped D_S, by its stored id)."""
+    """A head's MAGE (shipped, or ``mage.pt`` beside a model file of one's own), checked against ``ds`` (default: the head's shipped D_S, by its stored id)."""
     entry = head_files(head_name)
+    if not entry.mage_path.is_file():
+        restore = "restore it from git or " if str(head_name) in HEADS else ""
+        raise FileNotFoundError(f"the {head_name} head's MAGE is missing ({entry.mage_path}); {restore}"
+                                f"train it with `lego train-mage --model {head_name}` (a few CPU minutes)")
     return load_mage_file(entry.mage_path, ds=ds, ds_file=entry.ds_path() if ds is None else None, device=device)
 
 

@@ -36,7 +36,7 @@ import importlib
 import sys
 from pathlib import Path
 
-from lego.assets import DEFAULT_HEAD, HEADS, SHIPPED_PRESETS
+from lego.assets import DEFAULT_HEAD, HEADS, SHIPPED_PRESETS, STYLE_PRESETS
 from lego.finetune import TRAINABLE
 from lego.recipes import RECIPES
 from lego.utils import TrainingInterrupted, apply_thread_setting
@@ -54,19 +54,21 @@ def _add_mesh_job_options(p: argparse.ArgumentParser, model_option: dict) -> Non
                    help="first align the face to the template (another frame or unit); the output comes back "
                         "in the input's own frame and units")
     p.add_argument("--refine-steps", type=int, default=None,
-                   help="steps fitting MAGE's latent to the face itself (default: lego.mage.DEFAULT_REFINE_STEPS; "
+                   help="steps fitting MAGE's latent to the face itself (default: the head's, lego.assets.Head.refine_steps; "
                         "0: MAGE alone, faster and about 5x less accurate)")
     p.add_argument("--model", **model_option)
 
 
 def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -> None:
     """The commands of the main job: stylize, blend, animate, export-rig."""
-    model_option = dict(choices=sorted(HEADS), default=DEFAULT_HEAD,
-                        help=f"the shipped head to run on (default {DEFAULT_HEAD}): ict, the ICT Face Model Light "
-                             "(real faces); tiny, the procedural head")
-    preset_option = dict(choices=SHIPPED_PRESETS, default=None,
-                         help="which shipped D_T a style name loads (default auto): "
-                              + "; ".join(f"{r.name}: {r.summary}" for r in RECIPES.values() if r.shipped))
+    model_option = dict(default=DEFAULT_HEAD, metavar="HEAD",
+                        help=f"the head to run on (default {DEFAULT_HEAD}): ict, the ICT Face Model Light (real "
+                             "faces); tiny, the procedural head; or a model file of your own (a FLAME .pkl or a lego "
+                             ".npz) with the ds.pt and mage.pt the training commands wrote beside it")
+    preset_option = dict(choices=STYLE_PRESETS, default=None,
+                         help="which D_T a style name loads, styles/dt_STYLE_PRESET.pt (default auto; the shipped "
+                              f"heads ship {', '.join(SHIPPED_PRESETS)}): "
+                              + "; ".join(f"{r.name}: {r.summary}" for r in RECIPES.values()))
     for name in ("stylize", "blend"):
         p = sub.add_parser(name, help="stylize a face in any topology (OBJ/PLY/GLB, mesh or point cloud)"
                            if name == "stylize" else "stylize a face with a blend of styles")
@@ -133,7 +135,7 @@ def _add_training_parsers(sub: argparse._SubParsersAction, force_help: str, mode
     p.add_argument("--steps", type=int, default=None, help="override the preset's number of steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None,
-                   help="checkpoint path (default data/synthetic/ds_PRESET.pt; ./ds_PRESET_MODEL.pt for --model FILE)")
+                   help="checkpoint path (default data/synthetic/ds_PRESET.pt; for a model file of your own, ds.pt beside it)")
     p.add_argument("--resume", action="store_true", help="continue from --out if it exists")
     p.add_argument("--force", action="store_true", help=force_help)
     p.add_argument("--eval-faces", type=int, default=32, metavar="N",
@@ -148,13 +150,15 @@ def _add_training_parsers(sub: argparse._SubParsersAction, force_help: str, mode
     p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(command_module="train_encoder")
     p = sub.add_parser("train-mage", help="train MAGE, the encoder from a face in any topology to D_S's latent")
-    p.add_argument("--model", choices=sorted(HEADS), default="tiny", help="the shipped head whose D_S MAGE encodes for")
+    p.add_argument("--model", default="tiny", metavar="HEAD",
+                   help="the head whose D_S MAGE encodes for: tiny (default), ict, or a model file of your own "
+                        "(its D_S ds.pt beside it; MAGE is written there as mage.pt)")
     p.add_argument("--steps", type=int, default=None, help="override the tiny preset's number of steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None, help="weights path (default data/synthetic/mage_tiny.pt)")
     p.add_argument("--warm-start", type=int, default=None, metavar="N",
                    help="faces for the ridge warm start of the projection head (default: the preset's 512)")
-    p.add_argument("--ds", type=Path, default=None, help="the D_S checkpoint (default data/synthetic/ds_tiny.pt)")
+    p.add_argument("--ds", type=Path, default=None, help="the D_S checkpoint (default: the head's own, ds.pt beside a model file of your own)")
     p.add_argument("--allow-unfinished", action="store_true", help=unfinished_help)
     p.add_argument("--force", action="store_true", help=force_help)
     p.set_defaults(command_module="train_mage")
@@ -188,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_training_parsers(sub, force_help, model_help, unfinished_help)
     _add_application_parsers(sub, force_help)
     p = sub.add_parser("finetune", help="one-shot fine-tuning of D_S into a style (D_T)")
-    p.add_argument("--model", default="tiny", help=model_help + "; with a FLAME model give --ds and --exemplar")
+    p.add_argument("--model", default="tiny", help=model_help + "; with a model file of your own give --exemplar (the D_S is read from ds.pt beside it, the D_T written to styles/ there)")
     p.add_argument("--style", default=None, help="a procedural style: cartoon, goblin, ogre, alien, elf")
     p.add_argument("--exemplar", nargs=2, type=Path, default=None, metavar=("IDENTITY.obj", "STYLE.obj"),
                    help="your own pair, both in template topology")
@@ -211,7 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None,
                    help="D_T path (default data/synthetic/styles/dt_STYLE_PRESET.pt, or ./dt_LABEL_PRESET.pt for --exemplar)")
     p.add_argument("--force", action="store_true", help=force_help)
-    p.add_argument("--ds", type=Path, default=None, help="the D_S checkpoint (default data/synthetic/ds_tiny.pt)")
+    p.add_argument("--ds", type=Path, default=None, help="the D_S checkpoint (default: the head's own, ds.pt beside a model file of your own)")
     p.add_argument("--allow-unfinished", action="store_true", help=unfinished_help)
     p.add_argument("--clip-model", default=None, help="use a real CLIP image tower of this open_clip architecture")
     p.add_argument("--clip-weights", type=Path, default=None, help="local CLIP checkpoint file (never downloaded)")

@@ -49,7 +49,7 @@ from lego.assets import (
     load_model,
     load_style,
 )
-from lego.mage.fit import DEFAULT_REFINE_LR, DEFAULT_REFINE_STEPS, refine_latent
+from lego.mage.fit import DEFAULT_REFINE_LR, DEFAULT_REFINE_STEPS, MAX_FIT_POINTS, refine_latent
 from lego.mage.model import MAGE
 from lego.mesh import Mesh, load_mesh
 from lego.morphable import MorphableModel, check_coefficients
@@ -152,6 +152,8 @@ class Stylizer:
             alone; ``benchmarks/mage_quality.py`` measures what they buy).
         head: the shipped head (``lego.assets.HEADS``) whose style files a name loads.
         refine_lr: the refinement's learning rate (``lego.assets.Head.refine_lr`` for a shipped head).
+        refine_points: at most this many of the face's points take part in the refinement
+            (``lego.assets.Head.refine_points``).
 
     Raises:
         ValueError: a negative ``refine_steps`` or an unknown ``preset``.
@@ -159,7 +161,8 @@ class Stylizer:
 
     def __init__(self, model: MorphableModel, ds: SurfaceDeformationNetwork, mage: MAGE,
                  preset: str = DEFAULT_STYLE_PRESET, refine_steps: int = DEFAULT_REFINE_STEPS,
-                 head: str = "tiny", refine_lr: float = DEFAULT_REFINE_LR) -> None:
+                 head: str = "tiny", refine_lr: float = DEFAULT_REFINE_LR,
+                 refine_points: int = MAX_FIT_POINTS) -> None:
         if refine_steps < 0:
             raise ValueError(f"refine_steps must be >= 0, got {refine_steps}")
         if preset not in STYLE_PRESETS:
@@ -167,18 +170,22 @@ class Stylizer:
             raise ValueError(f"unknown preset {preset!r}: choose from {', '.join(sorted(STYLE_PRESETS))} "
                              f"(the shipped styles come as {', '.join(SHIPPED_PRESETS)})")
         self.model, self.ds, self.mage, self.preset, self.head = model, ds, mage, preset, head
-        self.refine_steps, self.refine_lr = refine_steps, refine_lr
+        self.refine_steps, self.refine_lr, self.refine_points = refine_steps, refine_lr, refine_points
         self._styles: dict[str, SurfaceDeformationNetwork] = {}
 
     @classmethod
-    def default(cls, refine_steps: int = DEFAULT_REFINE_STEPS, preset: str | None = None,
+    def default(cls, refine_steps: int | None = None, preset: str | None = None,
                 head: str = DEFAULT_HEAD) -> Stylizer:
-        """A shipped head's model, D_S and MAGE (``lego.assets``); style names load ``preset``'s D_T
-        (None: ``DEFAULT_STYLE_PRESET``)."""
+        """A head's model, D_S and MAGE (``lego.assets``: a shipped head's name or a model file of one's
+        own); style names load ``preset``'s D_T (None: ``DEFAULT_STYLE_PRESET``); the refinement runs
+        ``refine_steps`` (None: the head's ``Head.refine_steps``) at the head's ``Head.refine_lr`` on at most
+        ``Head.refine_points`` of the face's points."""
         model = load_model(head)  # first: a missing data folder is reported with how to rebuild it
         ds = load_ds(head)
+        entry = head_files(head)
         return cls(model, ds.eval(), load_mage(head, ds=ds), preset=preset or DEFAULT_STYLE_PRESET,
-                   refine_steps=refine_steps, head=head, refine_lr=head_files(head).refine_lr)
+                   refine_steps=entry.refine_steps if refine_steps is None else refine_steps, head=head,
+                   refine_lr=entry.refine_lr, refine_points=entry.refine_points)
 
     def style(self, name_or_path: str | PathLike | SurfaceDeformationNetwork) -> SurfaceDeformationNetwork:
         """A D_T: a shipped style's name, a D_T file (checked against this D_S), or a network as is."""
@@ -212,7 +219,8 @@ class Stylizer:
         with torch.no_grad():
             z = self.mage.encode(verts, faces)
         if self.refine_steps:
-            z = refine_latent(self.ds, self.model, z, verts, steps=self.refine_steps, lr=self.refine_lr)
+            z = refine_latent(self.ds, self.model, z, verts, steps=self.refine_steps, lr=self.refine_lr,
+                              max_points=self.refine_points)
         return z if expression is None else self.with_expression(z, expression)
 
     def stylize(self, face: Mesh | str | PathLike, style: Any, *, topology: str | Mesh = "template",
@@ -289,7 +297,11 @@ def _drop_unreferenced(verts: Any, faces: Any) -> tuple[Any, Any]:
 
 
 def locate_points(surface: np.ndarray, faces: np.ndarray, points: Any) -> tuple[np.ndarray, np.ndarray]:
-    """``(face_id (P,), bary (P, 3))``: where each point's closest point lies on a template-topology surface."""
+    """``(face_id (P,), bary (P, 3))``: where each point's closest point lies on a template-topology surface.
+
+    The exact search (:func:`~lego.remesh.closest_point`): the one-ring shortcut that
+    :func:`~lego.mage.refine_latent` matches with is ten times faster here but put a 10k-vertex face's
+    goblin up to 4.5 mm off (0.13 mm RMS), where a vertex's nearest template vertex lies on another part."""
     _, fid, bary, _ = closest_point(surface, faces, np.asarray(points, dtype=np.float64))
     return fid, bary
 

@@ -10,6 +10,7 @@ smooth random blend shapes. It goes through `lego pretrain --model` and
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,7 @@ from test_flame_pickle import N_DIRS, N_JOINTS, N_VERTS, ROOT_U32, _with_chumpy,
 
 from lego.assets import load_model
 from lego.cli import main
-from lego.mesh import save_mesh
+from lego.mesh import load_mesh, save_mesh
 from lego.morphable import REQUIRED_REGIONS, MorphableModel, flame_regions
 from lego.remesh import crop, loop_subdivide
 
@@ -74,41 +75,64 @@ def test_flame_regions_give_every_stage_what_it_needs(flame_pkl):
                        flame.weights, flame.kintree_table, regions)
 
 
-def test_a_flame_user_pretrains_and_finetunes_from_the_command_line(flame_pkl, tmp_path, capsys, monkeypatch):
+def test_a_flame_user_trains_every_network_and_runs_the_main_job_on_them(flame_pkl, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    assert main(["pretrain", "--model", str(flame_pkl), "--preset", "paper", "--steps", "2",
-                 "--eval-faces", "1"]) == 0
-    printed = capsys.readouterr().out
-    ds_path = tmp_path / "ds_paper_generic_model.pt"  # not into the shipped data folder
-    assert ds_path.exists() and "FLAME:generic_model.pkl" in printed and "loop2" in printed
-    from lego.checkpoints import load_network
-
-    ds, payload = load_network(ds_path)
-    assert (ds.cfg.n_shape, ds.cfg.n_expr) == (300, 100) and payload["extra"]["step"] == 2
-    flame = load_model(flame_pkl)
+    pkl = tmp_path / "my_flame" / "generic_model.pkl"  # the user's folder: the networks go beside the model
+    pkl.parent.mkdir()
+    shutil.copy(flame_pkl, pkl)
+    flame = load_model(pkl)
     v = flame.v_template.numpy()
     tip = v[np.argmax(v[:, 2])]
     bump = 0.01 * np.exp(-np.square(v - tip).sum(1) / (2 * 0.015**2))[:, None] * np.array([0.0, 0.0, 1.0])
     save_mesh(tmp_path / "me.obj", v, flame.faces.numpy())
     save_mesh(tmp_path / "me_nose.obj", v + bump, flame.faces.numpy())
-    args = ["finetune", "--model", str(flame_pkl), "--exemplar", "me.obj", "me_nose.obj", "--preset", "paper",
+    stylize = ["stylize", "me.obj", "--model", str(pkl), "--style", "me_nose", "--preset", "hybrid",
+               "--out", "styled.obj", "--refine-steps", "2"]
+    assert main(stylize) == 2 and f"lego pretrain --model {pkl}" in capsys.readouterr().err  # says what to train
+
+    assert main(["pretrain", "--model", str(pkl), "--preset", "paper", "--steps", "2", "--eval-faces", "1"]) == 0
+    printed = capsys.readouterr().out
+    ds_path = pkl.parent / "ds.pt"  # beside the model, where the main job looks; not into the shipped data folder
+    assert ds_path.exists() and "FLAME:generic_model.pkl" in printed and "loop2" in printed
+    from lego.checkpoints import load_network
+
+    ds, payload = load_network(ds_path)
+    assert (ds.cfg.n_shape, ds.cfg.n_expr) == (300, 100) and payload["extra"]["step"] == 2
+    args = ["finetune", "--model", str(pkl), "--exemplar", "me.obj", "me_nose.obj", "--preset", "paper",
             "--steps", "2", "--fit-steps", "2", "--image-size", "32"]
-    assert main(args) == 2 and "--ds" in capsys.readouterr().err
-    assert main(args + ["--ds", str(ds_path)]) == 0
+    assert main(args + ["--ds", "elsewhere.pt"]) == 2 and "elsewhere.pt" in capsys.readouterr().err
+    assert main(args) == 0  # the D_S beside the model, found without --ds
     out = capsys.readouterr().out
-    assert "dt_me_nose_paper.pt" in out and "ground truth" not in out
+    dt_file = pkl.parent / "styles" / "dt_me_nose_paper.pt"
+    assert str(dt_file) in out and "ground truth" not in out
     from lego.checkpoints import load_dt
 
-    dt, payload = load_dt(tmp_path / "dt_me_nose_paper.pt", ds)
+    dt, payload = load_dt(dt_file, ds)
     assert payload["extra"]["finetune_config"]["train"] == "hyper"
     with torch.no_grad():
         assert dt.deform_template(flame, payload["extra"]["z_ref"]).shape == (1, N_VERTS, 3)
-    assert main(["finetune", "--model", str(flame_pkl), "--style", "elf", "--ds", str(ds_path)]) == 2
+    assert main(["finetune", "--model", str(pkl), "--style", "elf"]) == 2
     assert "--exemplar" in capsys.readouterr().err
     # The hybrid's field measures the landmarks of lego.styles.Anchors (it raised KeyError 'nose_tip' on FLAME).
-    assert main(["finetune", "--model", str(flame_pkl), "--exemplar", "me.obj", "me_nose.obj", "--preset", "hybrid",
-                 "--steps", "2", "--ds", str(ds_path)]) == 0
-    assert "dt_me_nose_hybrid.pt" in capsys.readouterr().out and (tmp_path / "dt_me_nose_hybrid.pt").is_file()
+    assert main(["finetune", "--model", str(pkl), "--exemplar", "me.obj", "me_nose.obj", "--preset", "hybrid",
+                 "--steps", "2"]) == 0
+    assert (pkl.parent / "styles" / "dt_me_nose_hybrid.pt").is_file()
+    capsys.readouterr()
+
+    assert main(stylize) == 2 and f"lego train-mage --model {pkl}" in capsys.readouterr().err
+    assert main(["train-mage", "--model", str(pkl), "--steps", "1", "--warm-start", "0"]) == 0
+    assert (pkl.parent / "mage.pt").is_file() and "(no ridge warm start)" in capsys.readouterr().out
+    assert main(stylize) == 0  # the style by its name, as a shipped head's
+    styled = load_mesh(tmp_path / "styled.obj")
+    assert styled.verts.shape == (N_VERTS, 3) and np.isfinite(styled.verts).all()
+    with torch.no_grad():  # the hybrid D_T is the D_S plus the transferred displacement: the nose moved forward
+        assert float(np.abs(styled.verts - v).max()) > 1e-3
+    assert main(["stylize", "me.obj", "--model", str(pkl), "--style", "goblin", "--out", "g.obj"]) == 2
+    assert "me_nose" in capsys.readouterr().err  # names the styles this head has
+    assert main(["reconstruct", "me.obj", "--model", str(pkl), "--out", "fit.obj", "--refine-steps", "2"]) == 0
+    assert load_mesh(tmp_path / "fit.obj").verts.shape == (N_VERTS, 3)
+    assert main(["stylize", "me.obj", "--model", "flame.txt", "--style", "x", "--out", "y.obj"]) == 2
+    assert "a FLAME generic_model.pkl or a lego .npz" in capsys.readouterr().err
 
 
 def test_a_flame_model_has_the_landmarks_of_the_named_styles_and_the_field(flame_pkl):

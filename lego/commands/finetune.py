@@ -41,8 +41,6 @@ def _check_arguments(style: str | None, exemplar: list[Path] | None, preset: str
         raise ValueError(f"unknown style {style!r}: the {model_spec} model ships "
                          + (f"the styles {', '.join(shipped)}" if shipped else "no styles")
                          + "; give your own pair with --exemplar IDENTITY.obj STYLE.obj")
-    if model_spec not in HEADS and ds_path is None:
-        raise ValueError("--model needs --ds: the D_S pretrained on that model (lego pretrain --model ...)")
     if second_exemplars is not None and not recipe(preset).validated:
         raise ValueError("--second-exemplar is read only by --preset auto, which it decides")
     if recipe(preset).validated and style is None and not second_exemplars:
@@ -89,14 +87,18 @@ def run_finetuning(style: str | None, exemplar: list[Path] | None, preset: str, 
     if chosen.validated:
         validation = (validation_exemplars(model, style) if not second_exemplars
                       else [load_exemplar_pair(model, a, b) for a, b in second_exemplars])
-    ds_path = ds_path or head_files(head or "tiny").ds_path()
+    ds_path = Path(ds_path) if ds_path else head_files(model_spec).ds_path()
+    if not ds_path.is_file():
+        raise FileNotFoundError(f"no D_S at {ds_path}: train it with `lego pretrain --model {model_spec}`, "
+                                "or give one with --ds")
     check_finished(ds_path, allow_unfinished=allow_unfinished)
     ds, _ = load_network(ds_path)
     if (ds.cfg.n_shape, ds.cfg.n_expr) != (model.n_shape, model.n_expr):
         raise ValueError(f"{ds_path}: D_S takes {ds.cfg.n_shape}/{ds.cfg.n_expr} coefficients, the model "
                          f"{model.name} has {model.n_shape}/{model.n_expr}")
-    # Shipped styles go next to the shipped D_S; a user's pair into the working folder.
-    out = out or (head_files(head).dt_path(pair.style, preset) if style is not None
+    # Shipped styles go next to the shipped D_S, and so does a style of a head of one's own (its name then
+    # loads it: lego stylize --model FILE --style NAME); a user's pair on a shipped head into the working folder.
+    out = out or (head_files(model_spec).dt_path(pair.style, preset) if style is not None or head is None
                   else Path(f"dt_{pair.style}_{preset}.pt"))
     check_new_output(out, force=force, what="D_T")
     trainable_parameters(ds, train or chosen.config.train)  # a FiLM D_S with a hypernetwork recipe fails here

@@ -36,9 +36,10 @@ def run_pretraining(out: Path | None, preset: str, sampler: str, steps: int | No
     config = PretrainConfig.preset(preset, **overrides)
     if eval_faces < 1:
         raise ValueError(f"--eval-faces must be >= 1, got {eval_faces}")
-    # A shipped head's D_S goes beside its other files; a D_S of another model into the working folder.
+    # A shipped head's D_S goes beside its other files, named by preset; the D_S of a model of one's own
+    # beside the model as ds.pt, where the main job's commands look for it (lego.assets.user_head).
     default = (head_files(model_spec).ds_path(preset) if model_spec in HEADS
-               else Path(f"ds_{preset}_{Path(model_spec).stem}.pt"))
+               else head_files(model_spec).ds_path())
     out = check_new_output(out or default, force=force or resume, what="checkpoint",
                            resume_hint=True, shipped_note="every shipped D_T is bound to its weights by id "
                            "and would refuse to load after a retraining")

@@ -9,7 +9,6 @@ from typing import Any
 
 from lego.assets import DEFAULT_HEAD
 from lego.commands.stylize import align_input, print_report, read_job, write_result
-from lego.mage.fit import DEFAULT_REFINE_STEPS
 from lego.stylize import Stylizer
 
 
@@ -25,7 +24,7 @@ def run_reconstruct(input_path: str | PathLike, out: str | PathLike, *, topology
     """
     start = time.perf_counter()
     out, face, target, psi = read_job(input_path, out, topology, expression, force=force)
-    stylizer = Stylizer.default(DEFAULT_REFINE_STEPS if refine_steps is None else refine_steps, head=model)
+    stylizer = Stylizer.default(refine_steps, head=model)
     load_time = time.perf_counter() - start
     face, fit = align_input(face, stylizer.model, input_path) if align else (face, None)
     result = stylizer.reconstruct(face, topology=target, expression=psi)

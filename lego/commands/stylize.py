@@ -13,7 +13,6 @@ import numpy as np
 
 from lego.assets import DEFAULT_HEAD
 from lego.mage.align import Alignment, align_to_template
-from lego.mage.fit import DEFAULT_REFINE_STEPS
 from lego.mesh import Mesh, load_mesh, save_mesh
 from lego.morphable import MorphableModel, check_coefficients
 from lego.nets import SurfaceDeformationNetwork
@@ -57,7 +56,7 @@ def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequ
     if len(styles) > 1:
         w = _parse_floats(weights, "--weights") if isinstance(weights, str) or weights is None else list(weights)
         w = check_blend_weights([1.0 / len(styles)] * len(styles) if w is None else w, len(styles), "--weights")
-    stylizer = Stylizer.default(DEFAULT_REFINE_STEPS if refine_steps is None else refine_steps, preset=preset,
+    stylizer = Stylizer.default(refine_steps, preset=preset,
                                 head=model)
     style: SurfaceDeformationNetwork
     if w is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from dataclasses import asdict, replace
 from os import PathLike
@@ -61,5 +62,6 @@ def main(args: argparse.Namespace) -> None:
     report = run_mage_training(args.out, args.steps, args.seed, force=args.force, ds_path=args.ds,
                                warm_start=args.warm_start, allow_unfinished=args.allow_unfinished,
                                head=args.model)
+    warm = report["warm_start_l_enc"]
     print(f"wrote {report['path']} in {report['seconds']} s; held-out L_enc {report['held_out_l_enc']:.4f} "
-          f"(ridge warm start alone {report['warm_start_l_enc']:.4f} on its own faces)")
+          + ("(no ridge warm start)" if math.isnan(warm) else f"(ridge warm start alone {warm:.4f} on its own faces)"))

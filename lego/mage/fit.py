@@ -66,7 +66,7 @@ DEFAULT_REFINE_LR = 0.02
 def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any, *,
                   steps: int = DEFAULT_REFINE_STEPS, lr: float = DEFAULT_REFINE_LR, match_every: int = 2,
                   coverage: float = 0.004, prior: float = 0.0, z_std: Tensor | None = None,
-                  seed: int = 0) -> Tensor:
+                  seed: int = 0, max_points: int = MAX_FIT_POINTS) -> Tensor:
     """Polish a latent so that ``D_S(template; z)`` passes through ``points``.
 
     Args:
@@ -83,7 +83,8 @@ def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any,
         coverage: meters; reconstruction vertices farther than this from every
             input point are not pulled (parts the input does not show).
         prior: weight of ``mean(((z - z0) / z_std)^2)`` (``z_std`` default: ones).
-        seed: picks the subset of points for inputs over :data:`MAX_FIT_POINTS`.
+        seed: picks the subset of points for inputs over ``max_points``.
+        max_points: at most this many input points take part (default :data:`MAX_FIT_POINTS`).
 
     Returns:
         ``(1, Z)`` the refined latent (no gradient).
@@ -94,8 +95,9 @@ def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any,
     """
     if steps < 0:
         raise ValueError(f"refine_latent: steps must be >= 0, got {steps}")
-    if match_every < 1:
-        raise ValueError(f"refine_latent: match_every must be >= 1, got {match_every}")
+    if match_every < 1 or max_points < 3:
+        raise ValueError(f"refine_latent: match_every must be >= 1 and max_points >= 3, got {match_every} and "
+                         f"{max_points}")
     if z0.ndim != 2 or len(z0) != 1:
         raise ValueError(f"refine_latent: z0 must be one latent (1, Z), got shape {tuple(z0.shape)}")
     z0 = z0.detach()
@@ -107,8 +109,8 @@ def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any,
     if steps == 0:
         return z0
     device, dtype = z0.device, z0.dtype
-    if len(p) > MAX_FIT_POINTS:
-        p = p[np.random.default_rng(seed).choice(len(p), MAX_FIT_POINTS, replace=False)]
+    if len(p) > max_points:
+        p = p[np.random.default_rng(seed).choice(len(p), max_points, replace=False)]
     target = torch.as_tensor(p, dtype=dtype, device=device)
     input_tree = cKDTree(p)
     template_faces_np = model.faces.cpu().numpy().astype(np.int64)
@@ -129,6 +131,7 @@ def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any,
             on_surface = (recon[corners] * weights).sum(1)
             forward = (target - on_surface).square().sum(-1).mean()
             normals = vertex_normals(recon, template_faces, validate=False)
+            # Every step: held between matches, a 2k decimation ended 0.72 mm off, not 0.62 (ICT, 75 steps).
             dist_back, nearest_input = input_tree.query(r_np)
             seen = torch.as_tensor(dist_back <= coverage, device=device)
             back = ((recon - target[torch.as_tensor(nearest_input, device=device)]) * normals).sum(-1).square()
