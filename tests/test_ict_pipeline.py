@@ -141,4 +141,5 @@ def test_the_refined_latent_holds_the_vertices_of_a_simplified_real_face(ict_sty
     # Vertex to vertex, not only onto the surface: at the tiny head's learning rate (0.02) the fit slid to
     # 5.8 mm on such a face; at the ICT head's own (0.01), about 1 mm.
     assert ict_stylizer.refine_lr == 0.01
+    assert (ict_stylizer.refine_steps, ict_stylizer.refine_points) == (75, 4000)  # the head's, lego.assets.Head
     assert np.sqrt(((fit - verts) ** 2).sum(1).mean()) < 2.5e-3

@@ -170,6 +170,18 @@ def test_refine_latent_rejects_bad_input(setup, face):
         refine_latent(ds, model, torch.zeros(2, ds.cfg.z_dim), face)
     with pytest.raises(ValueError, match="steps"):
         refine_latent(ds, model, z0, face, steps=-1)
+    with pytest.raises(ValueError, match="max_points >= 3, got 2 and 2"):
+        refine_latent(ds, model, z0, face, max_points=2)
+
+
+def test_refine_latent_fits_a_seeded_subset_of_a_large_input(setup, face):
+    model, ds = setup
+    z0 = torch.zeros(1, ds.cfg.z_dim)
+    dense = np.concatenate([face, face + 1e-4])  # twice the points: only max_points take part
+    few = refine_latent(ds, model, z0, dense, steps=3, max_points=len(face))
+    again = refine_latent(ds, model, z0, dense, steps=3, max_points=len(face))
+    assert torch.equal(few, again)  # the subset is seeded: the same call gives the same latent
+    assert not torch.equal(few, refine_latent(ds, model, z0, dense, steps=3))  # all of them: another fit
 
 
 def test_warm_start_beats_the_mean(setup):
