@@ -14,6 +14,8 @@ Tolerances, and why:
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -22,6 +24,7 @@ from scipy.spatial.transform import Rotation
 
 from lego.mage import layers as Y
 from lego.mage import operators as O
+from lego.mage.operator_store import DEFAULT_DISK_CACHE_MB, disk_cache_limit
 from lego.remesh import decimate, remesh_template
 from lego.sampling import sample_point_cloud
 
@@ -405,6 +408,44 @@ def test_default_cache_dir_follows_lego_cache(tmp_path, monkeypatch):
     assert O.default_cache_dir() == tmp_path / "c" / "operators"
     monkeypatch.delenv("LEGO_CACHE")
     assert O.default_cache_dir().parts[-3:] == (".cache", "lego", "operators")
+
+
+def test_the_disk_cache_keeps_within_lego_cache_mb_evicting_the_least_recently_used(small, tmp_path, monkeypatch):
+    v, f = small
+    folder = tmp_path / "bounded"
+    meshes = [(v * (1 + 0.01 * i), f) for i in range(5)]  # five surfaces, five keys, files of one size
+    first = O.surface_operators(*meshes[0], k=16, cache_dir=folder)
+    size = (folder / f"{first.key}.npz").stat().st_size
+    # Room for four files (a file may take at most a quarter of the limit).
+    monkeypatch.setenv("LEGO_CACHE_MB", str(4.5 * max(size, first.nbytes) / 2**20))
+    keys = [first.key] + [O.surface_operators(*m, k=16, cache_dir=folder).key for m in meshes[1:4]]
+    assert {p.stem for p in folder.glob("*.npz")} == set(keys)
+    O.clear_operator_cache()
+    O.surface_operators(*meshes[0], k=16, cache_dir=folder)  # read from disk: now the most recently used
+    os.utime(folder / f"{keys[1]}.npz", (1, 1))  # and the second the least (mtime resolution varies)
+    keys.append(O.surface_operators(*meshes[4], k=16, cache_dir=folder).key)
+    on_disk = {p.stem for p in folder.glob("*.npz")}
+    assert on_disk == {keys[0], keys[2], keys[3], keys[4]}  # the least recently used went
+    assert sum(p.stat().st_size for p in folder.glob("*.npz")) <= disk_cache_limit()
+
+
+def test_a_surface_too_big_for_the_disk_cache_is_not_written(small, tmp_path, monkeypatch):
+    v, f = small
+    folder = tmp_path / "tiny-cache"
+    ops = O.surface_operators(v, f, k=16, cache=False)
+    monkeypatch.setenv("LEGO_CACHE_MB", str(3.9 * ops.nbytes / 2**20))  # its file would take over a quarter
+    O.surface_operators(v, f, k=16, cache_dir=folder)
+    assert not list(folder.glob("*.npz"))
+    monkeypatch.setenv("LEGO_CACHE_MB", "0")  # no disk cache: nothing read, nothing written
+    O.clear_operator_cache()
+    O.surface_operators(v * 1.01, f, k=16, cache_dir=folder)
+    assert not list(folder.glob("*.npz"))
+    for bad in ("-1", "lots", "inf"):
+        monkeypatch.setenv("LEGO_CACHE_MB", bad)
+        with pytest.raises(ValueError, match="LEGO_CACHE_MB must be a number of megabytes"):
+            disk_cache_limit()
+    monkeypatch.delenv("LEGO_CACHE_MB")
+    assert disk_cache_limit() == DEFAULT_DISK_CACHE_MB * 2**20
 
 
 # -- bad input --------------------------------------------------------------------------

@@ -1,5 +1,11 @@
 """The operators' value type and their two caches: an in-memory LRU and ``<key>.npz`` files on disk.
 
+The disk cache is bounded too: at most ``LEGO_CACHE_MB`` megabytes (default
+:data:`DEFAULT_DISK_CACHE_MB`; 0 turns the disk cache off). Reading a file marks it used; after
+each write the least recently used files go until the folder fits. A surface whose file would take
+more than a quarter of the limit (a one-off big scan) is not written at all, so it does not empty
+the cache of the surfaces that come back (the template, the training pool).
+
 A cache file is only used when it is what this module wrote: ``np.savez``'s stored members of the
 sizes they declare, the arrays' checksum, sparse structures in range (torch later builds sparse
 tensors from them without checking, and an index out of range would crash the process), and
@@ -25,12 +31,15 @@ import torch
 
 from lego.utils import archive_problem, atomic_path
 
-__all__ = ["OPERATOR_VERSION", "SurfaceOperators", "TorchOperators", "default_cache_dir", "clear_operator_cache", "memory_get",
+__all__ = ["OPERATOR_VERSION", "DEFAULT_DISK_CACHE_MB", "disk_cache_limit", "SurfaceOperators", "TorchOperators", "default_cache_dir", "clear_operator_cache", "memory_get",
            "memory_put", "disk_load", "disk_save", "frozen_operators"]
 
 #: Part of every cache key: bump it whenever the operators' definition changes.
 OPERATOR_VERSION = "lego-mage-operators-2"  # 2: files carry a checksum of their arrays
 
+
+#: The disk cache's size limit without ``LEGO_CACHE_MB``, in megabytes (2**20 bytes).
+DEFAULT_DISK_CACHE_MB = 1024
 
 #: The in-memory LRU holds at most this many surfaces and this many bytes.
 _MEMORY_ENTRIES = 16
@@ -190,7 +199,49 @@ def _checksum(arrays: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
+def disk_cache_limit() -> int:
+    """The disk cache's limit in bytes: ``LEGO_CACHE_MB`` megabytes, or :data:`DEFAULT_DISK_CACHE_MB`.
+
+    Raises:
+        ValueError: ``LEGO_CACHE_MB`` is not a non-negative number.
+    """
+    text = os.environ.get("LEGO_CACHE_MB", "").strip()
+    if not text:
+        return DEFAULT_DISK_CACHE_MB * 2**20
+    try:
+        mb = float(text)
+    except ValueError:
+        mb = -1.0
+    if not (0 <= mb < float("inf")):
+        raise ValueError(f"LEGO_CACHE_MB must be a number of megabytes >= 0 (0: no disk cache), got {text!r}")
+    return int(mb * 2**20)
+
+
+def _evict(folder: Path, limit: int) -> None:
+    """Delete the least recently used cache files until the folder's ``*.npz`` fit in ``limit`` bytes."""
+    files = []
+    for f in folder.glob("*.npz"):
+        try:
+            st = f.stat()
+        except OSError:  # removed meanwhile (another process evicting)
+            continue
+        files.append((st.st_mtime, st.st_size, f))
+    total = sum(size for _, size, _ in files)
+    for _, size, f in sorted(files, key=lambda t: t[0]):
+        if total <= limit:
+            break
+        try:
+            f.unlink()
+        except OSError:
+            continue
+        total -= size
+
+
 def disk_save(path: Path, ops: SurfaceOperators) -> None:
+    """Write ``ops`` to ``path`` within :func:`disk_cache_limit` (see the module docstring)."""
+    limit = disk_cache_limit()
+    if ops.nbytes > limit / 4:
+        return
     arrays = _arrays(ops)
     try:
         with atomic_path(path) as tmp:
@@ -198,6 +249,8 @@ def disk_save(path: Path, ops: SurfaceOperators) -> None:
                      checksum=np.array(_checksum(arrays)), **arrays)
     except OSError as exc:  # a read-only or full cache folder only costs the next run a recompute
         warnings.warn(f"surface_operators: could not write the cache file {path}: {exc}", stacklevel=3)
+        return
+    _evict(path.parent, limit)
 
 
 def _csr(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray, n: int) -> sp.csr_matrix | None:
@@ -233,7 +286,7 @@ def disk_load(path: Path, key: str, n: int, k: int) -> SurfaceOperators | None:
     """The cached operators, or None (so they are recomputed) when the file is missing, corrupt, planted
     or not for this key: its members must be what ``np.savez`` writes (stored, of the sizes they declare),
     its arrays must match their checksum, and the operators must be valid."""
-    if not path.is_file():
+    if not path.is_file() or disk_cache_limit() == 0:
         return None
     if archive_problem(path):  # np.savez stores its members; nothing else is unpacked
         return None
@@ -253,4 +306,8 @@ def disk_load(path: Path, key: str, n: int, k: int) -> SurfaceOperators | None:
               for name in _SPARSE}
     if any(m is None for m in sparse.values()) or not _plausible(dense, n, k):
         return None
+    try:  # used now: the last to be evicted
+        os.utime(path)
+    except OSError:
+        pass
     return frozen_operators(SurfaceOperators(key=key, **dense, **sparse))
