@@ -38,6 +38,7 @@ from pathlib import Path
 
 from lego.assets import DEFAULT_HEAD, HEADS, SHIPPED_PRESETS, STYLE_PRESETS
 from lego.finetune import TRAINABLE
+from lego.mage.fit import MAX_FIT_RESIDUAL_MM
 from lego.recipes import RECIPES
 from lego.utils import TrainingInterrupted, apply_thread_setting
 
@@ -57,6 +58,13 @@ def _add_mesh_job_options(p: argparse.ArgumentParser, model_option: dict) -> Non
                    help="steps fitting MAGE's latent to the face itself (default: the head's, lego.assets.Head.refine_steps; "
                         "0: MAGE alone, faster and about 5x less accurate)")
     p.add_argument("--model", **model_option)
+    _add_fit_check_option(p)
+
+
+def _add_fit_check_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--max-fit-mm", type=float, default=MAX_FIT_RESIDUAL_MM, metavar="MM",
+                   help=f"refuse a face that the refined fit lies farther from than this, RMS (default "
+                        f"{MAX_FIT_RESIDUAL_MM:g}: a face in another frame; 0: no check)")
 
 
 def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -> None:
@@ -108,6 +116,7 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
     p.add_argument("--model", **model_option)
     p.add_argument("--preset", **preset_option)
     p.add_argument("--force", action="store_true", help=force_help)
+    _add_fit_check_option(p)
     p.set_defaults(command_module="animate")
     p = sub.add_parser("export-rig", help="a stylized blend-shape rig: OBJ targets and a GLB with morph targets")
     p.add_argument("input", type=Path, help="the face: OBJ, PLY or GLB, a mesh or a point cloud, in meters")
@@ -120,6 +129,7 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
                    help="the skinned jaw target's opening, radians (tiny head; ICT's jawOpen is an expression)")
     p.add_argument("--model", **model_option)
     p.add_argument("--preset", **preset_option)
+    _add_fit_check_option(p)
     p.set_defaults(command_module="export_rig")
 
 

@@ -49,7 +49,14 @@ from lego.assets import (
     load_model,
     load_style,
 )
-from lego.mage.fit import DEFAULT_REFINE_LR, DEFAULT_REFINE_STEPS, MAX_FIT_POINTS, refine_latent
+from lego.mage.fit import (
+    DEFAULT_REFINE_LR,
+    DEFAULT_REFINE_STEPS,
+    MAX_FIT_POINTS,
+    MAX_FIT_RESIDUAL_MM,
+    fit_residual_mm,
+    refine_latent,
+)
 from lego.mage.model import MAGE
 from lego.mesh import Mesh, load_mesh
 from lego.morphable import MorphableModel, check_coefficients
@@ -154,6 +161,11 @@ class Stylizer:
         refine_lr: the refinement's learning rate (``lego.assets.Head.refine_lr`` for a shipped head).
         refine_points: at most this many of the face's points take part in the refinement
             (``lego.assets.Head.refine_points``).
+        max_fit_mm: after the refinement, a face whose points lie farther than this (RMS, mm) from the
+            fitted surface is refused: rotated, mirrored, upside down or in other units, it needs
+            :func:`lego.mage.align_to_template` (``--align``) first. None: no check (nor with
+            ``refine_steps=0``: MAGE alone lies 2-2.5 mm from a face in the right frame). The
+            residual of the last face encoded is ``last_fit_mm``.
 
     Raises:
         ValueError: a negative ``refine_steps`` or an unknown ``preset``.
@@ -162,20 +174,24 @@ class Stylizer:
     def __init__(self, model: MorphableModel, ds: SurfaceDeformationNetwork, mage: MAGE,
                  preset: str = DEFAULT_STYLE_PRESET, refine_steps: int = DEFAULT_REFINE_STEPS,
                  head: str = "tiny", refine_lr: float = DEFAULT_REFINE_LR,
-                 refine_points: int = MAX_FIT_POINTS) -> None:
+                 refine_points: int = MAX_FIT_POINTS, max_fit_mm: float | None = MAX_FIT_RESIDUAL_MM) -> None:
         if refine_steps < 0:
             raise ValueError(f"refine_steps must be >= 0, got {refine_steps}")
+        if max_fit_mm is not None and not 0 < max_fit_mm < float("inf"):
+            raise ValueError(f"max_fit_mm (--max-fit-mm) must be a positive number of mm (0 on the command line: "
+                             f"no check), got {max_fit_mm}")
         if preset not in STYLE_PRESETS:
             # Any fine-tuning preset: a user's own dt_STYLE_paper.pt (lego finetune --preset paper) loads too.
             raise ValueError(f"unknown preset {preset!r}: choose from {', '.join(sorted(STYLE_PRESETS))} "
                              f"(the shipped styles come as {', '.join(SHIPPED_PRESETS)})")
         self.model, self.ds, self.mage, self.preset, self.head = model, ds, mage, preset, head
         self.refine_steps, self.refine_lr, self.refine_points = refine_steps, refine_lr, refine_points
+        self.max_fit_mm, self.last_fit_mm = max_fit_mm, None
         self._styles: dict[str, SurfaceDeformationNetwork] = {}
 
     @classmethod
     def default(cls, refine_steps: int | None = None, preset: str | None = None,
-                head: str = DEFAULT_HEAD) -> Stylizer:
+                head: str = DEFAULT_HEAD, max_fit_mm: float | None = MAX_FIT_RESIDUAL_MM) -> Stylizer:
         """A head's model, D_S and MAGE (``lego.assets``: a shipped head's name or a model file of one's
         own); style names load ``preset``'s D_T (None: ``DEFAULT_STYLE_PRESET``); the refinement runs
         ``refine_steps`` (None: the head's ``Head.refine_steps``) at the head's ``Head.refine_lr`` on at most
@@ -185,7 +201,7 @@ class Stylizer:
         entry = head_files(head)
         return cls(model, ds.eval(), load_mage(head, ds=ds), preset=preset or DEFAULT_STYLE_PRESET,
                    refine_steps=entry.refine_steps if refine_steps is None else refine_steps, head=head,
-                   refine_lr=entry.refine_lr, refine_points=entry.refine_points)
+                   refine_lr=entry.refine_lr, refine_points=entry.refine_points, max_fit_mm=max_fit_mm)
 
     def style(self, name_or_path: str | PathLike | SurfaceDeformationNetwork) -> SurfaceDeformationNetwork:
         """A D_T: a shipped style's name, a D_T file (checked against this D_S), or a network as is."""
@@ -218,9 +234,17 @@ class Stylizer:
         verts, faces = _drop_unreferenced(verts, faces)
         with torch.no_grad():
             z = self.mage.encode(verts, faces)
+        self.last_fit_mm = None
         if self.refine_steps:
             z = refine_latent(self.ds, self.model, z, verts, steps=self.refine_steps, lr=self.refine_lr,
                               max_points=self.refine_points)
+            self.last_fit_mm = fit_residual_mm(self.ds, self.model, z, verts)
+            if self.max_fit_mm is not None and self.last_fit_mm > self.max_fit_mm:
+                raise ValueError(
+                    f"the face's points lie {self.last_fit_mm:.1f} mm RMS from the head fitted to them (at most "
+                    f"{self.max_fit_mm:g} mm expected): it is not in the head's frame (rotated, mirrored, upside "
+                    "down, or in other units); pass --align (lego.mage.align_to_template) to bring it there. "
+                    "A face this unlike the model (hair, shoulders) may pass a larger --max-fit-mm")
         return z if expression is None else self.with_expression(z, expression)
 
     def stylize(self, face: Mesh | str | PathLike, style: Any, *, topology: str | Mesh = "template",

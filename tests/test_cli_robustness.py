@@ -464,6 +464,43 @@ def test_a_face_off_the_template_frame_is_pointed_at_align(head, tmp_path, capsy
     assert "--align" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("turn", [("x", 90), ("x", 180), ("z", 90), ("mirror", "z")])
+def test_a_face_turned_or_facing_backwards_is_refused_without_align(head, tmp_path, capsys, turn):
+    # A held-out face: the frame check (centroid, size) passes, only the fit's residual tells (measured on
+    # the tiny head: 0.1 mm RMS in the right frame, 3.5-10 mm turned or backwards).
+    from scipy.spatial.transform import Rotation
+
+    from lego.metrics import held_out_coefficients
+
+    beta, psi = held_out_coefficients(head, 1, seed=43_000)
+    with torch.no_grad():
+        v = head(beta, psi)[0].double().numpy()
+    f, c = head.faces.numpy(), v.mean(0)
+    if turn[0] == "mirror":  # facing backwards: mirrored front to back, the triangles turned to match
+        v, f = v * [1.0, 1.0, -1.0] + [0.0, 0.0, 2 * c[2]], f[:, ::-1]
+    else:
+        v = (v - c) @ Rotation.from_euler(turn[0], turn[1], degrees=True).as_matrix().T + c
+    face = save_mesh(tmp_path / "turned.obj", v, f)
+    args = ["stylize", "--model", "tiny", str(face), "--style", "goblin", "--out", str(tmp_path / "o.obj")]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "mm RMS from the head fitted to them" in err and "--align" in err and not (tmp_path / "o.obj").exists()
+    assert main(args + ["--max-fit-mm", "0"]) == 0  # the check off: it runs, on the user's word
+
+
+def test_a_face_in_the_right_frame_reports_how_well_it_was_fitted(head, tmp_path, capsys):
+    from lego.commands.stylize import run_stylize
+
+    face = save_mesh(tmp_path / "f.obj", head.v_template.numpy(), head.faces.numpy())
+    report = run_stylize(face, tmp_path / "o.obj", styles=["goblin"], model="tiny")
+    assert 0 <= report["fit_mm"] < 1.0  # measured 0.1 mm
+    assert main(["stylize", "--model", "tiny", str(face), "--style", "goblin", "--out", str(tmp_path / "p.obj"),
+                 "--max-fit-mm", "-1"]) == 2
+    assert "--max-fit-mm) must be a positive number" in capsys.readouterr().err
+    assert main(["stylize", "--model", "tiny", str(face), "--style", "goblin", "--out", str(tmp_path / "p.obj")]) == 0
+    assert "mm RMS from the face" in capsys.readouterr().out
+
+
 def test_vertices_used_by_no_face_are_ignored_with_a_warning(head, tmp_path):
     import numpy as np
 

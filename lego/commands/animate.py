@@ -18,6 +18,7 @@ import numpy as np
 from lego.animate import CLIPS, animate, make_clip, require_mp4_writer, write_video
 from lego.arkit import load_arkit
 from lego.assets import DEFAULT_HEAD, load_model
+from lego.mage.fit import MAX_FIT_RESIDUAL_MM
 from lego.mesh import load_mesh, save_mesh
 from lego.stylize import Stylizer
 from lego.utils import atomic_dir, check_new_output, check_number, check_output_dir
@@ -30,7 +31,8 @@ MIN_PICTURE_PX, MAX_PICTURE_PX, MAX_FRAMES = 16, 2048, 10_000
 def run_animation(input_path: str | PathLike, out: str | PathLike, *, style: str, clip: str | None = None,
                   frames: int = 24, size: int = 256, fps: float = 12, meshes_dir: str | PathLike | None = None,
                   force: bool = False, preset: str | None = None, model: str = DEFAULT_HEAD,
-                  arkit: str | PathLike | None = None) -> dict[str, Any]:
+                  arkit: str | PathLike | None = None,
+                  max_fit_mm: float | None = MAX_FIT_RESIDUAL_MM) -> dict[str, Any]:
     """Stylize the face in ``input_path`` and animate it with ``clip``; write ``out`` (``.gif`` or ``.mp4``).
 
     ``clip`` is a name of :data:`lego.animate.CLIPS` or a ``.npy`` file of a ``(T, E)`` or
@@ -60,7 +62,7 @@ def run_animation(input_path: str | PathLike, out: str | PathLike, *, style: str
         if len(psi) > MAX_FRAMES:
             raise ValueError(f"--arkit {arkit}: {len(psi)} frames; lego animate takes at most {MAX_FRAMES}")
     clip = "talk" if clip is None and psi is None else clip
-    stylizer = Stylizer.default(preset=preset, head=model)
+    stylizer = Stylizer.default(preset=preset, head=model, max_fit_mm=max_fit_mm)
     if psi is not None:
         the_clip = make_clip(psi, stylizer.model)
     elif clip in CLIPS:
@@ -83,5 +85,6 @@ def run_animation(input_path: str | PathLike, out: str | PathLike, *, style: str
 def main(args: argparse.Namespace) -> None:
     report = run_animation(args.input, args.out, style=args.style, clip=args.clip, frames=args.frames,
                            size=args.size, fps=args.fps, meshes_dir=args.meshes, force=args.force,
-                           preset=args.preset, model=args.model, arkit=args.arkit)
+                           preset=args.preset, model=args.model, arkit=args.arkit,
+                           max_fit_mm=args.max_fit_mm or None)
     print(f"wrote {report['path']} ({report['frames']} frames) in {report['seconds']} s")

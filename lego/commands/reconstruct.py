@@ -9,12 +9,14 @@ from typing import Any
 
 from lego.assets import DEFAULT_HEAD
 from lego.commands.stylize import align_input, print_report, read_job, write_result
+from lego.mage.fit import MAX_FIT_RESIDUAL_MM
 from lego.stylize import Stylizer
 
 
 def run_reconstruct(input_path: str | PathLike, out: str | PathLike, *, topology: str = "template",
                     expression: str | None = None, align: bool = False, force: bool = False,
-                    refine_steps: int | None = None, model: str = DEFAULT_HEAD) -> dict[str, Any]:
+                    refine_steps: int | None = None, model: str = DEFAULT_HEAD,
+                    max_fit_mm: float | None = MAX_FIT_RESIDUAL_MM) -> dict[str, Any]:
     """Write ``D_S(z)`` of the face in ``input_path``: its latent from MAGE plus the refinement, the
     3DMM fit of a scan given in any topology (mesh or point cloud), on the shipped head ``model``.
 
@@ -24,14 +26,14 @@ def run_reconstruct(input_path: str | PathLike, out: str | PathLike, *, topology
     """
     start = time.perf_counter()
     out, face, target, psi = read_job(input_path, out, topology, expression, force=force)
-    stylizer = Stylizer.default(refine_steps, head=model)
+    stylizer = Stylizer.default(refine_steps, head=model, max_fit_mm=max_fit_mm)
     load_time = time.perf_counter() - start
     face, fit = align_input(face, stylizer.model, input_path) if align else (face, None)
     result = stylizer.reconstruct(face, topology=target, expression=psi)
-    return write_result(out, result, fit, {"load": load_time})
+    return write_result(out, result, fit, {"load": load_time}, stylizer.last_fit_mm)
 
 
 def main(args: argparse.Namespace) -> None:
     print_report(run_reconstruct(args.input, args.out, topology=args.topology, expression=args.expression,
                                  align=args.align, force=args.force, refine_steps=args.refine_steps,
-                                 model=args.model))
+                                 model=args.model, max_fit_mm=args.max_fit_mm or None))

@@ -13,6 +13,7 @@ import numpy as np
 
 from lego.assets import DEFAULT_HEAD
 from lego.mage.align import Alignment, align_to_template
+from lego.mage.fit import MAX_FIT_RESIDUAL_MM
 from lego.mesh import Mesh, load_mesh, save_mesh
 from lego.morphable import MorphableModel, check_coefficients
 from lego.nets import SurfaceDeformationNetwork
@@ -37,7 +38,7 @@ def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequ
                 weights: Sequence[float] | str | None = None, topology: str = "template",
                 expression: str | None = None, align: bool = False, force: bool = False,
                 refine_steps: int | None = None, preset: str | None = None,
-                model: str = DEFAULT_HEAD) -> dict[str, Any]:
+                model: str = DEFAULT_HEAD, max_fit_mm: float | None = MAX_FIT_RESIDUAL_MM) -> dict[str, Any]:
     """Stylize the face in ``input_path`` with one style, or a blend of several, and write ``out``.
 
     ``model`` names the shipped head (``lego.assets.HEADS``) whose D_S, MAGE and styles run.
@@ -56,8 +57,7 @@ def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequ
     if len(styles) > 1:
         w = _parse_floats(weights, "--weights") if isinstance(weights, str) or weights is None else list(weights)
         w = check_blend_weights([1.0 / len(styles)] * len(styles) if w is None else w, len(styles), "--weights")
-    stylizer = Stylizer.default(refine_steps, preset=preset,
-                                head=model)
+    stylizer = Stylizer.default(refine_steps, preset=preset, head=model, max_fit_mm=max_fit_mm)
     style: SurfaceDeformationNetwork
     if w is not None:
         style = blend([stylizer.style(s) for s in styles], w)
@@ -66,7 +66,7 @@ def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequ
     load_time = time.perf_counter() - start
     face, fit = align_input(face, stylizer.model, input_path) if align else (face, None)
     result = stylizer.stylize(face, style, topology=target, expression=psi)
-    return write_result(out, result, fit, {"load": load_time})
+    return write_result(out, result, fit, {"load": load_time}, stylizer.last_fit_mm)
 
 
 def read_job(input_path: str | PathLike, out: str | PathLike, topology: str, expression: str | None, *,
@@ -101,14 +101,18 @@ def align_input(face: Mesh, model: MorphableModel, input_path: str | PathLike) -
     return Mesh(fit.verts, face.faces), fit
 
 
-def write_result(out: Path, result: Stylized, fit: Alignment | None, timings: dict[str, float]) -> dict[str, Any]:
-    """Write a result mesh, back in the input's own frame and units when it was aligned; the report."""
+def write_result(out: Path, result: Stylized, fit: Alignment | None, timings: dict[str, float],
+                 fit_mm: float | None = None) -> dict[str, Any]:
+    """Write a result mesh, back in the input's own frame and units when it was aligned; the report
+    (with ``fit_mm``, the refined surface's RMS distance from the face's points, when measured)."""
     t0 = time.perf_counter()
     verts = result.verts if fit is None else fit.to_input(result.verts)
     save_mesh(out, verts, result.faces)
     timings = {**timings, **result.timings, "write": time.perf_counter() - t0}
     report: dict[str, Any] = {"path": str(out), "vertices": int(len(verts)), "topology": result.topology,
                               "seconds": {k: round(v, 3) for k, v in timings.items()}}
+    if fit_mm is not None:
+        report["fit_mm"] = round(fit_mm, 3)
     if fit is not None:
         report["alignment"] = {"scale": fit.scale, "rotation_degrees": round(fit.rotation_degrees, 3),
                                "residual_mm": round(fit.rms * 1000, 3), "summary": fit.summary()}
@@ -127,7 +131,8 @@ def main(args: argparse.Namespace) -> None:
         styles, weights = [args.style or str(args.dt)], None
     report = run_stylize(args.input, args.out, styles=styles, weights=weights, topology=args.topology,
                          expression=args.expression, align=args.align, force=args.force,
-                         refine_steps=args.refine_steps, preset=args.preset, model=args.model)
+                         refine_steps=args.refine_steps, preset=args.preset, model=args.model,
+                         max_fit_mm=args.max_fit_mm or None)
     print_report(report)
 
 
@@ -136,4 +141,5 @@ def print_report(report: dict[str, Any]) -> None:
     if "alignment" in report:
         print(report["alignment"]["summary"] + "; the output is in the input's frame and units")
     secs = ", ".join(f"{k} {v:.2f} s" for k, v in report["seconds"].items())
-    print(f"wrote {report['path']} ({report['vertices']} vertices, {report['topology']} topology; {secs})")
+    fitted = f"the fit {report['fit_mm']:.2f} mm RMS from the face; " if "fit_mm" in report else ""
+    print(f"wrote {report['path']} ({report['vertices']} vertices, {report['topology']} topology; {fitted}{secs})")

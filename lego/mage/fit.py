@@ -47,10 +47,11 @@ from torch import Tensor, nn
 
 from lego.mesh import vertex_normals
 from lego.morphable import MorphableModel
-from lego.remesh import OneRingClosestPoint
+from lego.remesh import OneRingClosestPoint, closest_point
 from lego.utils import frozen
 
-__all__ = ["refine_latent", "MAX_FIT_POINTS", "DEFAULT_REFINE_STEPS", "DEFAULT_REFINE_LR"]
+__all__ = ["refine_latent", "fit_residual_mm", "MAX_FIT_POINTS", "DEFAULT_REFINE_STEPS", "DEFAULT_REFINE_LR",
+           "MAX_FIT_RESIDUAL_MM"]
 
 #: At most this many input points take part (a random, seeded subset of larger inputs).
 MAX_FIT_POINTS = 6000
@@ -61,6 +62,28 @@ DEFAULT_REFINE_STEPS = 150
 #: Adam's learning rate of a refinement, in z's units: the tiny head's D_S. A D_S of wider codes
 #: takes smaller steps (``lego.assets.Head.refine_lr``: the ICT head's 0.01, measured below).
 DEFAULT_REFINE_LR = 0.02
+
+
+#: A refined fit whose surface lies farther than this (RMS, mm) from the face's points is refused
+#: (``lego.stylize.Stylizer.max_fit_mm``): the face is not in the head's frame. Measured on the ICT
+#: head after the refinement, faces of the model's own span in four forms (the mesh, a 1.5k
+#: decimation, a 3k cloud with 0.5 mm noise, the face region alone) lie 0.44-1.04 mm from it, faces
+#: with all 100 of ICT's identity modes (60 beyond the head's) 0.63-1.04 mm; the same faces turned
+#: 90 or 180 degrees about any axis, or facing backwards, 3.0-10.8 mm, turned 15-30 degrees 1.6-5.8 mm.
+MAX_FIT_RESIDUAL_MM = 2.5
+
+
+def fit_residual_mm(ds: nn.Module, model: MorphableModel, z: Tensor, points: Any, *,
+                    max_points: int = 2000, seed: int = 0) -> float:
+    """RMS distance, mm, of ``points (P, 3)`` (meters; a seeded subset of at most ``max_points``) from
+    the surface ``D_S(template; z)``: exact closest points on its triangles."""
+    p = np.asarray(points.detach().cpu().numpy() if isinstance(points, Tensor) else points, dtype=np.float64)
+    if len(p) > max_points:
+        p = p[np.random.default_rng(seed).choice(len(p), max_points, replace=False)]
+    with torch.no_grad():
+        recon = ds.deform_template(model, z)[0].detach().cpu().double().numpy()
+    distance = closest_point(recon, model.faces.cpu().numpy(), p)[3]
+    return float(np.sqrt(np.mean(distance ** 2)) * 1000)
 
 
 def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any, *,
