@@ -61,9 +61,15 @@ from lego.mage.model import MAGE
 from lego.mesh import Mesh, load_mesh
 from lego.morphable import MorphableModel, check_coefficients
 from lego.nets import SurfaceDeformationNetwork
-from lego.remesh import closest_point
+from lego.remesh import closest_point, decimate
 
-__all__ = ["Stylized", "Stylizer", "blend", "check_blend_weights", "BLEND_WEIGHT_RANGE", "TOPOLOGIES", "locate_points",
+#: Larger faces are refused (``check_input_size``): a 579k-vertex mesh took 3.5 GB through MAGE.
+MAX_INPUT_VERTICES = 2_000_000
+#: MAGE reads larger faces reduced to this many vertices (``reduced_for_mage``): its operators grow
+#: faster than the vertex count (a 145k-vertex scan took 62 s and 1.6 GB whole).
+MAGE_MAX_VERTICES = 20_000
+
+__all__ = ["MAX_INPUT_VERTICES", "MAGE_MAX_VERTICES", "check_input_size", "reduced_for_mage", "Stylized", "Stylizer", "blend", "check_blend_weights", "BLEND_WEIGHT_RANGE", "TOPOLOGIES", "locate_points",
            "displace_points"]
 
 #: The range of each weight of :func:`blend`: from 0 to 1 interpolates; beyond it, up to one style's length
@@ -232,8 +238,12 @@ class Stylizer:
         """``(1, Z)``: MAGE's latent of a face, refined on the face (``refine_steps``), with
         ``z_e`` replaced by ``M_exp(expression)`` if given."""
         verts, faces = _drop_unreferenced(verts, faces)
+        check_input_size(len(verts))
         with torch.no_grad():
-            z = self.mage.encode(verts, faces)
+            if len(verts) > MAGE_MAX_VERTICES:  # a reduced copy, not cached: it will not come back
+                z = self.mage.encode(*reduced_for_mage(verts, faces), cache=False)
+            else:
+                z = self.mage.encode(verts, faces)
         self.last_fit_mm = None
         if self.refine_steps:
             z = refine_latent(self.ds, self.model, z, verts, steps=self.refine_steps, lr=self.refine_lr,
@@ -300,6 +310,26 @@ class Stylizer:
         styled = dt.deform_template(self.model, z)[0].double().numpy()
         tf = self.model.faces.numpy()
         return displace_points(face.verts, locate_points(recon, tf, face.verts), styled - recon, tf)
+
+
+def check_input_size(n_verts: int) -> None:
+    """ValueError for a face of more than :data:`MAX_INPUT_VERTICES` vertices (before it exhausts memory)."""
+    if n_verts > MAX_INPUT_VERTICES:
+        raise ValueError(f"the face has {n_verts:,} vertices; lego reads faces of at most {MAX_INPUT_VERTICES:,} "
+                         "(decimate it first, e.g. lego.remesh.decimate(verts, faces, vertex_count=100_000))")
+
+
+def reduced_for_mage(verts: Any, faces: Any) -> tuple[np.ndarray, np.ndarray | None]:
+    """What MAGE reads of a face over :data:`MAGE_MAX_VERTICES` vertices: a mesh quadric-decimated to that
+    many vertices (``lego.remesh.decimate``), a cloud (or a mesh that will not decimate) a seeded subsample
+    of that many points. The refinement and the outputs still use every vertex."""
+    v = np.asarray(verts.detach().cpu().numpy() if isinstance(verts, Tensor) else verts, dtype=np.float64)
+    if faces is not None:
+        try:
+            return decimate(v, np.asarray(faces), vertex_count=MAGE_MAX_VERTICES)
+        except ValueError:  # degenerate or non-manifold: read it as a cloud
+            pass
+    return v[np.random.default_rng(0).choice(len(v), MAGE_MAX_VERTICES, replace=False)], None
 
 
 def _drop_unreferenced(verts: Any, faces: Any) -> tuple[Any, Any]:

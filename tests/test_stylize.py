@@ -191,3 +191,24 @@ def test_the_preset_option_loads_that_presets_shipped_dt(stylizer, faces, tmp_pa
     with pytest.raises(ValueError, match="unknown preset 'fields': choose from auto, copy, hybrid, paper, tiny "
                                          "\\(the shipped styles come as tiny, copy, hybrid, auto\\)"):
         Stylizer(stylizer.model, stylizer.ds, stylizer.mage, preset="fields")
+
+
+def test_a_large_face_is_read_by_mage_reduced_and_an_oversized_one_refused(stylizer, faces, monkeypatch, tmp_path):
+    import lego.stylize as S
+    from lego.remesh import loop_subdivide
+
+    monkeypatch.setenv("LEGO_CACHE", str(tmp_path / "cache"))
+    truth = faces[0][0].double().numpy()
+    v, f = loop_subdivide(truth, stylizer.model.faces.numpy())  # about 9k vertices: "large" below
+    monkeypatch.setattr(S, "MAGE_MAX_VERTICES", 3000)
+    dv, df = S.reduced_for_mage(v, f)
+    assert abs(len(dv) - 3000) <= 150 and df is not None  # decimated to about the bound
+    cloud, none = S.reduced_for_mage(v, None)
+    assert len(cloud) == 3000 and none is None and np.isin(cloud, v).all()  # a seeded subsample
+    out = stylizer.stylize(Mesh(v, f), "goblin", topology="input")
+    assert out.verts.shape == v.shape  # every vertex stylized, though MAGE read 3,000
+    assert stylizer.last_fit_mm < 1.0  # and the fit on all of them is as close as a small face's
+    assert not list((tmp_path / "cache").rglob("*.npz"))  # the reduced copy's operators are not cached
+    monkeypatch.setattr(S, "MAX_INPUT_VERTICES", 5000)
+    with pytest.raises(ValueError, match=r"has 9,\d{3} vertices; lego reads faces of at most 5,000 \(decimate"):
+        stylizer.stylize(Mesh(v, f), "goblin")

@@ -17,7 +17,7 @@ from lego.mage.fit import MAX_FIT_RESIDUAL_MM
 from lego.mesh import Mesh, load_mesh, save_mesh
 from lego.morphable import MorphableModel, check_coefficients
 from lego.nets import SurfaceDeformationNetwork
-from lego.stylize import TOPOLOGIES, Stylized, Stylizer, blend, check_blend_weights
+from lego.stylize import TOPOLOGIES, Stylized, Stylizer, blend, check_blend_weights, check_input_size
 from lego.utils import check_new_output
 
 
@@ -77,6 +77,7 @@ def read_job(input_path: str | PathLike, out: str | PathLike, topology: str, exp
     if out.suffix.lower() not in (".obj", ".ply", ".glb"):
         raise ValueError(f"{out}: the output must end in .obj, .ply or .glb")
     face = load_mesh(input_path)
+    check_input_size(len(face.verts))
     target: str | Mesh = topology
     if topology not in TOPOLOGIES:
         if not Path(topology).is_file():
