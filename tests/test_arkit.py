@@ -260,7 +260,7 @@ def test_the_command_drives_the_ict_head_with_the_take(face, tmp_path, monkeypat
         raise Stop
 
     monkeypatch.setattr(lego.commands.animate.Stylizer, "default",
-                        classmethod(lambda cls, preset=None, head="tiny": type("S", (), {"model": ict})()))
+                        classmethod(lambda cls, preset=None, head="tiny", max_fit_mm=None: type("S", (), {"model": ict})()))
     monkeypatch.setattr(lego.commands.animate, "animate", record)
     with pytest.raises(Stop):
         lego.commands.animate.run_animation(face, tmp_path / "talk.gif", style="elf", arkit=take, model="ict")

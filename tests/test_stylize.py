@@ -185,9 +185,13 @@ def test_the_preset_option_loads_that_presets_shipped_dt(stylizer, faces, tmp_pa
     # Measured 0.16 mm apart: the copy preset's D_T is not the default's.
     assert _rms_mm(load_mesh(tmp_path / "copy.obj").verts, load_mesh(tmp_path / "default.obj").verts) > 0.05
     capsys.readouterr()
-    with pytest.raises(SystemExit):  # argparse: paper D_Ts are not shipped
-        main(args + ["--preset", "paper", "--out", str(tmp_path / "paper.obj")])
-    assert "invalid choice" in capsys.readouterr().err and not (tmp_path / "paper.obj").exists()
+    # Any recipe's name is a preset (a head of one's own may have paper D_Ts), but none ships a paper D_T.
+    assert main(args + ["--preset", "paper", "--out", str(tmp_path / "paper.obj")]) == 2
+    err = capsys.readouterr().err
+    assert "no D_T at" in err and "dt_goblin_paper.pt" in err and not (tmp_path / "paper.obj").exists()
+    with pytest.raises(SystemExit):  # argparse: not a recipe at all
+        main(args + ["--preset", "fields", "--out", str(tmp_path / "paper.obj")])
+    assert "invalid choice" in capsys.readouterr().err
     with pytest.raises(ValueError, match="unknown preset 'fields': choose from auto, copy, hybrid, paper, tiny "
                                          "\\(the shipped styles come as tiny, copy, hybrid, auto\\)"):
         Stylizer(stylizer.model, stylizer.ds, stylizer.mage, preset="fields")
