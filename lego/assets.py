@@ -74,8 +74,8 @@ class Head:
             held-out faces with expressions, 0.01 took a 25 % simplification from 5.8 mm (vertex RMS
             from the true face) to 1.0 mm and the template mesh from 2.2 to 0.8 mm (a 3k cloud: 1.8 to 2.1).
         refine_steps, refine_points: the refinement's Adam steps, and at most how many of the face's points
-            take part. The ICT head's 75 and 4,000 (against 150 and 6,000) keep ``lego stylize`` of a
-            10k-vertex face near 3 s: measured on 4 held-out faces with expressions, the face region's
+            take part. The ICT head's 75 and 4,000 (against 150 and 6,000) took ``lego stylize`` of a
+            10k-vertex face from 6.4 to 3.6 s: measured on 4 held-out faces with expressions, the face region's
             surface error went from 0.596 / 0.686 / 0.580 mm (a 2k decimation / a 4k noisy cloud / a 10k
             remesh) to 0.615 / 0.681 / 0.597 mm, and the refinement of the 10k mesh from 6.3 to 2.4 s;
             50 steps gave 0.659 / 0.694 / 0.672 mm, and larger learning rates at fewer steps were worse.

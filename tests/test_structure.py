@@ -18,7 +18,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("core", ("lego", "lego.utils", "lego.mesh", "lego.remesh", "lego.sampling", "lego.nets", "lego.checkpoints",
               "lego.flame_layout",
               "lego.flame_pickle", "lego.morphable", "lego.render", "lego.viz")),
-    ("models", ("lego.heads", "lego.styles", "lego.exemplar", "lego.arkit")),
+    ("models", ("lego.heads", "lego.styles", "lego.style_zoo", "lego.exemplar", "lego.arkit")),
     ("methods", ("lego.losses", "lego.pretrain", "lego.transfers", "lego.finetune", "lego.distill",
                  "lego.recipes", "lego.encoders", "lego.mage")),
     ("evaluation", ("lego.metrics", "lego.scores")),
