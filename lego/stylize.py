@@ -69,7 +69,7 @@ MAX_INPUT_VERTICES = 2_000_000
 #: faster than the vertex count (a 145k-vertex scan took 62 s and 1.6 GB whole).
 MAGE_MAX_VERTICES = 20_000
 
-__all__ = ["MAX_INPUT_VERTICES", "MAGE_MAX_VERTICES", "check_input_size", "reduced_for_mage", "Stylized", "Stylizer", "blend", "check_blend_weights", "BLEND_WEIGHT_RANGE", "TOPOLOGIES", "locate_points",
+__all__ = ["MAX_INPUT_VERTICES", "MAGE_MAX_VERTICES", "FrameError", "check_input_size", "reduced_for_mage", "Stylized", "Stylizer", "blend", "check_blend_weights", "BLEND_WEIGHT_RANGE", "TOPOLOGIES", "locate_points",
            "displace_points"]
 
 #: The range of each weight of :func:`blend`: from 0 to 1 interpolates; beyond it, up to one style's length
@@ -250,7 +250,7 @@ class Stylizer:
                               max_points=self.refine_points)
             self.last_fit_mm = fit_residual_mm(self.ds, self.model, z, verts)
             if self.max_fit_mm is not None and self.last_fit_mm > self.max_fit_mm:
-                raise ValueError(
+                raise FrameError(
                     f"the face's points lie {self.last_fit_mm:.1f} mm RMS from the head fitted to them (at most "
                     f"{self.max_fit_mm:g} mm expected): it is not in the head's frame (rotated, mirrored, upside "
                     "down, or in other units); pass --align (lego.mage.align_to_template) to bring it there. "
@@ -310,6 +310,10 @@ class Stylizer:
         styled = dt.deform_template(self.model, z)[0].double().numpy()
         tf = self.model.faces.numpy()
         return displace_points(face.verts, locate_points(recon, tf, face.verts), styled - recon, tf)
+
+
+class FrameError(ValueError):
+    """A face the refined fit lies too far from (:attr:`Stylizer.max_fit_mm`): not in the head's frame."""
 
 
 def check_input_size(n_verts: int) -> None:

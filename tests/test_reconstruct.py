@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -58,6 +60,8 @@ def test_reconstruct_with_align_writes_back_in_the_input_frame_and_units(head, f
     assert main(["reconstruct", str(src), "--align", "--model", "tiny", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "rotation 20.0 deg" in printed and "input's frame and units" in printed
+    inliers = re.search(r"(\d+) % of the points within 2 mm", printed)
+    assert inliers and int(inliers.group(1)) >= 95  # a whole face, aligned: nearly every point fits
     assert _surface_rms(load_mesh(out).verts, given, faces) < 0.1  # centimetres: within a millimetre
     # stylize --align lands in the input's frame too, in both topologies
     for topology in ("template", "input"):
@@ -68,3 +72,8 @@ def test_reconstruct_with_align_writes_back_in_the_input_frame_and_units(head, f
         assert np.abs(moved.mean(0) - given.mean(0)).max() < 3.0 and 10 < np.ptp(moved[:, 1]) < 60  # cm, on it
     assert main(["reconstruct", str(src), "--model", "tiny", "--out", str(tmp_path / "x.obj")]) == 2
     assert "align" in capsys.readouterr().err and not (tmp_path / "x.obj").exists()
+    # A fit that fails its check after --align puts the doubt on the alignment (forced here by a tiny bound).
+    assert main(["reconstruct", str(src), "--align", "--model", "tiny", "--out", str(tmp_path / "y.obj"),
+                 "--max-fit-mm", "0.001"]) == 2
+    err = capsys.readouterr().err
+    assert "--align aligned to the template: scale" in err and "the alignment is likely wrong" in err

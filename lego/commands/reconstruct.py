@@ -8,7 +8,7 @@ from os import PathLike
 from typing import Any
 
 from lego.assets import DEFAULT_HEAD
-from lego.commands.stylize import align_input, print_report, read_job, write_result
+from lego.commands.stylize import align_input, aligned_or_explained, print_report, read_job, write_result
 from lego.mage.fit import MAX_FIT_RESIDUAL_MM
 from lego.stylize import Stylizer
 
@@ -29,7 +29,8 @@ def run_reconstruct(input_path: str | PathLike, out: str | PathLike, *, topology
     stylizer = Stylizer.default(refine_steps, head=model, max_fit_mm=max_fit_mm)
     load_time = time.perf_counter() - start
     face, fit = align_input(face, stylizer.model, input_path) if align else (face, None)
-    result = stylizer.reconstruct(face, topology=target, expression=psi)
+    with aligned_or_explained(fit):
+        result = stylizer.reconstruct(face, topology=target, expression=psi)
     return write_result(out, result, fit, {"load": load_time}, stylizer.last_fit_mm)
 
 

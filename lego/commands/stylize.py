@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from os import PathLike
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,7 @@ from lego.mage.fit import MAX_FIT_RESIDUAL_MM
 from lego.mesh import Mesh, load_mesh, save_mesh
 from lego.morphable import MorphableModel, check_coefficients
 from lego.nets import SurfaceDeformationNetwork
-from lego.stylize import TOPOLOGIES, Stylized, Stylizer, blend, check_blend_weights, check_input_size
+from lego.stylize import TOPOLOGIES, FrameError, Stylized, Stylizer, blend, check_blend_weights, check_input_size
 from lego.utils import check_new_output
 
 
@@ -65,8 +66,22 @@ def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequ
         style = stylizer.style(styles[0])
     load_time = time.perf_counter() - start
     face, fit = align_input(face, stylizer.model, input_path) if align else (face, None)
-    result = stylizer.stylize(face, style, topology=target, expression=psi)
+    with aligned_or_explained(fit):
+        result = stylizer.stylize(face, style, topology=target, expression=psi)
     return write_result(out, result, fit, {"load": load_time}, stylizer.last_fit_mm)
+
+
+@contextmanager
+def aligned_or_explained(fit: Alignment | None) -> Iterator[None]:
+    """Run a stylizer call; a :class:`FrameError` after ``--align`` says the alignment itself is the doubt."""
+    try:
+        yield
+    except FrameError as exc:
+        if fit is None:
+            raise
+        raise FrameError(f"--align {fit.summary()}, yet {exc.args[0].split(':', 1)[0]}: the alignment is likely "
+                         "wrong (a partial face or a mask can match another part of the head); "
+                         "--max-fit-mm 0 takes it as it is") from exc
 
 
 def read_job(input_path: str | PathLike, out: str | PathLike, topology: str, expression: str | None, *,

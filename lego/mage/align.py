@@ -39,7 +39,7 @@ from lego.morphable import MAX_COEFFICIENT, MorphableModel
 from lego.remesh import closest_point
 from lego.sampling import sample_point_cloud
 
-__all__ = ["Alignment", "align_to_template"]
+__all__ = ["Alignment", "align_to_template", "INLIER_DISTANCE"]
 
 #: Points used while searching over starting guesses (the winner is refined with all points).
 SEARCH_POINTS = 600
@@ -53,6 +53,10 @@ MODEL_NOISE = 0.001
 MAX_SCALE_STEP = 0.02
 
 
+#: meters: an aligned point this close to the model's surface fitted to it counts as an inlier.
+INLIER_DISTANCE = 0.002
+
+
 @dataclass(frozen=True)
 class Alignment:
     """The result of :func:`align_to_template`.
@@ -63,6 +67,7 @@ class Alignment:
         scale: its uniform scale factor (1000 x 0.001: millimetres to meters).
         rms: meters, RMS distance from the aligned points to the model's surface fitted to them.
         converged: ``rms <= max_rms`` (what the caller asked for).
+        inliers: the share of the points within :data:`INLIER_DISTANCE` of that surface.
     """
 
     verts: np.ndarray
@@ -71,6 +76,7 @@ class Alignment:
     rms: float
     converged: bool
     coefficients: np.ndarray | None = None  # (S + E,) the model fit the refinement ended with
+    inliers: float | None = None  # the share of the points within INLIER_DISTANCE of that fit
 
     @property
     def rotation_degrees(self) -> float:
@@ -87,8 +93,10 @@ class Alignment:
 
     def summary(self) -> str:
         """One line for a command's output: the scale, rotation and residual found."""
+        inliers = "" if self.inliers is None else (f", {100 * self.inliers:.0f} % of the points within "
+                                                    f"{INLIER_DISTANCE * 1000:g} mm")
         return (f"aligned to the template: scale {self.scale:.6g}, rotation {self.rotation_degrees:.1f} deg, "
-                f"residual {self.rms * 1000:.2f} mm RMS")
+                f"residual {self.rms * 1000:.2f} mm RMS{inliers}")
 
 
 def _principal_axes(p: np.ndarray) -> np.ndarray:
@@ -174,7 +182,7 @@ def _model_refine(p: np.ndarray, model: MorphableModel, matrix: np.ndarray,
         matrix, coef = step @ matrix, x[7:]
     moved = p @ matrix[:3, :3].T + matrix[:3, 3]
     _, _, _, dist = closest_point(template + dirs @ coef, faces, moved)
-    return matrix, coef, float(np.sqrt(np.mean(dist ** 2)))
+    return matrix, coef, float(np.sqrt(np.mean(dist ** 2))), float(np.mean(dist <= INLIER_DISTANCE))
 
 
 def align_to_template(verts: Any, model: MorphableModel, *, faces: Any = None, max_iterations: int = 40,
@@ -229,8 +237,8 @@ def align_to_template(verts: Any, model: MorphableModel, *, faces: Any = None, m
             if best is None or cost < best[0]:
                 best = (cost, matrix)
     assert best is not None
-    matrix, coef, final = _model_refine(p, model, best[1], rng)
+    matrix, coef, final, inliers = _model_refine(p, model, best[1], rng)
     moved = p @ matrix[:3, :3].T + matrix[:3, 3]
     scale = float(np.cbrt(np.linalg.det(matrix[:3, :3])))
     return Alignment(verts=np.asarray(moved), matrix=np.asarray(matrix), scale=scale, rms=final,
-                     converged=final <= max_rms, coefficients=coef)
+                     converged=final <= max_rms, coefficients=coef, inliers=inliers)
