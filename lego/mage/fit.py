@@ -74,7 +74,7 @@ MAX_FIT_RESIDUAL_MM = 2.5
 
 
 def fit_residual_mm(ds: nn.Module, model: MorphableModel, z: Tensor, points: Any, *,
-                    max_points: int = 2000, seed: int = 0) -> float:
+                    max_points: int = 1000, seed: int = 0) -> float:
     """RMS distance, mm, of ``points (P, 3)`` (meters; a seeded subset of at most ``max_points``) from
     the surface ``D_S(template; z)``: exact closest points on its triangles."""
     p = np.asarray(points.detach().cpu().numpy() if isinstance(points, Tensor) else points, dtype=np.float64)
