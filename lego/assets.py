@@ -78,7 +78,8 @@ class Head:
             10k-vertex face from 6.4 to 3.6 s: measured on 4 held-out faces with expressions, the face region's
             surface error went from 0.596 / 0.686 / 0.580 mm (a 2k decimation / a 4k noisy cloud / a 10k
             remesh) to 0.615 / 0.681 / 0.597 mm, and the refinement of the 10k mesh from 6.3 to 2.4 s;
-            50 steps gave 0.659 / 0.694 / 0.672 mm, and larger learning rates at fewer steps were worse.
+            50 steps gave 0.659 / 0.694 / 0.672 mm, and larger learning rates at fewer steps were worse
+            (``benchmarks/refine_settings.py``).
     """
 
     name: str

@@ -467,7 +467,8 @@ def test_a_face_off_the_template_frame_is_pointed_at_align(head, tmp_path, capsy
 @pytest.mark.parametrize("turn", [("x", 90), ("x", 180), ("z", 90), ("mirror", "z")])
 def test_a_face_turned_or_facing_backwards_is_refused_without_align(head, tmp_path, capsys, turn):
     # A held-out face: the frame check (centroid, size) passes, only the fit's residual tells (measured on
-    # the tiny head: 0.1 mm RMS in the right frame, 3.5-10 mm turned or backwards).
+    # the tiny head, the mesh form: 0.1 mm RMS in the right frame, 3.5-10 mm turned or backwards;
+    # benchmarks/frame_check.py gives every form).
     from scipy.spatial.transform import Rotation
 
     from lego.metrics import held_out_coefficients

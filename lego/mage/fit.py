@@ -65,11 +65,11 @@ DEFAULT_REFINE_LR = 0.02
 
 
 #: A refined fit whose surface lies farther than this (RMS, mm) from the face's points is refused
-#: (``lego.stylize.Stylizer.max_fit_mm``): the face is not in the head's frame. Measured on the ICT
-#: head after the refinement, faces of the model's own span in four forms (the mesh, a 1.5k
-#: decimation, a 3k cloud with 0.5 mm noise, the face region alone) lie 0.44-1.04 mm from it, faces
-#: with all 100 of ICT's identity modes (60 beyond the head's) 0.63-1.04 mm; the same faces turned
-#: 90 or 180 degrees about any axis, or facing backwards, 3.0-10.8 mm, turned 15-30 degrees 1.6-5.8 mm.
+#: (``lego.stylize.Stylizer.max_fit_mm``): the face is not in the head's frame. Measured by
+#: ``benchmarks/frame_check.py`` on the ICT head: held-out faces in four forms (the mesh, a 1.5k
+#: decimation, a noisy 3k cloud, the face region alone) lie 0.44-1.09 mm from their fit, faces with all
+#: 100 of ICT's identity modes 0.61-1.16 mm; turned 90 or 180 degrees or facing backwards 2.40-10.5 mm
+#: (47 of 48 refused), turned 15-30 degrees 1.26-5.85 mm (26 of 32 refused).
 MAX_FIT_RESIDUAL_MM = 2.5
 
 
