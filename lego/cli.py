@@ -61,8 +61,14 @@ def _add_mesh_job_options(p: argparse.ArgumentParser, model_option: dict) -> Non
     _add_fit_check_option(p)
 
 
+def _fit_bound(text: str) -> float | None:
+    """``--max-fit-mm``: millimetres, 0 for no check (None)."""
+    value = float(text)
+    return None if value == 0 else value
+
+
 def _add_fit_check_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--max-fit-mm", type=float, default=MAX_FIT_RESIDUAL_MM, metavar="MM",
+    p.add_argument("--max-fit-mm", type=_fit_bound, default=MAX_FIT_RESIDUAL_MM, metavar="MM",
                    help=f"refuse a face that the refined fit lies farther from than this, RMS (default "
                         f"{MAX_FIT_RESIDUAL_MM:g}: a face in another frame; 0: no check)")
 

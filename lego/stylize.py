@@ -54,6 +54,7 @@ from lego.mage.fit import (
     DEFAULT_REFINE_STEPS,
     MAX_FIT_POINTS,
     MAX_FIT_RESIDUAL_MM,
+    at_most,
     fit_residual_mm,
     refine_latent,
 )
@@ -250,11 +251,7 @@ class Stylizer:
                               max_points=self.refine_points)
             self.last_fit_mm = fit_residual_mm(self.ds, self.model, z, verts)
             if self.max_fit_mm is not None and self.last_fit_mm > self.max_fit_mm:
-                raise FrameError(
-                    f"the face's points lie {self.last_fit_mm:.1f} mm RMS from the head fitted to them (at most "
-                    f"{self.max_fit_mm:g} mm expected): it is not in the head's frame (rotated, mirrored, upside "
-                    "down, or in other units); pass --align (lego.mage.align_to_template) to bring it there. "
-                    "A face this unlike the model (hair, shoulders) may pass a larger --max-fit-mm")
+                raise FrameError(self.last_fit_mm, self.max_fit_mm)
         return z if expression is None else self.with_expression(z, expression)
 
     def stylize(self, face: Mesh | str | PathLike, style: Any, *, topology: str | Mesh = "template",
@@ -313,7 +310,24 @@ class Stylizer:
 
 
 class FrameError(ValueError):
-    """A face the refined fit lies too far from (:attr:`Stylizer.max_fit_mm`): not in the head's frame."""
+    """A face the refined fit lies too far from (:attr:`Stylizer.max_fit_mm`): not in the head's frame.
+
+    Attributes:
+        residual_mm, bound_mm: the fit's RMS distance from the face's points, and the bound it passed.
+    """
+
+    def __init__(self, residual_mm: float, bound_mm: float) -> None:
+        self.residual_mm, self.bound_mm = residual_mm, bound_mm
+        super().__init__(
+            f"{self.finding}: it is not in the head's frame (rotated, mirrored, upside down, or in other units); "
+            "pass --align (lego.mage.align_to_template) to bring it there. A face this unlike the model "
+            "(hair, shoulders) may pass a larger --max-fit-mm")
+
+    @property
+    def finding(self) -> str:
+        """What was measured, in words."""
+        return (f"the face's points lie {self.residual_mm:.1f} mm RMS from the head fitted to them (at most "
+                f"{self.bound_mm:g} mm expected)")
 
 
 def check_input_size(n_verts: int) -> None:
@@ -327,13 +341,12 @@ def reduced_for_mage(verts: Any, faces: Any) -> tuple[np.ndarray, np.ndarray | N
     """What MAGE reads of a face over :data:`MAGE_MAX_VERTICES` vertices: a mesh quadric-decimated to that
     many vertices (``lego.remesh.decimate``), a cloud (or a mesh that will not decimate) a seeded subsample
     of that many points. The refinement and the outputs still use every vertex."""
-    v = np.asarray(verts.detach().cpu().numpy() if isinstance(verts, Tensor) else verts, dtype=np.float64)
     if faces is not None:
         try:
-            return decimate(v, np.asarray(faces), vertex_count=MAGE_MAX_VERTICES)
+            return decimate(verts, faces, vertex_count=MAGE_MAX_VERTICES)
         except ValueError:  # degenerate or non-manifold: read it as a cloud
             pass
-    return v[np.random.default_rng(0).choice(len(v), MAGE_MAX_VERTICES, replace=False)], None
+    return at_most(verts, MAGE_MAX_VERTICES), None
 
 
 def _drop_unreferenced(verts: Any, faces: Any) -> tuple[Any, Any]:

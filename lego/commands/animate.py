@@ -86,5 +86,5 @@ def main(args: argparse.Namespace) -> None:
     report = run_animation(args.input, args.out, style=args.style, clip=args.clip, frames=args.frames,
                            size=args.size, fps=args.fps, meshes_dir=args.meshes, force=args.force,
                            preset=args.preset, model=args.model, arkit=args.arkit,
-                           max_fit_mm=args.max_fit_mm or None)
+                           max_fit_mm=args.max_fit_mm)
     print(f"wrote {report['path']} ({report['frames']} frames) in {report['seconds']} s")

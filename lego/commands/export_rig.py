@@ -35,6 +35,6 @@ def run_export_rig(input_path: str | PathLike, out: str | PathLike, *, style: st
 def main(args: argparse.Namespace) -> None:
     report = run_export_rig(args.input, args.out, style=args.style, amplitude=args.amplitude,
                             jaw_angle=args.jaw, preset=args.preset, model=args.model,
-                            max_fit_mm=args.max_fit_mm or None)
+                            max_fit_mm=args.max_fit_mm)
     print(f"wrote {len(report['files'])} files to {args.out}: neutral.obj, {len(report['targets'])} targets "
           "as OBJ, and rig.glb with them as morph targets")

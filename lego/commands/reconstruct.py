@@ -37,4 +37,4 @@ def run_reconstruct(input_path: str | PathLike, out: str | PathLike, *, topology
 def main(args: argparse.Namespace) -> None:
     print_report(run_reconstruct(args.input, args.out, topology=args.topology, expression=args.expression,
                                  align=args.align, force=args.force, refine_steps=args.refine_steps,
-                                 model=args.model, max_fit_mm=args.max_fit_mm or None))
+                                 model=args.model, max_fit_mm=args.max_fit_mm))

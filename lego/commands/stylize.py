@@ -79,9 +79,9 @@ def aligned_or_explained(fit: Alignment | None) -> Iterator[None]:
     except FrameError as exc:
         if fit is None:
             raise
-        raise FrameError(f"--align {fit.summary()}, yet {exc.args[0].split(':', 1)[0]}: the alignment is likely "
-                         "wrong (a partial face or a mask can match another part of the head); "
-                         "--max-fit-mm 0 takes it as it is") from exc
+        raise ValueError(f"--align {fit.summary()}, yet {exc.finding}: the alignment is likely wrong (a partial "
+                         "face or a mask can match another part of the head); --max-fit-mm 0 takes it as it "
+                         "is") from exc
 
 
 def read_job(input_path: str | PathLike, out: str | PathLike, topology: str, expression: str | None, *,
@@ -148,7 +148,7 @@ def main(args: argparse.Namespace) -> None:
     report = run_stylize(args.input, args.out, styles=styles, weights=weights, topology=args.topology,
                          expression=args.expression, align=args.align, force=args.force,
                          refine_steps=args.refine_steps, preset=args.preset, model=args.model,
-                         max_fit_mm=args.max_fit_mm or None)
+                         max_fit_mm=args.max_fit_mm)
     print_report(report)
 
 

@@ -50,7 +50,7 @@ from lego.morphable import MorphableModel
 from lego.remesh import OneRingClosestPoint, closest_point
 from lego.utils import frozen
 
-__all__ = ["refine_latent", "fit_residual_mm", "MAX_FIT_POINTS", "DEFAULT_REFINE_STEPS", "DEFAULT_REFINE_LR",
+__all__ = ["refine_latent", "fit_residual_mm", "at_most", "MAX_FIT_POINTS", "DEFAULT_REFINE_STEPS", "DEFAULT_REFINE_LR",
            "MAX_FIT_RESIDUAL_MM"]
 
 #: At most this many input points take part (a random, seeded subset of larger inputs).
@@ -73,13 +73,17 @@ DEFAULT_REFINE_LR = 0.02
 MAX_FIT_RESIDUAL_MM = 2.5
 
 
+def at_most(points: Any, n: int, seed: int = 0) -> np.ndarray:
+    """``points (P, 3)`` as float64 numpy, or a seeded subset of ``n`` of them when there are more."""
+    p = np.asarray(points.detach().cpu().numpy() if isinstance(points, Tensor) else points, dtype=np.float64)
+    return p[np.random.default_rng(seed).choice(len(p), n, replace=False)] if len(p) > n else p
+
+
 def fit_residual_mm(ds: nn.Module, model: MorphableModel, z: Tensor, points: Any, *,
                     max_points: int = 1000, seed: int = 0) -> float:
     """RMS distance, mm, of ``points (P, 3)`` (meters; a seeded subset of at most ``max_points``) from
     the surface ``D_S(template; z)``: exact closest points on its triangles."""
-    p = np.asarray(points.detach().cpu().numpy() if isinstance(points, Tensor) else points, dtype=np.float64)
-    if len(p) > max_points:
-        p = p[np.random.default_rng(seed).choice(len(p), max_points, replace=False)]
+    p = at_most(points, max_points, seed)
     with torch.no_grad():
         recon = ds.deform_template(model, z)[0].detach().cpu().double().numpy()
     distance = closest_point(recon, model.faces.cpu().numpy(), p)[3]
@@ -132,8 +136,7 @@ def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any,
     if steps == 0:
         return z0
     device, dtype = z0.device, z0.dtype
-    if len(p) > max_points:
-        p = p[np.random.default_rng(seed).choice(len(p), max_points, replace=False)]
+    p = at_most(p, max_points, seed)
     target = torch.as_tensor(p, dtype=dtype, device=device)
     input_tree = cKDTree(p)
     template_faces_np = model.faces.cpu().numpy().astype(np.int64)
