@@ -10,7 +10,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.lego-installed
 TORCH ?= torch==2.14.1 torchvision==0.29.1
-EXTRAS ?= test,clip,lab
+EXTRAS ?= test,clip,lab,photo
 export PYTHONHASHSEED := 0
 
 .PHONY: setup demo test unit notebooks data ict-data clean lab browser-test rig-clients lint

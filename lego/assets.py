@@ -38,12 +38,13 @@ from lego.mage.fit import DEFAULT_REFINE_LR, DEFAULT_REFINE_STEPS, MAX_FIT_POINT
 from lego.mage.model import MAGE
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
+from lego.photo.embedding import LandmarkEmbedding
 from lego.recipes import RECIPES, SHIPPED_RECIPES
 from lego.styles import STYLES
 from lego.utils import data_dir, data_root
 
 __all__ = ["DEFAULT_HEAD", "Head", "HEADS", "head_files", "user_head", "MODEL_SUFFIXES", "dt_path", "load_model", "load_ds", "load_style", "load_encoder", "load_mage",
-           "load_exemplar", "DEFAULT_STYLE_PRESET", "STYLE_PRESETS", "SHIPPED_PRESETS"]
+           "load_exemplar", "load_landmark_embedding", "DEFAULT_STYLE_PRESET", "STYLE_PRESETS", "SHIPPED_PRESETS"]
 
 #: The head the main job (demo, stylize, blend, animate, export-rig, reconstruct) runs on.
 DEFAULT_HEAD = "ict"
@@ -80,6 +81,8 @@ class Head:
             remesh) to 0.615 / 0.681 / 0.597 mm, and the refinement of the 10k mesh from 6.3 to 2.4 s;
             50 steps gave 0.659 / 0.694 / 0.672 mm, and larger learning rates at fewer steps were worse
             (``benchmarks/refine_settings.py``).
+        photo_landmarks: the file of the landmark embedding a photo's 68 detected points are fitted with
+            (:mod:`lego.photo.embedding`; None: the model's own ``multipie_NN`` vertices, if it has them).
     """
 
     name: str
@@ -94,6 +97,7 @@ class Head:
     refine_lr: float = DEFAULT_REFINE_LR
     refine_steps: int = DEFAULT_REFINE_STEPS
     refine_points: int = MAX_FIT_POINTS
+    photo_landmarks: str | None = None
 
     @property
     def model_path(self) -> Path:
@@ -128,7 +132,7 @@ HEADS: dict[str, Head] = {
     # cameras and shading), so it shares the tiny head's image encoder.
     "ict": Head("ict", lambda: data_root() / "ict", "ict_head.npz", "ds.pt", "mage.pt", None, tuple(STYLES),
                 "lego build-data --model ict --from PATH/TO/ict_face_model_light.npz", ds_preset="face",
-                refine_lr=0.01, refine_steps=75, refine_points=4000),
+                refine_lr=0.01, refine_steps=75, refine_points=4000, photo_landmarks="photo_landmarks.json"),
 }
 
 
@@ -263,3 +267,23 @@ def load_exemplar(style: str, head_name: str = "tiny") -> Exemplar:
     if style not in entry.styles:
         raise ValueError(f"unknown style {style!r}; shipped styles: {sorted(entry.styles)}")
     return read_exemplar(entry.exemplar_dir / f"{style}.npz", hint=f"run `{entry.rebuild}` to regenerate it")
+
+
+def load_landmark_embedding(head_name: str | PathLike = DEFAULT_HEAD, model: MorphableModel | None = None
+                            ) -> LandmarkEmbedding:
+    """Where a photo's 68 detected landmarks lie on a head: its calibrated file (``Head.photo_landmarks``), or
+    the model's own ``multipie_NN`` vertices.
+
+    Raises:
+        ValueError: the head has neither (the tiny head, a FLAME pickle: no 68-point landmarks).
+        FileNotFoundError: the head's calibrated file is missing.
+    """
+    entry = head_files(head_name)
+    model = load_model(head_name) if model is None else model
+    if entry.photo_landmarks is None:
+        return LandmarkEmbedding.from_vertices(model)
+    path = entry.folder() / entry.photo_landmarks
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing; restore it from git or rebuild it with "
+                                "`python benchmarks/avatar_fit.py --calibrate` (needs the photo extra)")
+    return LandmarkEmbedding.load(path).check(model)

@@ -22,6 +22,8 @@
                                     the same driven by ARKit blendshape weights (Live Link Face, MediaPipe)
     lego export-rig FACE --style NAME --out DIR
                                     the stylized neutral and one target per expression (OBJ, GLB morphs)
+    lego avatar PHOTO --style NAME --out DIR
+                                    a photo's face fitted and stylized, with its rig (the photo extra)
 
 Every command checks its inputs and that its output can be written before any
 work, never replaces an existing output without ``--force`` (``--resume`` for
@@ -137,6 +139,26 @@ def _add_application_parsers(sub: argparse._SubParsersAction, force_help: str) -
     p.add_argument("--preset", **preset_option)
     _add_fit_check_option(p)
     p.set_defaults(command_module="export_rig")
+    _add_avatar_parser(sub, model_option, preset_option)
+
+
+def _add_avatar_parser(sub: argparse._SubParsersAction, model_option: dict, preset_option: dict) -> None:
+    p = sub.add_parser("avatar", help="a photo to a stylized, animatable face (the paper's image-based avatar, "
+                       "offline; needs the photo extra)")
+    p.add_argument("photo", type=Path, help="the photo: PNG, JPEG, ... with a face seen from the front or up to "
+                   "about 45 degrees turned")
+    p.add_argument("--style", required=True, help="a style of the head (cartoon, goblin, ogre, alien, elf) or a D_T file")
+    p.add_argument("--out", type=Path, required=True,
+                   help="output folder (new, empty, or an earlier avatar's): fitted.obj, stylized.obj, rig.glb, "
+                        "fit.png, report.json")
+    p.add_argument("--face", type=int, default=None, metavar="N",
+                   help="which face when the photo has several, numbered by the detector's confidence (default 0)")
+    p.add_argument("--amplitude", type=float, default=None,
+                   help="each rig target's blend weight (default 1, the whole expression)")
+    p.add_argument("--model", **{**model_option, "help": f"the head (default {DEFAULT_HEAD}); it needs the 68 "
+                                 "landmarks, which the ICT head has"})
+    p.add_argument("--preset", **preset_option)
+    p.set_defaults(command_module="avatar")
 
 
 def _add_training_parsers(sub: argparse._SubParsersAction, force_help: str, model_help: str,

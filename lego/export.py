@@ -41,7 +41,7 @@ from lego.stylize import Stylizer
 from lego.utils import atomic_dir, check_output_dir
 
 __all__ = ["RIG_OWNER", "JAW_TARGET", "jaw_target_name", "target_file_names", "vertex_normals", "rig_glb",
-           "read_rig_glb", "default_amplitude", "export_blendshapes"]
+           "read_rig_glb", "default_amplitude", "rig_targets", "export_blendshapes"]
 
 RIG_OWNER = "lego export-rig"
 #: The skinned jaw's target name: ARKit's, so a client retargeting ARKit weights drives it.
@@ -173,6 +173,22 @@ def default_amplitude(model: MorphableModel) -> float:
     return 1.0 if model.expression_prior == "blendshape" else 2.0
 
 
+def rig_targets(stylizer: Stylizer, dt: Any, z: torch.Tensor, *, amplitude: float, jaw_angle: float = 0.3
+                ) -> tuple[np.ndarray, list[np.ndarray], list[str]]:
+    """A stylized rig's shapes: the neutral ``(N, 3)`` (D_T at ``z`` with a neutral expression), one target per
+    expression at ``amplitude`` (and the opened jaw on a head with a skinned one), and the targets' names."""
+    model = stylizer.model
+    e = model.n_expr
+    jaw = jaw_target_name(model)
+    with torch.no_grad():
+        psi = torch.cat([torch.zeros(1, e), amplitude * torch.eye(e)])
+        shapes = dt.deform_template(model, stylizer.with_expression(z, psi))
+        targets = [s.numpy() for s in shapes[1:]]
+        if jaw:
+            targets.append(open_jaw(model, shapes[:1], jaw_angle)[0].numpy())
+    return shapes[0].numpy(), targets, list(model.expression_names) + ([jaw] if jaw else [])
+
+
 def export_blendshapes(stylizer: Stylizer, face: Any, style: Any, out: str | Path, *, amplitude: float | None = None,
                        jaw_angle: float = 0.3, z: torch.Tensor | None = None) -> dict[str, Any]:
     """Write a stylized blend-shape rig of ``face`` in ``style`` to the folder ``out`` (see the module docstring).
@@ -200,19 +216,12 @@ def export_blendshapes(stylizer: Stylizer, face: Any, style: Any, out: str | Pat
     check_coefficients(amplitude, "the amplitude (--amplitude)")
     check_coefficients(jaw_angle, "the jaw angle (--jaw)", MAX_JAW_RADIANS)
     model = stylizer.model
-    dt = stylizer.style(style)
-    e = model.n_expr
     jaw = jaw_target_name(model)
     with torch.no_grad():
         z = stylizer.encode(face.verts, face.faces) if z is None else z
-        psi = torch.cat([torch.zeros(1, e), amplitude * torch.eye(e)])
-        shapes = dt.deform_template(model, stylizer.with_expression(z, psi))
-        targets = [s.numpy() for s in shapes[1:]]
-        if jaw:
-            targets.append(open_jaw(model, shapes[:1], jaw_angle)[0].numpy())
-    neutral = shapes[0].numpy()
+    neutral, targets, target_names = rig_targets(stylizer, stylizer.style(style), z, amplitude=amplitude,
+                                                 jaw_angle=jaw_angle)
     faces = model.faces.numpy()
-    target_names = list(model.expression_names) + ([jaw] if jaw else [])
     files = target_file_names(model.expression_names, jaw)
     summary = {"style": str(style) if isinstance(style, (str, Path)) else "custom D_T", "amplitude": amplitude,
                "jaw_angle": jaw_angle if jaw else None, "jaw_target": jaw, "targets": target_names,

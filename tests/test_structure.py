@@ -20,10 +20,10 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
               "lego.flame_pickle", "lego.morphable", "lego.render", "lego.viz")),
     ("models", ("lego.heads", "lego.styles", "lego.style_zoo", "lego.exemplar", "lego.arkit")),
     ("methods", ("lego.losses", "lego.pretrain", "lego.transfers", "lego.finetune", "lego.distill",
-                 "lego.recipes", "lego.encoders", "lego.mage")),
+                 "lego.recipes", "lego.encoders", "lego.mage", "lego.photo")),
     ("evaluation", ("lego.metrics", "lego.scores")),
     ("registry", ("lego.assets",)),
-    ("applications", ("lego.stylize", "lego.animate", "lego.export", "lego.demo", "lego.widgets")),
+    ("applications", ("lego.stylize", "lego.animate", "lego.export", "lego.demo", "lego.widgets", "lego.avatar")),
     ("commands", ("lego.cli", "lego.commands")),
 )
 #: Imports of lego kept inside a function on purpose: (module, imported module), each with its reason

@@ -1,0 +1,38 @@
+"""``lego avatar``: a photo's face fitted with the ICT head, stylized, and rigged (:mod:`lego.avatar`)."""
+
+from __future__ import annotations
+
+import argparse
+from os import PathLike
+from typing import Any
+
+from lego.assets import DEFAULT_HEAD
+from lego.avatar import AVATAR_OWNER, make_avatar
+from lego.morphable import check_coefficients
+from lego.photo.detect import read_photo
+from lego.utils import check_output_dir
+
+
+def run_avatar(photo: str | PathLike, out: str | PathLike, *, style: str, face: int | None = None,
+               amplitude: float | None = None, model: str = DEFAULT_HEAD, preset: str | None = None) -> dict[str, Any]:
+    """Read the photo and write the avatar folder; the report (``report.json``) comes back."""
+    check_output_dir(out, owner=AVATAR_OWNER)
+    if amplitude is not None:
+        check_coefficients(amplitude, "--amplitude")
+    if face is not None and face < 0:
+        raise ValueError(f"--face must be 0 or more (0: the most confident face), got {face}")
+    image = read_photo(photo)  # a missing or broken photo fails before the networks load
+    return make_avatar(image, style, out, head=model, preset=preset, face=face, amplitude=amplitude,
+                       photo_name=str(photo))
+
+
+def main(args: argparse.Namespace) -> None:
+    report = run_avatar(args.photo, args.out, style=args.style, face=args.face, amplitude=args.amplitude,
+                        model=args.model, preset=args.preset)
+    found = report["faces_found"]
+    turn = report["turn_deg"]
+    print(f"{args.photo}: {len(found)} face(s) found, fitted face {report['face']} (box "
+          f"{[round(v) for v in report['face_box']]}); landmarks reproject within {report['reprojection_px']:.2f} px "
+          f"RMS, {report['reprojection_share']:.1%} of the face box; head turned yaw {turn['yaw']:.0f}, pitch "
+          f"{turn['pitch']:.0f}, roll {turn['roll']:.0f} degrees")
+    print(f"wrote {args.out}: {', '.join(report['files'])}")
