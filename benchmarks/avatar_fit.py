@@ -42,6 +42,19 @@ POSES = ((0, 0), (20, 5), (-20, -5), (35, 0), (-35, 5), (10, -10))
 LENSES = (20.0, 30.0, 45.0)
 
 
+def depth_share(model, verts: np.ndarray, truth: np.ndarray, rotation: np.ndarray) -> tuple[float, float]:
+    """The face-region error after the best rigid motion, split (mm RMS) into the image plane's two axes together
+    and the camera's line of sight: what 68 landmarks see and what they do not."""
+    idx = model.regions["face"].numpy()
+    a, b = verts[idx].astype(np.float64), truth[idx].astype(np.float64)
+    ca, cb = a.mean(0), b.mean(0)
+    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    rot = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    residual = ((a - ca) @ rot + cb - b) @ rotation.T  # in the camera's axes
+    return (float(1000 * np.sqrt(np.mean(np.sum(residual[:, :2] ** 2, 1)))),
+            float(1000 * np.sqrt(np.mean(residual[:, 2] ** 2))))
+
+
 def known_faces(model, n: int, seed: int, expression_std: float = 0.7):
     gen = torch.Generator().manual_seed(seed)
     shape, expression = model.sample_coefficients(n, generator=gen, expression_std=expression_std)
@@ -67,7 +80,7 @@ def evaluate(model, n: int, seed: int) -> None:
         true_err = rigid_error_mm(model, own.vertices(model), photo.verts)
         found = detect_faces(photo.image)
         if not found:
-            rows.append((i, mean, true_err, np.nan, np.nan, np.nan, np.nan))
+            rows.append((i, mean, true_err) + (np.nan,) * 10)
             print(f"{i:4d} {yaw:4d} {pitch:5d} {fov:4.0f} | {'none':>5} {'':>6} | {mean:5.2f} {true_err:7.2f}")
             continue
         det = found[0]
@@ -76,7 +89,11 @@ def evaluate(model, n: int, seed: int) -> None:
         for emb in (calibrated, vertices):
             fit = fit_landmarks(model, det.landmarks, photo.image_size, box_diagonal_px=det.diagonal_px, embedding=emb)
             errs.append((rigid_error_mm(model, fit.vertices(model), photo.verts), fit.reprojection_share))
-        rows.append((i, mean, true_err, errs[0][0], errs[1][0], inner, errs[0][1]))
+            if emb is calibrated:
+                split = depth_share(model, fit.vertices(model), photo.verts, photo.rotation)
+        rows.append((i, mean, true_err, errs[0][0], errs[1][0], inner, errs[0][1], *split,
+                     *depth_share(model, own.vertices(model), photo.verts, photo.rotation),
+                     *depth_share(model, model.v_template.numpy(), photo.verts, photo.rotation)))
         print(f"{i:4d} {yaw:4d} {pitch:5d} {fov:4.0f} | {'found':>5} {inner:6.1%} | {mean:5.2f} {true_err:7.2f} "
               f"{errs[0][0]:5.2f} {errs[1][0]:14.2f} | {errs[0][1]:6.2%}")
     a = np.array(rows, dtype=float)
@@ -90,6 +107,9 @@ def evaluate(model, n: int, seed: int) -> None:
               f"(worst {b[:, 2].max():.2f}); to dlib's {np.mean(b[ok, 3]):.2f} mm (worst {np.max(b[ok, 3]):.2f}), "
               f"through the model's vertices {np.mean(b[ok, 4]):.2f} mm; dlib's inner landmarks "
               f"{np.mean(b[ok, 5]):.1%} of the box from the true ones; reprojection {np.mean(b[ok, 6]):.2%}")
+        print(f"{'':>16}  in the image plane / along the line of sight (mm RMS): mean face "
+              f"{np.mean(b[ok, 11]):.2f} / {np.mean(b[ok, 12]):.2f}, true landmarks {np.mean(b[ok, 9]):.2f} / "
+              f"{np.mean(b[ok, 10]):.2f}, dlib's {np.mean(b[ok, 7]):.2f} / {np.mean(b[ok, 8]):.2f}")
 
 
 def sweep(model, n: int = 12, seed: int = 11) -> None:
