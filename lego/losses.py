@@ -12,7 +12,7 @@ renders and ``E`` the image encoder, both summed over the rig's views:
     L_CLIP   = || E(R(M_T)) - E(R(D_T(z_ref))) ||^2
     L_in     = || (E(R(M_S^samp)) - E(R(M_S))) - (E(R(M_T^samp)) - E(R(M_T))) ||^2
     L_across = || (E(R(M_T)) - E(R(M_S))) - (E(R(M_T^samp)) - E(R(M_S^samp))) ||^2
-    L_style  = sum_f 1 - cos(n_f(M_T), n_f(D_T([z_s^samp; z_e^ref])))
+    L_style  = mean_f 1 - cos(n_f(M_T), n_f(D_T([z_s^samp; z_e^ref])))
 
 with ``M_S^samp = D_S(z_samp)`` and ``M_T^samp = D_T(z_samp)``.
 
@@ -22,10 +22,12 @@ on the head's size. Embeddings are L2-normalized before any difference is
 taken (``LossWeights.normalize_embeddings``): CLIP's embedding norm carries
 no meaning, and on the unit sphere the image losses are bounded (each term
 at most 4 per view for ``L_CLIP``), which keeps one set of weights usable for
-the tiny encoder and for CLIP. ``L_style`` is averaged over faces rather
-than summed so that it does not scale with the mesh's resolution; the paper's
-sum is ``F`` times it, and ``LossWeights.official()`` scales the official weight
-by FLAME's face count accordingly.
+the tiny encoder and for CLIP. ``L_style`` is averaged over faces, as the official
+code does (``oneshot_train.py``: ``(1 - cos) * 0.004``, then ``.mean()`` over the faces),
+so it does not scale with the mesh's resolution; the paper writes it as a sum over
+faces, ``F`` times the mean (``FLAME_FACES`` on FLAME).
+The official weights, ``LossWeights.official()``, are the official code's numbers as
+it uses them.
 
 Note: in this squared-L2 form ``L_in`` and ``L_across`` are the same number,
 both are ``|| E(M_S^samp) - E(M_T^samp) - E(M_S) + E(M_T) ||^2``. They differ
@@ -49,24 +51,26 @@ __all__ = [
 
 STYLE_MODES = ("reference", "direct", "none")
 
-#: FLAME's face count: the official L_style is a sum over these faces, ours a mean.
+#: FLAME's face count: the paper's L_style is a sum over these faces, the official code's (and ours) a mean.
 FLAME_FACES = 9976
 
 
 @dataclass(frozen=True)
 class LossWeights:
     """Weights of the five losses; the defaults (``official()``) are the official code's
-    values, the starting point for CLIP-scale embeddings (retune them for the tiny encoder).
+    values (``configs/fine-tuning.yml``: lrecon 80, l1 0.002, l2 and l3 0.006, lreg 0.004), the
+    starting point for CLIP-scale embeddings (retune them for the tiny encoder).
 
-    ``style`` weighs the *mean* over faces; the official 0.004 weighs a sum over FLAME's
-    9,976 faces, so the same pull on FLAME is ``0.004 * FLAME_FACES`` here (about 39.9).
+    ``style`` weighs the *mean* over faces, as in the official code. (Until December 2026 this
+    course read the official 0.004 as the weight of a sum over FLAME's 9,976 faces and used
+    ``0.004 * FLAME_FACES``, about 39.9, here: 10^4 times the official pull.)
     """
 
     vert: float = 80.0
     clip: float = 0.002
     within: float = 0.006
     across: float = 0.006
-    style: float = 0.004 * FLAME_FACES
+    style: float = 0.004
     normalize_embeddings: bool = True
 
     @classmethod
@@ -81,9 +85,10 @@ class LossWeights:
         - image terms at a tenth of the official values: with the official ones the image
           losses pull D_T(z_samp) toward renders the tiny CNN scores like the style but that
           are not the style, and the error rises (0.41 -> 0.44 of the style displacement);
-        - ``style`` 0.0004 on the mean: the normals of one exemplar identity are the wrong
-          target for other identities; with L_vert alone, weights up to 0.004 change nothing
-          measurable, 0.04 adds 0.04 and 0.4 adds 0.29 to the error.
+        - ``style`` 0.0004 on the mean, also a tenth of the official weight: the normals of one
+          exemplar identity are the wrong target for other identities; with L_vert alone, weights
+          up to 0.004 (the official one) change nothing measurable, 0.04 adds 0.04 and 0.4 adds 0.29
+          to the error.
         """
         return cls(vert=80.0, clip=0.0002, within=0.0006, across=0.0006, style=0.0004)
 
