@@ -79,7 +79,7 @@ lint: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check lego tests benchmarks
 	$(BIN)/python tests/tracked_files.py snapshot $(VENV)/.tracked-before-test
-	$(BIN)/python -m pytest -q -rs tests notebooks --nbval-lax --nbval-current-env \
+	$(BIN)/python -m pytest -q -rs tests notebooks --nbval --nbval-current-env \
 		--nbval-sanitize-with tests/nbval_sanitize.cfg
 	$(BIN)/python tests/tracked_files.py check $(VENV)/.tracked-before-test
 
@@ -87,7 +87,7 @@ unit: $(STAMP)
 	$(BIN)/python -m pytest -q tests
 
 notebooks: $(STAMP)
-	$(BIN)/python -m pytest -q notebooks --nbval-lax --nbval-current-env \
+	$(BIN)/python -m pytest -q notebooks --nbval --nbval-current-env \
 		--nbval-sanitize-with tests/nbval_sanitize.cfg
 
 # Regenerate data/synthetic/ (equal to the shipped files to 1e-6 m; --force: it replaces them).
