@@ -13,7 +13,7 @@ TORCH ?= torch==2.14.1 torchvision==0.29.1
 EXTRAS ?= test,clip,lab,photo
 export PYTHONHASHSEED := 0
 
-.PHONY: setup demo test unit notebooks data ict-data clean lab browser-test rig-clients lint
+.PHONY: setup demo test unit notebooks data ict-data clean lab browser-test rig-clients lint site
 
 setup: $(STAMP)
 
@@ -72,16 +72,20 @@ rig-clients: $(STAMP)
 
 # pyflakes and import order (ruff, pinned in the test extra; settings in pyproject.toml).
 lint: $(STAMP)
-	$(BIN)/ruff check lego tests benchmarks
+	$(BIN)/ruff check lego tests benchmarks docs
 
 # The linter, then unit tests and every notebook under nbval in one pytest run; then a check
 # that the run changed no tracked file (tests work on copies; a user's own edits are recorded first).
 test: $(STAMP)
-	$(BIN)/ruff check lego tests benchmarks
+	$(BIN)/ruff check lego tests benchmarks docs
 	$(BIN)/python tests/tracked_files.py snapshot $(VENV)/.tracked-before-test
 	$(BIN)/python -m pytest -q -rs tests notebooks --nbval --nbval-current-env \
 		--nbval-sanitize-with tests/nbval_sanitize.cfg
 	$(BIN)/python tests/tracked_files.py check $(VENV)/.tracked-before-test
+
+# The course as static HTML (site/index.html, a page per notebook), from the stored, executed notebooks.
+site: $(STAMP)
+	$(BIN)/python docs/site.py --out site
 
 unit: $(STAMP)
 	$(BIN)/python -m pytest -q tests
