@@ -1,4 +1,4 @@
-"""nbval, as the course's notebooks run under it (make test).
+"""A pytest plugin (``-p nbval_history`` in pyproject.toml): nbval runs the course's notebooks as Jupyter does.
 
 nbval sends every cell to the kernel with ``store_history=False``. IPython decides whether a
 trailing ``;`` silences a cell's value from the history, so under nbval ``show(...);`` would print
