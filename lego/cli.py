@@ -56,6 +56,11 @@ def _add_mesh_job_options(p: argparse.ArgumentParser, model_option: dict) -> Non
     p.add_argument("--align", action="store_true",
                    help="first align the face to the template (another frame or unit); the output comes back "
                         "in the input's own frame and units")
+    p.add_argument("--landmarks", type=Path, default=None, metavar="FILE",
+                   help="align from a few named points of the face (implies --align): a JSON object from landmark "
+                        "names (the head's: nose_tip, multipie_00 ... multipie_67 of the 68-point markup on ICT, "
+                        "left_eye, ...) to the input's vertex indices or points, at least 3; for a partial face "
+                        "(a mask, a frontal scan), which --align alone can place on another part of the head")
     p.add_argument("--refine-steps", type=int, default=None,
                    help="steps fitting MAGE's latent to the face itself (default: the head's, lego.assets.Head.refine_steps; "
                         "0: MAGE alone, faster and about 5x less accurate)")

@@ -77,3 +77,72 @@ def test_reconstruct_with_align_writes_back_in_the_input_frame_and_units(head, f
                  "--max-fit-mm", "0.001"]) == 2
     err = capsys.readouterr().err
     assert "--align aligned to the template: scale" in err and "the alignment is likely wrong" in err
+
+
+def _mask(head, verts, faces):
+    """The face region of ``verts`` alone, as a scan's mask would be, with the old-to-new vertex map."""
+    from lego.remesh import crop
+
+    keep = np.zeros(len(verts), bool)
+    keep[head.regions["face"].numpy()] = True
+    mv, mf = crop(verts, faces, keep)[:2]
+    new = -np.ones(len(verts), int)
+    new[np.flatnonzero(keep)] = np.arange(keep.sum())
+    return mv, mf, new
+
+
+def test_landmarks_place_a_face_mask_that_the_search_puts_on_another_part_of_the_head(head, face):
+    verts, faces = face
+    mv, mf, new = _mask(head, verts, faces)
+    r = Rotation.from_euler("xyz", [150, 40, 10], degrees=True).as_matrix()
+    given = 1000 * mv @ r.T + np.array([40.0, 1500.0, -20.0])  # millimetres, turned, far off
+    names = ("nose_tip", "left_eye", "right_eye", "mouth", "chin")
+    landmarks = {n: int(new[head.landmarks[n]]) for n in names}
+    fit = align_to_template(given, head, faces=mf, landmarks=landmarks)
+    err = float(np.sqrt(((fit.verts - mv) ** 2).sum(1).mean()))
+    assert fit.converged and err < 1e-3 and fit.landmark_rms < 3e-3  # within a millimetre of where it belongs
+    assert "landmarks" in fit.summary()
+    # Points work as well as vertex indices; the face's own left and right swapped are refused.
+    points = {n: given[i].tolist() for n, i in landmarks.items()}
+    assert np.allclose(align_to_template(given, head, landmarks=points).verts, fit.verts, atol=1e-6)
+    swapped = {**landmarks, "left_eye": landmarks["right_eye"], "right_eye": landmarks["left_eye"]}
+    assert not align_to_template(given, head, landmarks=swapped).converged
+
+
+def test_bad_landmarks_are_refused_before_any_work(head, face, tmp_path, capsys):
+    import json
+
+    verts, faces = face
+    src = save_mesh(tmp_path / "face.obj", 1000 * verts, faces)
+    cases = {"two.json": ({"nose_tip": 1, "chin": 2}, "at least 3"),
+             "name.json": ({"nose_tip": 1, "chin": 2, "eyebrow": 3}, "not a landmark"),
+             "index.json": ({"nose_tip": 1, "chin": 2, "mouth": 10 ** 6}, "outside the input"),
+             "point.json": ({"nose_tip": 1, "chin": 2, "mouth": [1, 2]}, "3 finite coordinates"),
+             "list.json": ([1, 2, 3], "an object of landmark names")}
+    for name, (data, message) in cases.items():
+        (tmp_path / name).write_text(json.dumps(data))
+        out = tmp_path / f"{name}.obj"
+        assert main(["reconstruct", str(src), "--landmarks", str(tmp_path / name), "--model", "tiny",
+                     "--out", str(out)]) == 2
+        assert message in capsys.readouterr().err and not out.exists()
+    (tmp_path / "bad.json").write_text("{nose")
+    assert main(["reconstruct", str(src), "--landmarks", str(tmp_path / "bad.json"), "--model", "tiny",
+                 "--out", str(tmp_path / "b.obj")]) == 2
+    assert "not JSON" in capsys.readouterr().err
+
+
+def test_reconstruct_from_landmarks_writes_the_mask_back_in_its_frame(head, face, tmp_path, capsys):
+    import json
+
+    verts, faces = face
+    mv, mf, new = _mask(head, verts, faces)
+    r = Rotation.from_euler("x", 90, degrees=True).as_matrix()
+    given = 100 * mv @ r.T + np.array([3.0, -5.0, 10.0])  # centimetres, lying on its back
+    src = save_mesh(tmp_path / "mask.obj", given, mf)
+    lm = tmp_path / "landmarks.json"
+    lm.write_text(json.dumps({n: int(new[head.landmarks[n]]) for n in ("nose_tip", "left_eye", "right_eye", "mouth")}))
+    out = tmp_path / "fit.obj"
+    assert main(["reconstruct", str(src), "--landmarks", str(lm), "--model", "tiny", "--topology", "input",
+                 "--out", str(out)]) == 0
+    assert "landmarks" in capsys.readouterr().out
+    assert np.sqrt(((load_mesh(out).verts - given) ** 2).sum(1).mean()) < 0.1  # cm: within a millimetre

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -13,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from lego.assets import DEFAULT_HEAD
-from lego.mage.align import Alignment, align_to_template
+from lego.mage.align import MAX_LANDMARK_DISTANCE, Alignment, align_to_template
 from lego.mage.fit import MAX_FIT_RESIDUAL_MM
 from lego.mesh import Mesh, load_mesh, save_mesh
 from lego.morphable import MorphableModel, check_coefficients
@@ -39,8 +40,11 @@ def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequ
                 weights: Sequence[float] | str | None = None, topology: str = "template",
                 expression: str | None = None, align: bool = False, force: bool = False,
                 refine_steps: int | None = None, preset: str | None = None,
-                model: str = DEFAULT_HEAD, max_fit_mm: float | None = MAX_FIT_RESIDUAL_MM) -> dict[str, Any]:
+                model: str = DEFAULT_HEAD, max_fit_mm: float | None = MAX_FIT_RESIDUAL_MM,
+                landmarks: str | PathLike | None = None) -> dict[str, Any]:
     """Stylize the face in ``input_path`` with one style, or a blend of several, and write ``out``.
+
+    ``landmarks`` (a JSON file, :func:`read_landmarks`) aligns the face from them (it implies ``align``).
 
     ``model`` names the shipped head (``lego.assets.HEADS``) whose D_S, MAGE and styles run.
     ``preset`` picks which shipped D_T a style name loads (``lego.assets.SHIPPED_PRESETS``;
@@ -54,6 +58,7 @@ def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequ
     """
     start = time.perf_counter()
     out, face, target, psi = read_job(input_path, out, topology, expression, force=force)
+    named = read_landmarks(landmarks) if landmarks is not None else None
     w: list[float] | None = None
     if len(styles) > 1:
         w = _parse_floats(weights, "--weights") if isinstance(weights, str) or weights is None else list(weights)
@@ -65,7 +70,7 @@ def run_stylize(input_path: str | PathLike, out: str | PathLike, *, styles: Sequ
     else:
         style = stylizer.style(styles[0])
     load_time = time.perf_counter() - start
-    face, fit = align_input(face, stylizer.model, input_path) if align else (face, None)
+    face, fit = align_input(face, stylizer.model, input_path, named) if align or named else (face, None)
     with aligned_or_explained(fit):
         result = stylizer.stylize(face, style, topology=target, expression=psi)
     return write_result(out, result, fit, {"load": load_time}, stylizer.last_fit_mm)
@@ -107,13 +112,36 @@ def read_job(input_path: str | PathLike, out: str | PathLike, topology: str, exp
     return out, face, target, psi
 
 
-def align_input(face: Mesh, model: MorphableModel, input_path: str | PathLike) -> tuple[Mesh, Alignment]:
-    """The face moved into the head's frame (``--align``), with the similarity found; refused when the
-    alignment does not converge."""
-    fit = align_to_template(face.verts, model)
+def read_landmarks(path: str | PathLike) -> dict[str, Any]:
+    """``--landmarks FILE``: a JSON object from landmark names to the input's vertex indices or to points in its
+    frame and units, e.g. ``{"nose_tip": 1234, "multipie_36": [12.1, 40.2, 88.0], ...}`` (names: the head's
+    ``model.landmarks``; at least 3, checked by :func:`lego.mage.align.landmark_points`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--landmarks {path}: no such file")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"--landmarks {path}: not JSON ({exc})") from exc
+    if not isinstance(data, dict) or not all(isinstance(k, str) for k in data):
+        raise ValueError(f"--landmarks {path}: expected an object of landmark names, e.g. "
+                         '{"nose_tip": 1234, "multipie_36": [12.1, 40.2, 88.0]}')
+    return data
+
+
+def align_input(face: Mesh, model: MorphableModel, input_path: str | PathLike,
+                landmarks: dict[str, Any] | None = None) -> tuple[Mesh, Alignment]:
+    """The face moved into the head's frame (``--align``, or from ``--landmarks``), with the similarity found;
+    refused when the alignment does not converge."""
+    fit = align_to_template(face.verts, model, landmarks=landmarks)
     if not fit.converged:
+        if fit.landmark_rms is not None and fit.landmark_rms > MAX_LANDMARK_DISTANCE:
+            raise ValueError(f"{input_path}: aligned from --landmarks, they end {fit.landmark_rms * 1000:.1f} mm "
+                             f"(RMS) from the model's, more than {MAX_LANDMARK_DISTANCE * 1000:g} mm: is every "
+                             "landmark the point its name says (left and right are the face's own)?")
+        hint = "" if landmarks else "; for a partial face (a mask, a frontal scan) give --landmarks"
         raise ValueError(f"{input_path}: could not align the input to the template ({fit.rms * 1000:.1f} mm "
-                         "RMS after ICP); is it a head?")
+                         f"RMS after ICP); is it a head?{hint}")
     return Mesh(fit.verts, face.faces), fit
 
 
@@ -148,7 +176,7 @@ def main(args: argparse.Namespace) -> None:
     report = run_stylize(args.input, args.out, styles=styles, weights=weights, topology=args.topology,
                          expression=args.expression, align=args.align, force=args.force,
                          refine_steps=args.refine_steps, preset=args.preset, model=args.model,
-                         max_fit_mm=args.max_fit_mm)
+                         max_fit_mm=args.max_fit_mm, landmarks=args.landmarks)
     print_report(report)
 
 

@@ -26,6 +26,7 @@ failed alignment (``fit.converged`` is False beyond ``max_rms``).
 from __future__ import annotations
 
 import itertools
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,7 +40,7 @@ from lego.morphable import MAX_COEFFICIENT, MorphableModel
 from lego.remesh import closest_point
 from lego.sampling import sample_point_cloud
 
-__all__ = ["Alignment", "align_to_template", "INLIER_DISTANCE"]
+__all__ = ["Alignment", "align_to_template", "INLIER_DISTANCE", "MAX_LANDMARK_DISTANCE", "landmark_points"]
 
 #: Points used while searching over starting guesses (the winner is refined with all points).
 SEARCH_POINTS = 600
@@ -55,6 +56,9 @@ MAX_SCALE_STEP = 0.02
 
 #: meters: an aligned point this close to the model's surface fitted to it counts as an inlier.
 INLIER_DISTANCE = 0.002
+#: meters: with landmarks, an alignment whose landmarks end farther than this (RMS) from the fitted model's is
+#: refused (``converged`` False): a landmark named wrongly, or a fit that slid away from them.
+MAX_LANDMARK_DISTANCE = 0.01
 
 
 @dataclass(frozen=True)
@@ -68,6 +72,8 @@ class Alignment:
         rms: meters, RMS distance from the aligned points to the model's surface fitted to them.
         converged: ``rms <= max_rms`` (what the caller asked for).
         inliers: the share of the points within :data:`INLIER_DISTANCE` of that surface.
+        landmark_rms: with landmarks, meters, the RMS distance of the aligned landmarks from the fitted
+            model's landmark vertices.
     """
 
     verts: np.ndarray
@@ -77,6 +83,7 @@ class Alignment:
     converged: bool
     coefficients: np.ndarray | None = None  # (S + E,) the model fit the refinement ended with
     inliers: float | None = None  # the share of the points within INLIER_DISTANCE of that fit
+    landmark_rms: float | None = None  # with landmarks: their RMS distance from the fitted model's, meters
 
     @property
     def rotation_degrees(self) -> float:
@@ -95,8 +102,59 @@ class Alignment:
         """One line for a command's output: the scale, rotation and residual found."""
         inliers = "" if self.inliers is None else (f", {100 * self.inliers:.0f} % of the points within "
                                                     f"{INLIER_DISTANCE * 1000:g} mm")
+        if self.landmark_rms is not None:
+            inliers += f", landmarks {self.landmark_rms * 1000:.1f} mm from the model's"
         return (f"aligned to the template: scale {self.scale:.6g}, rotation {self.rotation_degrees:.1f} deg, "
                 f"residual {self.rms * 1000:.2f} mm RMS{inliers}")
+
+
+def landmark_points(landmarks: Mapping[str, Any], verts: np.ndarray, model: MorphableModel
+                    ) -> tuple[list[str], np.ndarray]:
+    """The names and ``(L, 3)`` input-frame points of ``landmarks``: each a vertex index of the input or a point.
+
+    The names are the model's landmarks (``model.landmarks``: on the ICT head ``multipie_00`` ...
+    ``multipie_67`` of the 68-point markup, ``nose_tip``, and region centres such as ``left_eye``).
+
+    Raises:
+        ValueError: fewer than 3, an unknown name, an index outside the input, a point that is not 3
+            finite numbers, or landmarks on one line.
+    """
+    if len(landmarks) < 3:
+        raise ValueError(f"landmarks: give at least 3 (got {len(landmarks)}), e.g. nose_tip and the eye corners")
+    names, points = [], []
+    for name, value in landmarks.items():
+        if name not in model.landmarks:
+            known = ", ".join(k for k in ("nose_tip", "multipie_36", "multipie_45", "multipie_48", "multipie_54",
+                                          "multipie_08", "left_eye", "right_eye", "chin") if k in model.landmarks)
+            raise ValueError(f"landmarks: {name!r} is not a landmark of the model {model.name!r} (some it has: {known})")
+        if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+            if not 0 <= int(value) < len(verts):
+                raise ValueError(f"landmarks: {name} is vertex {value}, outside the input's {len(verts)} vertices")
+            point = verts[int(value)]
+        else:
+            point = np.asarray(value, dtype=np.float64)
+            if point.shape != (3,) or not np.isfinite(point).all():
+                raise ValueError(f"landmarks: {name} must be a vertex index or 3 finite coordinates, got {value!r}")
+        names.append(name)
+        points.append(point)
+    pts = np.array(points, dtype=np.float64)
+    if np.linalg.svd(pts - pts.mean(0), compute_uv=False)[1] < 1e-9 * max(np.ptp(pts), 1e-300):
+        raise ValueError("landmarks: they lie on one line; give 3 or more that span the face")
+    return names, pts
+
+
+def _similarity(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """``(4, 4)``: the rotation, uniform scale and translation best taking ``src`` onto ``dst`` (Umeyama)."""
+    cs, cd = src.mean(0), dst.mean(0)
+    a, b = src - cs, dst - cd
+    u, sv, vt = np.linalg.svd(b.T @ a)
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    rot = u @ d @ vt
+    scale = float(np.trace(np.diag(sv) @ d) / np.sum(a * a))
+    matrix = np.eye(4)
+    matrix[:3, :3] = scale * rot
+    matrix[:3, 3] = cd - scale * rot @ cs
+    return matrix
 
 
 def _principal_axes(p: np.ndarray) -> np.ndarray:
@@ -186,7 +244,7 @@ def _model_refine(p: np.ndarray, model: MorphableModel, matrix: np.ndarray,
 
 
 def align_to_template(verts: Any, model: MorphableModel, *, faces: Any = None, max_iterations: int = 40,
-                      max_rms: float = 0.01, seed: int = 0) -> Alignment:
+                      max_rms: float = 0.01, seed: int = 0, landmarks: Mapping[str, Any] | None = None) -> Alignment:
     """Similarity-align a face (mesh or point cloud) onto ``model``'s template surface.
 
     Args:
@@ -196,13 +254,17 @@ def align_to_template(verts: Any, model: MorphableModel, *, faces: Any = None, m
         max_iterations: ICP iterations per starting guess and for the final refinement.
         max_rms: meters; ``converged`` is whether the final RMS distance is within it.
         seed: picks the subset of points used while searching over guesses.
+        landmarks: a few named points of the input (:func:`landmark_points`): the similarity that puts them
+            on the model's landmarks is the one start, instead of the search (a partial face, a mask or a
+            frontal scan, which the search can match to another part of the head). ``converged`` then also
+            asks that they end within :data:`MAX_LANDMARK_DISTANCE` of the fitted model's.
 
     Returns:
         :class:`Alignment`.
 
     Raises:
         ValueError: empty, non-finite or degenerate input (all points in a plane
-            or on a line give no orientation to match).
+            or on a line give no orientation to match), or bad landmarks.
     """
     validate_mesh(verts, faces, name="align_to_template input")
     p = np.asarray(verts.detach().cpu().numpy() if hasattr(verts, "detach") else verts, dtype=np.float64)
@@ -223,8 +285,14 @@ def align_to_template(verts: Any, model: MorphableModel, *, faces: Any = None, m
 
     # The search runs against dense surface samples (a k-d tree: fast); the winner is refined on the mesh.
     dense, _, _ = sample_point_cloud(t_verts, template.faces, TEMPLATE_SAMPLES, seed=seed)
+    named = landmark_points(landmarks, p, model) if landmarks is not None else None
+    starts = [] if named is None else [_similarity(named[1], t_verts[[model.landmarks[n] for n in named[0]]])]
     best: tuple[float, np.ndarray] | None = None
-    for scale in sorted({1.0, float(t_rms / rms)}):
+    for initial in starts:
+        matrix, _, cost = trimesh.registration.icp(sub, dense, initial=initial, max_iterations=max_iterations,
+                                                   reflection=False, scale=True)
+        best = (cost, matrix)
+    for scale in sorted({1.0, float(t_rms / rms)}) if named is None else ():
         # A start at scale 1 keeps a face mask (smaller than the head) at its size; the RMS
         # ratio rescues other units (millimetres) and other sizes.
         for r in _candidate_rotations(centred * scale, t_verts):
@@ -240,5 +308,11 @@ def align_to_template(verts: Any, model: MorphableModel, *, faces: Any = None, m
     matrix, coef, final, inliers = _model_refine(p, model, best[1], rng)
     moved = p @ matrix[:3, :3].T + matrix[:3, 3]
     scale = float(np.cbrt(np.linalg.det(matrix[:3, :3])))
+    landmark_rms = None
+    if named is not None:
+        fitted = t_verts + model.shapedirs.detach().cpu().double().numpy() @ coef
+        ends = named[1] @ matrix[:3, :3].T + matrix[:3, 3]
+        landmark_rms = float(np.sqrt(np.mean(np.sum((ends - fitted[[model.landmarks[n] for n in named[0]]]) ** 2, 1))))
+    converged = final <= max_rms and (landmark_rms is None or landmark_rms <= MAX_LANDMARK_DISTANCE)
     return Alignment(verts=np.asarray(moved), matrix=np.asarray(matrix), scale=scale, rms=final,
-                     converged=final <= max_rms, coefficients=coef, inliers=inliers)
+                     converged=converged, coefficients=coef, inliers=inliers, landmark_rms=landmark_rms)
