@@ -146,3 +146,20 @@ def test_reconstruct_from_landmarks_writes_the_mask_back_in_its_frame(head, face
                  "--out", str(out)]) == 0
     assert "landmarks" in capsys.readouterr().out
     assert np.sqrt(((load_mesh(out).verts - given) ** 2).sum(1).mean()) < 0.1  # cm: within a millimetre
+
+
+def test_align_refuses_a_mask_it_cannot_place_and_points_to_landmarks(head, face, tmp_path, capsys):
+    verts, faces = face
+    whole = align_to_template(100 * verts, head)
+    assert whole.doubt is None and whole.inliers > 0.95 and whole.runner_up_ratio > 2.0
+    mv, mf, _ = _mask(head, verts, faces)
+    r = Rotation.from_euler("xyz", [90, 40, 10], degrees=True).as_matrix()
+    given = 100 * mv @ r.T
+    fit = align_to_template(given, head)
+    # The search puts the mask on another part of the head and converges; what it reports shows the doubt.
+    assert fit.doubt is not None and (fit.inliers < 0.8 or fit.runner_up_ratio < 2.0)
+    src = save_mesh(tmp_path / "mask.obj", given, mf)
+    out = tmp_path / "fit.obj"
+    assert main(["reconstruct", str(src), "--align", "--model", "tiny", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--landmarks" in err and "may be wrong" in err and not out.exists()

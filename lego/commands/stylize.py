@@ -142,6 +142,10 @@ def align_input(face: Mesh, model: MorphableModel, input_path: str | PathLike,
         hint = "" if landmarks else "; for a partial face (a mask, a frontal scan) give --landmarks"
         raise ValueError(f"{input_path}: could not align the input to the template ({fit.rms * 1000:.1f} mm "
                          f"RMS after ICP); is it a head?{hint}")
+    if fit.doubt:
+        raise ValueError(f"{input_path}: --align {fit.summary()}, but {fit.doubt}: the alignment may be wrong (a "
+                         "partial face, a mask or a frontal scan can match another part of the head); give "
+                         "--landmarks FILE with a few named points of the face")
     return Mesh(fit.verts, face.faces), fit
 
 

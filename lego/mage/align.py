@@ -40,7 +40,8 @@ from lego.morphable import MAX_COEFFICIENT, MorphableModel
 from lego.remesh import closest_point
 from lego.sampling import sample_point_cloud
 
-__all__ = ["Alignment", "align_to_template", "INLIER_DISTANCE", "MAX_LANDMARK_DISTANCE", "landmark_points"]
+__all__ = ["Alignment", "align_to_template", "INLIER_DISTANCE", "MAX_LANDMARK_DISTANCE", "MIN_INLIERS",
+           "MIN_RUNNER_UP_RATIO", "landmark_points"]
 
 #: Points used while searching over starting guesses (the winner is refined with all points).
 SEARCH_POINTS = 600
@@ -59,6 +60,13 @@ INLIER_DISTANCE = 0.002
 #: meters: with landmarks, an alignment whose landmarks end farther than this (RMS) from the fitted model's is
 #: refused (``converged`` False): a landmark named wrongly, or a fit that slid away from them.
 MAX_LANDMARK_DISTANCE = 0.01
+#: Without landmarks, an alignment is in doubt (``Alignment.doubt``) when fewer of the points than this share
+#: fit the model within INLIER_DISTANCE, or when the best other start (turned 15 degrees or more from the
+#: winner) ends less than this many times the winner's ICP cost. Measured (``tests/test_reconstruct.py``,
+#: ICT and tiny faces turned 20-150 degrees): whole faces fit 100 % with the runner-up 5.9-12.3 times
+#: worse; a face mask, which the search puts on another part of the head, 38-65 % at 1.01-1.17 times.
+MIN_INLIERS, MIN_RUNNER_UP_RATIO = 0.8, 2.0
+_DISTINCT_DEGREES = 15.0
 
 
 @dataclass(frozen=True)
@@ -74,6 +82,8 @@ class Alignment:
         inliers: the share of the points within :data:`INLIER_DISTANCE` of that surface.
         landmark_rms: with landmarks, meters, the RMS distance of the aligned landmarks from the fitted
             model's landmark vertices.
+        runner_up_ratio: without landmarks, the ICP cost of the best start that ended 15 degrees or more
+            from the winner, over the winner's (None: no such start).
     """
 
     verts: np.ndarray
@@ -84,6 +94,22 @@ class Alignment:
     coefficients: np.ndarray | None = None  # (S + E,) the model fit the refinement ended with
     inliers: float | None = None  # the share of the points within INLIER_DISTANCE of that fit
     landmark_rms: float | None = None  # with landmarks: their RMS distance from the fitted model's, meters
+    runner_up_ratio: float | None = None  # without landmarks: the best distinct start's cost over the winner's
+
+    @property
+    def doubt(self) -> str | None:
+        """Why this alignment may be wrong although it converged, or None: too few of the points fit, or
+        another start fits nearly as well (``MIN_INLIERS``, ``MIN_RUNNER_UP_RATIO``). Not asked of an
+        alignment from landmarks, which answer it."""
+        if self.landmark_rms is not None:
+            return None
+        if self.inliers is not None and self.inliers < MIN_INLIERS:
+            return (f"only {100 * self.inliers:.0f} % of the points fit the head within {INLIER_DISTANCE * 1000:g} mm "
+                    f"(a whole face: nearly all)")
+        if self.runner_up_ratio is not None and self.runner_up_ratio < MIN_RUNNER_UP_RATIO:
+            return (f"another orientation fits nearly as well (its cost {self.runner_up_ratio:.2f} times the "
+                    f"best's, under {MIN_RUNNER_UP_RATIO:g})")
+        return None
 
     @property
     def rotation_degrees(self) -> float:
@@ -104,6 +130,8 @@ class Alignment:
                                                     f"{INLIER_DISTANCE * 1000:g} mm")
         if self.landmark_rms is not None:
             inliers += f", landmarks {self.landmark_rms * 1000:.1f} mm from the model's"
+        if self.runner_up_ratio is not None:
+            inliers += f", the runner-up {self.runner_up_ratio:.1f}x the cost"
         return (f"aligned to the template: scale {self.scale:.6g}, rotation {self.rotation_degrees:.1f} deg, "
                 f"residual {self.rms * 1000:.2f} mm RMS{inliers}")
 
@@ -288,6 +316,7 @@ def align_to_template(verts: Any, model: MorphableModel, *, faces: Any = None, m
     named = landmark_points(landmarks, p, model) if landmarks is not None else None
     starts = [] if named is None else [_similarity(named[1], t_verts[[model.landmarks[n] for n in named[0]]])]
     best: tuple[float, np.ndarray] | None = None
+    ends: list[tuple[float, np.ndarray]] = []
     for initial in starts:
         matrix, _, cost = trimesh.registration.icp(sub, dense, initial=initial, max_iterations=max_iterations,
                                                    reflection=False, scale=True)
@@ -302,9 +331,11 @@ def align_to_template(verts: Any, model: MorphableModel, *, faces: Any = None, m
             matrix, moved, cost = trimesh.registration.icp(sub, dense, initial=initial,
                                                            max_iterations=max_iterations, reflection=False,
                                                            scale=True)
+            ends.append((cost, matrix))
             if best is None or cost < best[0]:
                 best = (cost, matrix)
     assert best is not None
+    runner_up = _runner_up_ratio(best, ends)
     matrix, coef, final, inliers = _model_refine(p, model, best[1], rng)
     moved = p @ matrix[:3, :3].T + matrix[:3, 3]
     scale = float(np.cbrt(np.linalg.det(matrix[:3, :3])))
@@ -315,4 +346,17 @@ def align_to_template(verts: Any, model: MorphableModel, *, faces: Any = None, m
         landmark_rms = float(np.sqrt(np.mean(np.sum((ends - fitted[[model.landmarks[n] for n in named[0]]]) ** 2, 1))))
     converged = final <= max_rms and (landmark_rms is None or landmark_rms <= MAX_LANDMARK_DISTANCE)
     return Alignment(verts=np.asarray(moved), matrix=np.asarray(matrix), scale=scale, rms=final,
-                     converged=converged, coefficients=coef, inliers=inliers, landmark_rms=landmark_rms)
+                     converged=converged, coefficients=coef, inliers=inliers, landmark_rms=landmark_rms,
+                     runner_up_ratio=runner_up)
+
+
+def _runner_up_ratio(best: tuple[float, np.ndarray], ends: list[tuple[float, np.ndarray]]) -> float | None:
+    """The lowest ICP cost among the starts that ended ``_DISTINCT_DEGREES`` or more from the winner's rotation,
+    over the winner's cost (None: every start ended at the winner)."""
+    def rotation(matrix: np.ndarray) -> np.ndarray:
+        return matrix[:3, :3] / np.cbrt(np.linalg.det(matrix[:3, :3]))
+
+    r0 = rotation(best[1])
+    others = [cost for cost, matrix in ends
+              if np.degrees(np.arccos(np.clip((np.trace(rotation(matrix) @ r0.T) - 1) / 2, -1, 1))) >= _DISTINCT_DEGREES]
+    return float(min(others) / max(best[0], 1e-300)) if others else None
