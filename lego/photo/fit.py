@@ -1,8 +1,10 @@
 """A morphable model fitted to a photo's 68 landmarks: identity, expression and a pinhole camera.
 
-The model's ``multipie_NN`` landmark vertices (the ICT head has them) are projected through a
-pinhole camera of the renderer's convention (:mod:`lego.render.cameras`: ``x_cam = R x + T``, the
-camera looks down its -z, pixels x right and y down) and matched to the detected landmarks:
+The head's 68 landmark points (a :class:`~lego.photo.embedding.LandmarkEmbedding`: the model's own
+``multipie_NN`` vertices, which the ICT head has, or where a detector's points fall on its surface,
+which fits that detector better) are projected through a pinhole camera of the renderer's convention
+(:mod:`lego.render.cameras`: ``x_cam = R x + T``, the camera looks down its -z, pixels x right and
+y down) and matched to the detected landmarks:
 
     min over R, T, beta, w of   sum_i c_i |pi(R X_i(beta, w) + T) - l_i|^2 / D^2
                                 + lambda_id |beta|^2 + lambda_exp |w|^2
@@ -17,7 +19,8 @@ scaled-orthographic start. The focal length is not known from one photo: it is g
 The jaw contour's 17 landmarks mark the face's silhouette, which moves over the skin as the head
 turns, so they slide (``slide_contour``): between solves each takes, among the model's vertices
 within ``CONTOUR_REACH`` of its own vertex on its side of the face, the one on the current fit's
-silhouette (normal across the line of sight) nearest the detected point.
+silhouette (normal across the line of sight) nearest the detected point. Between solves, too, landmarks
+far from the fit are weighted down (``FitSettings.robust``).
 
 68 landmarks hold the face's outline and the layout of its features; they say little about depth
 (the profile of the nose, the depth of the eyes), which comes mostly from the prior
