@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from lego.assets import HEADS, load_landmark_embedding, load_model
-from lego.metrics import rigid_error_mm
+from lego.metrics import rigid_error_mm, rigid_residuals
 from lego.photo import FitSettings, LandmarkEmbedding, detect_faces, fit_landmarks
 from lego.photo.calibrate import calibrate_embedding
 from lego.photo.fit import EXACT_LANDMARKS, project
@@ -45,12 +45,7 @@ LENSES = (20.0, 30.0, 45.0)
 def depth_share(model, verts: np.ndarray, truth: np.ndarray, rotation: np.ndarray) -> tuple[float, float]:
     """The face-region error after the best rigid motion, split (mm RMS) into the image plane's two axes together
     and the camera's line of sight: what 68 landmarks see and what they do not."""
-    idx = model.regions["face"].numpy()
-    a, b = verts[idx].astype(np.float64), truth[idx].astype(np.float64)
-    ca, cb = a.mean(0), b.mean(0)
-    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
-    rot = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
-    residual = ((a - ca) @ rot + cb - b) @ rotation.T  # in the camera's axes
+    residual = rigid_residuals(model, verts, truth) @ rotation.T  # in the camera's axes
     return (float(1000 * np.sqrt(np.mean(np.sum(residual[:, :2] ** 2, 1)))),
             float(1000 * np.sqrt(np.mean(residual[:, 2] ** 2))))
 

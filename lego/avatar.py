@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from os import PathLike
 from pathlib import Path
 from typing import Any
@@ -132,8 +132,7 @@ def _render_view(verts: np.ndarray, faces: np.ndarray, fit: LandmarkFit, scale: 
     """The mesh drawn from the photo's camera at ``scale`` times the photo's resolution, cut to ``window``
     (``left, top, right, bottom`` in the scaled photo's pixels): ``(h, w, 3)`` uint8 and ``(h, w)`` coverage."""
     cams, (left, top, _, _) = fit.cameras()
-    side = max(16, round(cams.image_size * scale))
-    cams = type(cams)(R=cams.R, T=cams.T, fov=cams.fov, image_size=side, near=cams.near, far=cams.far)
+    cams = replace(cams, image_size=max(16, round(cams.image_size * scale)))
     with torch.no_grad():
         out = render(torch.as_tensor(verts, dtype=torch.float32)[None], torch.as_tensor(faces), cams,
                      light=Light(ambient=0.4, diffuse=0.6), albedo=(0.75, 0.72, 0.7))
@@ -201,7 +200,7 @@ def _report(found: PhotoFit, model: MorphableModel, style: str, embedding: Landm
 def make_avatar(photo: str | PathLike | np.ndarray, style: Any, out: str | PathLike, *,
                 stylizer: Stylizer | None = None, head: str = DEFAULT_HEAD, preset: str | None = None,
                 face: int | None = None, amplitude: float | None = None,
-                settings: FitSettings = FitSettings(), photo_name: str | None = None) -> dict[str, Any]:
+                settings: FitSettings = FitSettings()) -> dict[str, Any]:
     """Turn the face in ``photo`` (a file or an ``(H, W, 3)`` array) into ``style``; write the folder ``out``.
 
     Args:
@@ -210,7 +209,6 @@ def make_avatar(photo: str | PathLike | np.ndarray, style: Any, out: str | PathL
         face: which face when the photo has several (0: the most confident; None: 0).
         amplitude: each rig target's blend weight (None: the whole shape, 1).
         settings: the landmark fit's weights.
-        photo_name: how messages name an array photo (a file is named by its path).
 
     Returns:
         The report (also ``report.json``; the module docstring).
@@ -225,7 +223,7 @@ def make_avatar(photo: str | PathLike | np.ndarray, style: Any, out: str | PathL
     check_output_dir(out, owner=AVATAR_OWNER)
     if amplitude is not None:
         check_coefficients(amplitude, "the amplitude (--amplitude)")
-    what = str(photo) if isinstance(photo, (str, PathLike)) else photo_name or "the photo"
+    what = str(photo) if isinstance(photo, (str, PathLike)) else "the photo"
     image = read_photo(photo) if isinstance(photo, (str, PathLike)) else photo
     stylizer = Stylizer.default(head=head, preset=preset) if stylizer is None else stylizer
     model = stylizer.model

@@ -20,7 +20,7 @@ from lego.transfers import CopyTransfer, HybridTransfer
 __all__ = [
     "TABLE2_TOPOLOGIES", "HELD_OUT_SEED", "TemplateMesh", "template_topologies", "held_out_coefficients",
     "reconstruction_errors", "displacement_rms_mm", "stylization_errors", "stylization_error_maps",
-    "random_warp", "random_warp_errors", "rigid_error_mm",
+    "random_warp", "random_warp_errors", "rigid_residuals", "rigid_error_mm",
 ]
 
 #: The four topologies of the paper's Table 2, all lying on the template surface.
@@ -200,15 +200,19 @@ def random_warp_errors(model: MorphableModel, n_warps: int = 20, n_faces: int = 
     return out
 
 
-def rigid_error_mm(model: MorphableModel, verts: np.ndarray, truth: np.ndarray, region: str = "face") -> float:
-    """The RMS distance (mm) of ``region``'s vertices of ``verts`` from those of ``truth`` (both ``(N, 3)``
-    metres, the model's topology) after the rigid motion that best aligns them (Kabsch, no scale): the error
-    of a face recovered up to where it stands, e.g. from a photo whose camera is estimated with it."""
+def rigid_residuals(model: MorphableModel, verts: np.ndarray, truth: np.ndarray, region: str = "face") -> np.ndarray:
+    """``(R, 3)`` metres: ``region``'s vertices of ``verts`` minus those of ``truth`` (both ``(N, 3)``, the model's
+    topology) after the rigid motion that best aligns them (Kabsch, no scale), in ``truth``'s frame."""
     idx = model.regions[region].numpy()
     a, b = np.asarray(verts, np.float64)[idx], np.asarray(truth, np.float64)[idx]
     ca, cb = a.mean(0), b.mean(0)
     u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
     d = np.sign(np.linalg.det(u @ vt))
     rot = u @ np.diag([1.0, 1.0, d]) @ vt
-    moved = (a - ca) @ rot + cb
-    return float(1000 * np.sqrt(np.mean(np.sum((moved - b) ** 2, axis=1))))
+    return (a - ca) @ rot + cb - b
+
+
+def rigid_error_mm(model: MorphableModel, verts: np.ndarray, truth: np.ndarray, region: str = "face") -> float:
+    """The RMS length (mm) of :func:`rigid_residuals`: the error of a face recovered up to where it stands,
+    e.g. from a photo whose camera is estimated with it."""
+    return float(1000 * np.sqrt(np.mean(np.sum(rigid_residuals(model, verts, truth, region) ** 2, axis=1))))

@@ -7,23 +7,14 @@ from os import PathLike
 from typing import Any
 
 from lego.assets import DEFAULT_HEAD
-from lego.avatar import AVATAR_OWNER, make_avatar
-from lego.morphable import check_coefficients
-from lego.photo.detect import read_photo
-from lego.utils import check_output_dir
+from lego.avatar import make_avatar
 
 
 def run_avatar(photo: str | PathLike, out: str | PathLike, *, style: str, face: int | None = None,
                amplitude: float | None = None, model: str = DEFAULT_HEAD, preset: str | None = None) -> dict[str, Any]:
-    """Read the photo and write the avatar folder; the report (``report.json``) comes back."""
-    check_output_dir(out, owner=AVATAR_OWNER)
-    if amplitude is not None:
-        check_coefficients(amplitude, "--amplitude")
-    if face is not None and face < 0:
-        raise ValueError(f"--face must be 0 or more (0: the most confident face), got {face}")
-    image = read_photo(photo)  # a missing or broken photo fails before the networks load
-    return make_avatar(image, style, out, head=model, preset=preset, face=face, amplitude=amplitude,
-                       photo_name=str(photo))
+    """Read the photo and write the avatar folder; the report (``report.json``) comes back. ``make_avatar``
+    checks the folder, the amplitude and the photo before the networks load."""
+    return make_avatar(photo, style, out, head=model, preset=preset, face=face, amplitude=amplitude)
 
 
 def main(args: argparse.Namespace) -> None:

@@ -114,8 +114,7 @@ class Alignment:
     @property
     def rotation_degrees(self) -> float:
         """The angle of the similarity's rotation, degrees (0 to 180)."""
-        r = self.matrix[:3, :3] / self.scale
-        return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0))))
+        return _angle_degrees(self.matrix[:3, :3] / self.scale)
 
     def to_input(self, points: Any) -> np.ndarray:
         """Points ``(P, 3)`` in the head's frame (meters) back in the input's own frame and units:
@@ -134,6 +133,11 @@ class Alignment:
             inliers += f", the runner-up {self.runner_up_ratio:.1f}x the cost"
         return (f"aligned to the template: scale {self.scale:.6g}, rotation {self.rotation_degrees:.1f} deg, "
                 f"residual {self.rms * 1000:.2f} mm RMS{inliers}")
+
+
+def _angle_degrees(rotation: np.ndarray) -> float:
+    """The angle of a rotation matrix, degrees (0 to 180)."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1.0, 1.0))))
 
 
 def landmark_points(landmarks: Mapping[str, Any], verts: np.ndarray, model: MorphableModel
@@ -357,6 +361,5 @@ def _runner_up_ratio(best: tuple[float, np.ndarray], ends: list[tuple[float, np.
         return matrix[:3, :3] / np.cbrt(np.linalg.det(matrix[:3, :3]))
 
     r0 = rotation(best[1])
-    others = [cost for cost, matrix in ends
-              if np.degrees(np.arccos(np.clip((np.trace(rotation(matrix) @ r0.T) - 1) / 2, -1, 1))) >= _DISTINCT_DEGREES]
+    others = [cost for cost, matrix in ends if _angle_degrees(rotation(matrix) @ r0.T) >= _DISTINCT_DEGREES]
     return float(min(others) / max(best[0], 1e-300)) if others else None

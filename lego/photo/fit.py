@@ -191,7 +191,10 @@ def project(points: np.ndarray, rotation: np.ndarray, translation: np.ndarray, f
 
 
 def _face(model: MorphableModel, shape: np.ndarray, expression: np.ndarray) -> np.ndarray:
-    return model.v_template.numpy() + model.shapedirs.numpy() @ np.concatenate([shape, expression]).astype(np.float32)
+    """``(N, 3)`` the face of these coefficients, unposed (:meth:`MorphableModel.blend_shapes`)."""
+    with torch.no_grad():
+        return model.blend_shapes(torch.as_tensor(shape, dtype=torch.float32)[None],
+                                  torch.as_tensor(expression, dtype=torch.float32)[None])[0].numpy()
 
 
 def _landmark_basis(model: MorphableModel, embedding: LandmarkEmbedding) -> tuple[np.ndarray, np.ndarray]:
