@@ -1,19 +1,21 @@
 # Two entry points, each sets itself up: `make demo` and `make test`.
 # torch comes first, pinned, so the package's own `torch>=2.2` is already
-# satisfied and pulls nothing more. The default stack is torch 2.14.1 with
-# torchvision 0.29.1 because open_clip (real CLIP, tested in CI) imports
-# torchvision, and PyPI's torchvision does not import beside the CPU-only
-# torch 2.13.0. Without CLIP: `make TORCH=torch==2.13.0 EXTRAS=test`, and
-# `LEGO_SKIP_CLIP=1` for the tests.
+# satisfied and pulls nothing more. The default stack is the CPU-only torch 2.13.0
+# (about 1.7 GB in .venv with everything the course needs). Real CLIP is an extra
+# with a stack of its own, in .venv-clip (`make clip-test`, about 6 GB): open_clip
+# imports torchvision, and PyPI's torchvision only imports beside torch 2.14.1 with
+# torchvision 0.29.1, CUDA builds that also run on the CPU.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.lego-installed
-TORCH ?= torch==2.14.1 torchvision==0.29.1
-EXTRAS ?= test,clip,lab,photo
+TORCH ?= torch==2.13.0
+EXTRAS ?= test,lab,photo
+CLIP_VENV ?= .venv-clip
+CLIP_TORCH ?= torch==2.14.1 torchvision==0.29.1
 export PYTHONHASHSEED := 0
 
-.PHONY: setup demo test unit notebooks data ict-data clean lab browser-test rig-clients lint site
+.PHONY: setup demo test clip-test unit notebooks data ict-data clean lab browser-test rig-clients lint site
 
 setup: $(STAMP)
 
@@ -83,6 +85,13 @@ test: $(STAMP)
 		--nbval-sanitize-with tests/nbval_sanitize.cfg
 	$(BIN)/python tests/tracked_files.py check $(VENV)/.tracked-before-test
 
+# The tests of real CLIP (marked `clip`: every test that uses open_clip), in their own
+# environment with the torch and torchvision open_clip imports beside. In .venv they are
+# skipped and say so; here a missing open_clip fails them (LEGO_REQUIRE_CLIP=1).
+clip-test:
+	$(MAKE) setup VENV=$(CLIP_VENV) TORCH="$(CLIP_TORCH)" EXTRAS=test,clip
+	LEGO_REQUIRE_CLIP=1 $(CLIP_VENV)/bin/python -m pytest -q -rs -m clip tests
+
 # The course as static HTML (site/index.html, a page per notebook), from the stored, executed notebooks.
 site: $(STAMP)
 	$(BIN)/python docs/site.py --out site
@@ -113,4 +122,4 @@ ict-data: $(STAMP)
 	done
 
 clean:
-	rm -rf $(VENV) demo_out
+	rm -rf $(VENV) $(CLIP_VENV) demo_out

@@ -23,6 +23,14 @@ from lego.morphable import MorphableModel
 DATA_ATOL = 1e-6  # 1 micrometre: far below anything a test or a picture can see
 
 
+def pytest_collection_modifyitems(config, items) -> None:
+    """Mark every test that uses open_clip (directly or through ``tiny_clip``) ``clip``, so that
+    ``make clip-test`` selects them with ``-m clip``."""
+    for item in items:
+        if "open_clip" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.clip)
+
+
 def pytest_report_header(config) -> str:
     """Name the vector extensions this run computed with, so a failure can be matched to a CPU."""
     simd = np.__config__.CONFIG.get("SIMD Extensions", {}) if hasattr(np.__config__, "CONFIG") else {}
@@ -116,14 +124,21 @@ TINY_CLIP = {
 
 @pytest.fixture(scope="session")
 def open_clip():
-    """open_clip, or a failure saying how to install it (skip only with LEGO_SKIP_CLIP=1)."""
+    """open_clip, or a skip saying where it is tested (the default CPU environment has no torchvision).
+
+    ``make clip-test`` sets ``LEGO_REQUIRE_CLIP=1``: there a missing open_clip fails the tests.
+    ``LEGO_SKIP_CLIP=1`` skips them even where open_clip is installed.
+    """
     if os.environ.get("LEGO_SKIP_CLIP") == "1":
         pytest.skip("LEGO_SKIP_CLIP=1")
     try:
         import open_clip
     except ImportError as exc:
-        pytest.fail("open_clip is not importable; install `torch==2.14.1 torchvision==0.29.1` then "
-                    f"`pip install -e '.[clip]'`, or set LEGO_SKIP_CLIP=1 to skip these tests ({exc})")
+        how = ("install `torch==2.14.1 torchvision==0.29.1` then `pip install -e '.[clip]'` "
+               f"(make clip-test does, in .venv-clip): {exc}")
+        if os.environ.get("LEGO_REQUIRE_CLIP") == "1":
+            pytest.fail(f"open_clip is not importable; {how}")
+        pytest.skip(f"real CLIP is not in this environment (make clip-test runs these tests); {how}")
     return open_clip
 
 
