@@ -47,7 +47,7 @@ def test_shipped_hybrid_preset_d_t_beats_both_baselines(head, style):
     Measured on these 4 faces, neutral / expressive: 0.05-0.06 / 0.05-0.08 ahead of the copy and
     Deformation Transfer on the cartoon, goblin, ogre and elf. On the alien, DT's best style, it
     is 0.001 behind DT neutral (0.107 / 0.106) and ahead with expressions (0.111 / 0.118); on the
-    10 faces of table1.json it is ahead of DT on both (notebook 07)."""
+    10 faces of table1.json it is ahead of DT on both (notebook 08)."""
     from lego.transfers import DeformationTransfer, HybridTransfer, TransferNetwork
 
     ds, ours, copy = _shipped_preset_against_the_copy(head, style, "hybrid")

@@ -16,7 +16,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "lego"
 
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("core", ("lego", "lego.utils", "lego.mesh", "lego.remesh", "lego.sampling", "lego.nets", "lego.checkpoints",
-              "lego.flame_layout",
+              "lego.flame_layout", "lego.exercises",
               "lego.flame_pickle", "lego.morphable", "lego.render", "lego.viz")),
     ("models", ("lego.heads", "lego.styles", "lego.style_zoo", "lego.exemplar", "lego.arkit")),
     ("methods", ("lego.losses", "lego.pretrain", "lego.transfers", "lego.finetune", "lego.distill",
