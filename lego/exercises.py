@@ -13,8 +13,9 @@ from typing import Any, Callable
 
 __all__ = ["self_check"]
 
-#: What ``check`` may return: True (pass), False (not yet, the hint says why), or a string
-#: (not yet, and the string says what is off, which a fixed hint cannot).
+#: What ``check`` may return: a true boolean (pass; NumPy's and torch's count), a false one (not
+#: yet, the hint says why), or a string (not yet, and the string says what is off, which a fixed
+#: hint cannot).
 Verdict = bool | str
 
 
@@ -38,7 +39,7 @@ def self_check(exercise: str, answer: Any, check: Callable[[Any], Verdict], hint
     except Exception as exc:  # noqa: BLE001 - any failure of a student's answer is advice, not a crash
         print(f"{exercise} · not yet: checking the answer raised {type(exc).__name__}: {exc}")
         return False
-    if verdict is True:
+    if not isinstance(verdict, str) and bool(verdict):  # True, or NumPy's and torch's booleans
         print(f"{exercise} · pass")
         return True
     why = verdict if isinstance(verdict, str) and verdict else (hint or "the answer does not meet the check")

@@ -18,6 +18,15 @@ def test_a_right_answer_passes(capsys) -> None:
     assert capsys.readouterr().out == "exercise 2 · pass\n"
 
 
+def test_numpy_and_torch_booleans_count(capsys) -> None:
+    import numpy as np
+    import torch
+
+    assert self_check("exercise 5", 1.0, lambda a: np.float64(a) > 0) is True
+    assert self_check("exercise 5", 1.0, lambda a: torch.tensor(a) < 0) is False
+    assert capsys.readouterr().out == "exercise 5 · pass\nexercise 5 · not yet: the answer does not meet the check\n"
+
+
 def test_a_wrong_answer_gives_the_hint_or_the_checks_own_reason(capsys) -> None:
     assert self_check("exercise 3", 2, lambda a: a == 3, hint="count the regions again") is False
     assert capsys.readouterr().out == "exercise 3 · not yet: count the regions again\n"

@@ -1,14 +1,16 @@
-"""The style studio in a real browser: JupyterLab on a free localhost port, headless Chromium, notebook 06.
+"""The course in a real browser: JupyterLab on a free localhost port, headless Chromium.
 
-Opens a copy of ``notebooks/06_applications.ipynb`` in JupyterLab, runs all cells from the
-Run menu, waits until every code cell has run, moves a style slider and an
-expression slider of the studio (typing into their readouts, as a user can),
-and checks that the studio's picture changed after each and that no cell shows
-an error.
+Every notebook of the course and every solution is opened in JupyterLab and run from the
+Run menu. Whether every code cell ran without an error is read from the notebook file
+JupyterLab saves (File > Save Notebook, every few seconds), not from the screen: JupyterLab
+renders only the cells in view, so a long notebook's prompts never all show. Then, in
+notebook 06, the style studio: a style slider and an expression slider are moved (typing
+into their readouts, as a user can), and its picture must change after each and be shown
+at the size it was rendered.
 
 JupyterLab serves a copy of ``notebooks/`` in a temporary folder, with autosave
-off, so the run never rewrites a tracked notebook (its save would replace cell
-metadata and outputs with a headless run's). The package comes from the
+off, so the run never rewrites a tracked notebook (the test's saves go to the copy).
+Each notebook's kernel is shut down after its test, so they do not pile up. The package comes from the
 checkout's environment and finds its data as usual.
 
 Needs Debian's ``chromium`` and ``chromium-driver`` (``make browser-test``
@@ -20,6 +22,7 @@ so its driver manager never runs.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import socket
@@ -33,6 +36,10 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 NOTEBOOK = "06_applications.ipynb"
+COURSE = ([p.name for p in sorted((REPO / "notebooks").glob("*.ipynb"))]
+          + [f"solutions/{p.name}" for p in sorted((REPO / "notebooks" / "solutions").glob("*.ipynb"))])
+#: Seconds a notebook may take in the browser: the course's 5-minute limit for a solution, twice over.
+RUN_TIMEOUT_S = 600
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver") or (
     "/usr/bin/chromedriver" if os.path.exists("/usr/bin/chromedriver") else None)
@@ -158,31 +165,74 @@ def _set_slider(driver, label: str, value: float) -> None:
     readout.send_keys(f"{value}", Keys.ENTER)
 
 
+def _shut_down_kernels(base: str, token: str) -> None:
+    """Delete every session of the server (its kernel with it), through JupyterLab's REST API."""
+    with urllib.request.urlopen(f"{base}/api/sessions?token={token}", timeout=10) as reply:
+        sessions = json.loads(reply.read())
+    for session in sessions:
+        request = urllib.request.Request(f"{base}/api/sessions/{session['id']}?token={token}", method="DELETE")
+        urllib.request.urlopen(request, timeout=30).close()
+
+
+def _run_all(browser, base: str, token: str, root: Path, name: str) -> dict:
+    """Open ``name`` in JupyterLab, run all its cells, and return the saved notebook once every
+    code cell has an execution count; fail at the first error output the saved file holds."""
+    from selenium.webdriver.common.by import By
+
+    # reset: a fresh workspace, so the notebooks of earlier tests are not reopened (with kernels of their own)
+    browser.get(f"{base}/lab/tree/{name}?token={token}&reset")
+    _wait(lambda: browser.find_elements(By.CSS_SELECTOR, ".jp-Notebook .jp-Cell"), 120, f"{name} to open")
+    _wait(lambda: "Idle" in browser.find_element(By.CSS_SELECTOR, "body").text
+          or browser.find_elements(By.CSS_SELECTOR, ".jp-Notebook"), 60, "the kernel")
+    _menu(browser, "Run", "Run All Cells")
+    path = root / name
+
+    def saved_and_done():
+        _menu(browser, "File", "Save Notebook")
+        time.sleep(1)  # the save is asynchronous
+        try:
+            nb = json.loads(path.read_text())
+        except (OSError, ValueError):
+            return None  # caught mid-write: read it again next time
+        code = [c for c in nb["cells"] if c["cell_type"] == "code"]
+        for i, cell in enumerate(code):
+            errors = [o for o in cell.get("outputs", []) if o.get("output_type") == "error"]
+            if errors:
+                pytest.fail(f"{name}: code cell {i + 1} of {len(code)} raised {errors[0].get('ename')}: "
+                            f"{errors[0].get('evalue', '')[:300]}")
+        return nb if all(isinstance(c.get("execution_count"), int) for c in code) else None
+
+    return _wait(saved_and_done, RUN_TIMEOUT_S, f"every code cell of {name} to run", step=5)
+
+
+@pytest.mark.parametrize("name", [n for n in COURSE if n != NOTEBOOK])
+def test_notebook_runs_in_jupyterlab(lab, browser, name):
+    base, token, root = lab
+    try:
+        nb = _run_all(browser, base, token, root, name)
+    finally:
+        _shut_down_kernels(base, token)
+    counts = [c["execution_count"] for c in nb["cells"] if c["cell_type"] == "code"]
+    assert counts == sorted(counts) and len(set(counts)) == len(counts), f"{name}: cells ran out of order: {counts}"
+
+
 def test_studio_sliders_change_the_picture(lab, browser):
     from selenium.webdriver.common.by import By
 
     base, token, root = lab
-    before = (root / NOTEBOOK).read_bytes()
-    browser.get(f"{base}/lab/tree/{NOTEBOOK}?token={token}")
-    _wait(lambda: browser.find_elements(By.CSS_SELECTOR, ".jp-Notebook .jp-Cell"), 120, "the notebook to open")
-    _wait(lambda: "Idle" in browser.find_element(By.CSS_SELECTOR, "body").text
-          or browser.find_elements(By.CSS_SELECTOR, ".jp-Notebook"), 60, "the kernel")
-    _menu(browser, "Run", "Run All Cells")
-
-    def all_ran() -> bool:
-        prompts = [p.text.strip() for p in browser.find_elements(By.CSS_SELECTOR, ".jp-CodeCell .jp-InputPrompt")]
-        return bool(prompts) and all(p.startswith("[") and p[1:-2].isdigit() for p in prompts)
-
-    _wait(all_ran, 420, "every code cell to run", step=2)
-    errors = browser.find_elements(By.CSS_SELECTOR, '[data-mime-type="application/vnd.jupyter.error"]')
-    assert not errors, f"a cell shows an error: {errors[0].text[:300]}"
-    first = _wait(lambda: _studio_image(browser), 60, "the studio's picture")
-    shown = browser.find_elements(By.CSS_SELECTOR, ".widget-image")[-1].size
-    assert abs(shown["width"] - 256) <= 2 and abs(shown["height"] - 256) <= 2, \
-        f"the studio's 256 x 256 picture is shown at {shown['width']} x {shown['height']} px"
-    _set_slider(browser, "elf", 0.8)
-    second = _wait(lambda: (s := _studio_image(browser)) != first and s, 60, "the picture to follow the style slider")
-    _set_slider(browser, "jawOpen", 0.9)  # notebook 06 runs on the ICT head: ARKit blend weights in [0, 1]
-    _wait(lambda: (s := _studio_image(browser)) != second and s, 60, "the picture to follow the expression slider")
-    assert not browser.find_elements(By.CSS_SELECTOR, '[data-mime-type="application/vnd.jupyter.error"]')
-    assert (root / NOTEBOOK).read_bytes() == before, "JupyterLab saved the notebook although autosave is off"
+    before = (REPO / "notebooks" / NOTEBOOK).read_bytes()
+    try:
+        _run_all(browser, base, token, root, NOTEBOOK)
+        first = _wait(lambda: _studio_image(browser), 60, "the studio's picture")
+        shown = browser.find_elements(By.CSS_SELECTOR, ".widget-image")[-1].size
+        assert abs(shown["width"] - 256) <= 2 and abs(shown["height"] - 256) <= 2, \
+            f"the studio's 256 x 256 picture is shown at {shown['width']} x {shown['height']} px"
+        _set_slider(browser, "elf", 0.8)
+        second = _wait(lambda: (s := _studio_image(browser)) != first and s, 60,
+                       "the picture to follow the style slider")
+        _set_slider(browser, "jawOpen", 0.9)  # notebook 06 runs on the ICT head: ARKit blend weights in [0, 1]
+        _wait(lambda: (s := _studio_image(browser)) != second and s, 60, "the picture to follow the expression slider")
+        assert not browser.find_elements(By.CSS_SELECTOR, '[data-mime-type="application/vnd.jupyter.error"]')
+    finally:
+        _shut_down_kernels(base, token)
+    assert (REPO / "notebooks" / NOTEBOOK).read_bytes() == before, "the run changed the tracked notebook"
