@@ -55,6 +55,15 @@ def readme_cell(times: dict[str, float], number: str) -> str:
     return f"{main:.0f} s (solutions {solution:.0f} s)"
 
 
+def _cpu() -> str:
+    """The CPU's model name (timings are only comparable on the same one)."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        return next(line.split(":", 1)[1].strip() for line in lines if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
+
+
 def _spin() -> None:  # the other job on the second core
     while True:
         pass
@@ -129,7 +138,7 @@ def main() -> None:
     seconds = {name: {**stored["seconds"], **measured}[name] for name in names if name in {**stored["seconds"], **measured}}
     report = {"command": "python benchmarks/notebook_times.py", "condition": CONDITION if args.load else
               "2 CPU cores, LEGO_THREADS=1, a quiet machine", "date": datetime.date.today().isoformat(),
-              "machine": platform.processor() or platform.machine(), "seconds": seconds}
+              "machine": _cpu(), "seconds": seconds}
     TIMES.write_text(json.dumps(report, indent=1) + "\n")
     over = [f"{n} {s:.0f} s" for n, s in seconds.items()
             if s > (SOLUTION_LIMIT_S if n.startswith("solutions/") else NOTEBOOK_LIMIT_S)]
