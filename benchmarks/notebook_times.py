@@ -9,7 +9,7 @@ puts them into the README's table of notebooks and into each notebook's **Time**
 so that the two never disagree (``tests/test_notebook_times.py`` checks that they agree,
 and that every notebook is within 3 minutes and every solution within 5).
 
-    python benchmarks/notebook_times.py [--only 05_mage.ipynb ...] [--no-load] [--write-docs]
+    python benchmarks/notebook_times.py [--only 05_mage.ipynb ...] [--no-load] [--write-docs | --docs-only]
 """
 
 from __future__ import annotations
@@ -128,7 +128,12 @@ def main() -> None:
     parser.add_argument("--only", nargs="*", help="these notebooks (relative to notebooks/); the rest keep their times")
     parser.add_argument("--no-load", dest="load", action="store_false", help="a quiet machine: no job on the second core")
     parser.add_argument("--write-docs", action="store_true", help="also update the README's table and the notebooks' headers")
+    parser.add_argument("--docs-only", action="store_true", help="measure nothing: write the docs from notebooks/times.json")
     args = parser.parse_args()
+    if args.docs_only:
+        write_docs(json.loads(TIMES.read_text())["seconds"])
+        print("wrote the README's table and each notebook's **Time** line from", TIMES)
+        return
     names = course_notebooks()
     unknown = sorted(set(args.only or ()) - set(names))
     if unknown:
