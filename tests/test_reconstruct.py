@@ -10,10 +10,13 @@ import torch
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from lego.assets import load_model
 from lego.cli import main
 from lego.commands.reconstruct import run_reconstruct
 from lego.mage import align_to_template
+from lego.mage.align import MIN_SPAN
 from lego.mesh import load_mesh, save_mesh
+from lego.metrics import held_out_coefficients
 
 
 @pytest.fixture(scope="module")
@@ -163,3 +166,16 @@ def test_align_refuses_a_mask_it_cannot_place_and_points_to_landmarks(head, face
     assert main(["reconstruct", str(src), "--align", "--model", "tiny", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "--landmarks" in err and "may be wrong" in err and not out.exists()
+
+
+def test_align_doubts_a_mask_it_shrank_onto_another_part_of_the_head():
+    # Measured by benchmarks/align_confusion.py: an ICT face mask turned 180 degrees about y, in
+    # centimetres, was accepted shrunk to 0.3 of its size on the scalp, 62 mm from where it belongs.
+    model = load_model("ict")
+    face = model(*held_out_coefficients(model, 1, expression_std=0.0)).detach().double().numpy()[0]
+    mask = face[model.regions["face"].numpy()]
+    turn = Rotation.from_euler("y", 180, degrees=True).as_matrix()
+    fit = align_to_template(100 * (mask - mask.mean(0)) @ turn.T + np.array([10.0, -20.0, 5.0]), model)
+    assert fit.span < MIN_SPAN and "span" in fit.doubt
+    whole = align_to_template(100 * face, model)
+    assert whole.doubt is None and whole.span > 1.0

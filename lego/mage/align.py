@@ -41,7 +41,7 @@ from lego.remesh import closest_point
 from lego.sampling import sample_point_cloud
 
 __all__ = ["Alignment", "align_to_template", "INLIER_DISTANCE", "MAX_LANDMARK_DISTANCE", "MIN_INLIERS",
-           "MIN_RUNNER_UP_RATIO", "landmark_points"]
+           "MIN_RUNNER_UP_RATIO", "MIN_SPAN", "landmark_points"]
 
 #: Points used while searching over starting guesses (the winner is refined with all points).
 SEARCH_POINTS = 600
@@ -66,6 +66,13 @@ MAX_LANDMARK_DISTANCE = 0.01
 #: ICT and tiny faces turned 20-150 degrees): whole faces fit 100 % with the runner-up 5.9-12.3 times
 #: worse; a face mask, which the search puts on another part of the head, 38-65 % at 1.01-1.17 times.
 MIN_INLIERS, MIN_RUNNER_UP_RATIO = 0.8, 2.0
+#: Without landmarks, an alignment is also in doubt when the aligned points span less than this share of the
+#: model's face region (RMS radius about the centroid; the whole template where the model names no face): a
+#: small patch, or an input the search shrank, fits some part of any head. Measured
+#: (``benchmarks/align_confusion.py``): an ICT face mask turned 180 degrees about y was accepted shrunk to
+#: 0.3 of its size on the scalp, 62 mm from where it belongs; whole heads span 1.46 (tiny) and 1.67 (ICT),
+#: face masks at their own size 0.78-1.14.
+MIN_SPAN = 0.5
 _DISTINCT_DEGREES = 15.0
 
 
@@ -84,6 +91,7 @@ class Alignment:
             model's landmark vertices.
         runner_up_ratio: without landmarks, the ICP cost of the best start that ended 15 degrees or more
             from the winner, over the winner's (None: no such start).
+        span: the aligned points' RMS radius about their centroid over the model's face region's.
     """
 
     verts: np.ndarray
@@ -95,14 +103,19 @@ class Alignment:
     inliers: float | None = None  # the share of the points within INLIER_DISTANCE of that fit
     landmark_rms: float | None = None  # with landmarks: their RMS distance from the fitted model's, meters
     runner_up_ratio: float | None = None  # without landmarks: the best distinct start's cost over the winner's
+    span: float | None = None  # the aligned points' RMS radius over the face region's
 
     @property
     def doubt(self) -> str | None:
         """Why this alignment may be wrong although it converged, or None: too few of the points fit, or
-        another start fits nearly as well (``MIN_INLIERS``, ``MIN_RUNNER_UP_RATIO``). Not asked of an
-        alignment from landmarks, which answer it."""
+        another start fits nearly as well, or the aligned points cover too small a part of a face to be placed
+        (``MIN_INLIERS``, ``MIN_RUNNER_UP_RATIO``, ``MIN_SPAN``). Not asked of an alignment from landmarks,
+        which answer it."""
         if self.landmark_rms is not None:
             return None
+        if self.span is not None and self.span < MIN_SPAN:
+            return (f"the aligned points span only {self.span:.2f} of a face's size (under {MIN_SPAN:g}): so small a "
+                    "part fits somewhere on any head")
         if self.inliers is not None and self.inliers < MIN_INLIERS:
             return (f"only {100 * self.inliers:.0f} % of the points fit the head within {INLIER_DISTANCE * 1000:g} mm "
                     f"(a whole face: nearly all)")
@@ -351,7 +364,16 @@ def align_to_template(verts: Any, model: MorphableModel, *, faces: Any = None, m
     converged = final <= max_rms and (landmark_rms is None or landmark_rms <= MAX_LANDMARK_DISTANCE)
     return Alignment(verts=np.asarray(moved), matrix=np.asarray(matrix), scale=scale, rms=final,
                      converged=converged, coefficients=coef, inliers=inliers, landmark_rms=landmark_rms,
-                     runner_up_ratio=runner_up)
+                     runner_up_ratio=runner_up, span=_span(np.asarray(moved), model))
+
+
+def _span(aligned: np.ndarray, model: MorphableModel) -> float:
+    """The aligned points' RMS radius about their centroid over the model's face region's (or the template's)."""
+    template = model.v_template.detach().cpu().double().numpy()
+    region = model.regions.get("face")
+    reference = template if region is None or len(region) < 4 else template[region.cpu().numpy()]
+    radius = lambda x: float(np.sqrt(((x - x.mean(0)) ** 2).sum(1).mean()))  # noqa: E731
+    return radius(aligned) / radius(reference)
 
 
 def _runner_up_ratio(best: tuple[float, np.ndarray], ends: list[tuple[float, np.ndarray]]) -> float | None:
