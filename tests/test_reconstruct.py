@@ -179,3 +179,16 @@ def test_align_doubts_a_mask_it_shrank_onto_another_part_of_the_head():
     assert fit.span < MIN_SPAN and "span" in fit.doubt
     whole = align_to_template(100 * face, model)
     assert whole.doubt is None and whole.span > 1.0
+
+
+@pytest.mark.parametrize("axis, angle", [("x", 180), ("y", 90), ("z", 135)])
+def test_align_finds_a_turned_head_and_never_accepts_a_mask_wrong(head, axis, angle):
+    # benchmarks/align_confusion.py's invariant on a few of its cases: whole heads found, masks found or refused.
+    face = head(*held_out_coefficients(head, 1, expression_std=0.0)).detach().double().numpy()[0]
+    turn = Rotation.from_euler(axis, angle, degrees=True).as_matrix()
+    for points, required in ((face, True), (face[head.regions["face"].numpy()], False)):
+        fit = align_to_template(1000 * (points - points.mean(0)) @ turn.T + np.array([50.0, -80.0, 20.0]), head)
+        accepted = fit.converged and fit.doubt is None
+        error_mm = float(np.sqrt(((fit.verts - points) ** 2).sum(1).mean())) * 1000
+        assert accepted or not required, f"the whole head turned {angle} degrees about {axis}: {fit.doubt}"
+        assert not accepted or error_mm < 3.0, f"accepted {error_mm:.1f} mm from where it belongs"
