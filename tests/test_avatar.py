@@ -112,7 +112,8 @@ def test_the_shipped_embedding_and_its_file_format(ict, tmp_path):
     own = LandmarkEmbedding.from_vertices(ict)
     v = ict.v_template.numpy()
     moved = np.linalg.norm(emb.points(v) - own.points(v), axis=1) * 1000
-    # The contour keeps its vertices (it slides): integer ids, one weight each.
+    # The contour keeps its vertices (it slides): integer ids, one weight each. Exact by construction: the
+    # calibration copies the contour's rows of LandmarkEmbedding.from_vertices, whose other weights are literal 0.
     assert np.array_equal(emb.corners[:17, 0], own.corners[:17, 0]) and np.all(emb.weights[:17, 1:] == 0)
     assert 1 < moved[17:].mean() < 10  # the detector's points are millimetres from ICT's vertices
     path = emb.save(tmp_path / "e.json")
