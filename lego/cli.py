@@ -41,7 +41,7 @@ from pathlib import Path
 from lego.assets import DEFAULT_HEAD, HEADS, SHIPPED_PRESETS, STYLE_PRESETS
 from lego.finetune import TRAINABLE
 from lego.mage.fit import MAX_FIT_RESIDUAL_MM
-from lego.recipes import RECIPES
+from lego.recipes import DEFAULT_RECIPE, RECIPES
 from lego.utils import TrainingInterrupted, apply_thread_setting
 
 __all__ = ["build_parser", "main"]
@@ -239,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--style", default=None, help="a procedural style: cartoon, goblin, ogre, alien, elf")
     p.add_argument("--exemplar", nargs=2, type=Path, default=None, metavar=("IDENTITY.obj", "STYLE.obj"),
                    help="your own pair, both in template topology")
-    p.add_argument("--preset", choices=tuple(RECIPES), default="tiny",
+    p.add_argument("--preset", choices=tuple(RECIPES), default=DEFAULT_RECIPE,
                    help="the recipe (lego.recipes): " + "; ".join(f"{r.name}: {r.summary}" for r in RECIPES.values())
                    + ". auto reads --second-exemplar (for --style, the style on three other identities)")
     p.add_argument("--second-exemplar", nargs=2, type=Path, default=None, action="append",

@@ -2,7 +2,8 @@
 
 The paper fine-tunes D_T with image losses (:mod:`lego.finetune`). Here, instead,
 a transfer of the exemplar's style (the copy of its displacement, the landmark
-field, or the field blended with Deformation Transfer; :mod:`lego.transfers`) is
+field, the field blended with Deformation Transfer, or the split of Deformation
+Transfer and the copy; :mod:`lego.transfers`) is
 applied to sampled faces F, and D_T is fitted so that ``D_T(z) = F + displacement(F)``
 and ``D_T(z_ref) = M_T``. D_S and the mapping networks stay frozen, so a latent
 keeps its meaning in D_T, as in the paper.
@@ -34,7 +35,7 @@ from lego.finetune import TRAINABLE, finished, reference_latent, trainable_copy
 from lego.losses import vert_loss
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
-from lego.transfers import FieldSettings, make_transfer
+from lego.transfers import SPLIT_SMOOTHING, FieldSettings, make_transfer
 from lego.utils import (
     check_writable,
     config_from_dict,
@@ -49,8 +50,9 @@ __all__ = ["DistillConfig", "TRANSFERS", "FACES", "distill", "fit_to_transfer", 
            "pool_coefficients"]
 
 #: The transfers D_T can be fitted to: the exemplar's displacement copied onto every face, the landmark
-#: field (``lego.transfers.LandmarkField``) and the field blended with Deformation Transfer (``HybridTransfer``).
-TRANSFERS = ("copy", "field", "hybrid")
+#: field (``lego.transfers.LandmarkField``), the field blended with Deformation Transfer (``HybridTransfer``),
+#: and Deformation Transfer of the exemplar's smooth part with its detail copied (``SplitTransfer``).
+TRANSFERS = ("copy", "field", "hybrid", "split")
 #: The faces the transfer is applied to: D_S's reconstruction D_S(z), or the morphable model's own face.
 FACES = ("ds", "model")
 #: Offset of the fit's random stream from the seed: its draws are apart from the paper's loop's.
@@ -66,6 +68,7 @@ class DistillConfig:
     D_T that learns (``lego.finetune.TRAINABLE``); ``fit_steps`` fits z_ref through D_S for a
     user's pair (no coefficients). ``faces`` and ``pool``: see the module's docstring.
     ``field``: the landmark field's settings (``transfer`` ``"field"`` and ``"hybrid"``).
+    ``smoothing``: the split's detail length, eye distances (``transfer`` ``"split"``).
     """
 
     transfer: str = "copy"
@@ -80,6 +83,7 @@ class DistillConfig:
     faces: str = "ds"
     pool: int = 0
     field: FieldSettings = field(default_factory=FieldSettings)
+    smoothing: float = SPLIT_SMOOTHING
 
     def __post_init__(self) -> None:
         if self.transfer not in TRANSFERS:
@@ -95,6 +99,8 @@ class DistillConfig:
             raise ValueError(f"pool must be an integer >= 0 (0: fresh faces every step), got {self.pool!r}")
         if not isinstance(self.field, FieldSettings):
             raise ValueError(f"field must be a lego.transfers.FieldSettings, got {type(self.field).__name__}")
+        if isinstance(self.smoothing, bool) or not (isinstance(self.smoothing, (int, float)) and self.smoothing > 0):
+            raise ValueError(f"smoothing must be a number of eye distances > 0, got {self.smoothing!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return config_to_dict(self)
@@ -108,7 +114,8 @@ def transfer_displacement(config: DistillConfig, model: MorphableModel, source: 
                           target: Tensor) -> Callable[[Tensor], Tensor]:
     """The chosen transfer, built once from the pair: ``(B, N, 3)`` faces -> their ``(B, N, 3)`` displacement, m."""
     field = config.field if config.transfer in ("field", "hybrid") else None
-    return make_transfer(config.transfer, model, source, target, field).displacement
+    smoothing = config.smoothing if config.transfer == "split" else None
+    return make_transfer(config.transfer, model, source, target, field, smoothing).displacement
 
 
 def pool_coefficients(model: MorphableModel, config: DistillConfig) -> tuple[Tensor, Tensor]:

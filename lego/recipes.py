@@ -10,6 +10,10 @@ is ``styles/dt_STYLE_NAME.pt`` (``lego.assets``). Each recipe is one method and 
   embedding is the vertices themselves);
 * ``hybrid``: the same fit to the landmark field blended with Deformation Transfer
   (``lego.transfers.HybridTransfer``);
+* ``oneshot``: the same fit to the split of Deformation Transfer (the exemplar's smooth part) and
+  the copy (its detail) (``lego.transfers.SplitTransfer``), on a pool of faces transferred once:
+  the one-shot recipe that the style zoo's leave-one-family-out protocol chose
+  (``benchmarks/zoo_table.py``), and ``lego finetune``'s default;
 * ``auto``: validation pairs (the same style on other identities) choose the copy or the
   hybrid and the hybrid's field settings (``lego.transfers.choose_prior``), and the fit runs
   longer, on a pool of the morphable model's own faces transferred once: the D_T that
@@ -37,7 +41,7 @@ from lego.nets import SurfaceDeformationNetwork
 from lego.render import HierarchicalRig
 from lego.transfers import FieldSettings, PriorChoice, choose_prior
 
-__all__ = ["Recipe", "RECIPES", "recipe", "SHIPPED_RECIPES", "run_recipe"]
+__all__ = ["Recipe", "RECIPES", "DEFAULT_RECIPE", "recipe", "SHIPPED_RECIPES", "run_recipe"]
 
 
 @dataclass(frozen=True)
@@ -71,11 +75,16 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
     Recipe("copy", DistillConfig(transfer="copy"), True, "the exemplar's displacement carried to every face"),
     Recipe("hybrid", DistillConfig(transfer="hybrid"), True,
            "fitted to the landmark field blended with Deformation Transfer"),
+    Recipe("oneshot", DistillConfig(transfer="split", pool=512), False,
+           "fitted to Deformation Transfer of the exemplar's smooth part plus its detail copied: the one-shot "
+           "default, chosen on the style zoo by leave-one-family-out"),
     Recipe("auto", DistillConfig(transfer="hybrid", steps=6000, samples_per_step=8, lr=3e-4, pool=3000,
                                  faces="model"), True,
            "copy or hybrid and the field's settings, as validation pairs choose, fitted longer on the "
            "model's own faces (what lego stylize loads)", validated=True),
 )}
+#: The recipe ``lego finetune`` runs when no ``--preset`` is given: one shot, chosen by the zoo's protocol.
+DEFAULT_RECIPE = "oneshot"
 #: The recipes whose D_T ships for every named style.
 SHIPPED_RECIPES = tuple(name for name, r in RECIPES.items() if r.shipped)
 

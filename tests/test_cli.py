@@ -155,7 +155,7 @@ def test_finetune_command(tmp_path, capsys):
     from lego.mesh import save_mesh
 
     out = tmp_path / "dt.pt"
-    assert main(["finetune", "--style", "ogre", "--steps", "2", "--image-size", "48", "--out", str(out)]) == 0
+    assert main(["finetune", "--style", "ogre", "--preset", "tiny", "--steps", "2", "--image-size", "48", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert out.exists() and "ground truth" in printed and "untouched D_S" in printed
     head = load_model("tiny")
@@ -181,7 +181,7 @@ def test_finetune_command_on_a_user_pair_writes_into_the_working_folder(tmp_path
     save_mesh(tmp_path / "me.obj", ex.source.numpy(), head.faces.numpy())
     save_mesh(tmp_path / "me_ogre.obj", ex.target.numpy(), head.faces.numpy())
     monkeypatch.chdir(tmp_path)
-    assert main(["finetune", "--exemplar", "me.obj", "me_ogre.obj", "--steps", "2", "--image-size", "48"]) == 0
+    assert main(["finetune", "--exemplar", "me.obj", "me_ogre.obj", "--preset", "tiny", "--steps", "2", "--image-size", "48"]) == 0
     printed = capsys.readouterr().out
     # No procedural ground truth for a user's pair: only where the checkpoint went.
     assert "dt_me_ogre_tiny.pt" in printed and "ground truth" not in printed
@@ -189,10 +189,32 @@ def test_finetune_command_on_a_user_pair_writes_into_the_working_folder(tmp_path
     assert payload["extra"]["style"] == "me_ogre" and payload["extra"]["z_ref"].shape[0] == 1
 
 
+def test_finetune_without_a_preset_runs_the_one_shot_default(tmp_path, capsys, monkeypatch):
+    """No flag but the pair: the oneshot recipe (the split, chosen on the style zoo), from that pair alone."""
+    from lego.assets import head_files, load_model
+    from lego.checkpoints import load_dt, load_network
+    from lego.distill import DistillConfig
+    from lego.exemplar import make_exemplar
+    from lego.mesh import save_mesh
+
+    head = load_model("tiny")
+    ex = make_exemplar(head, "elf")
+    save_mesh(tmp_path / "me.obj", ex.source.numpy(), head.faces.numpy())
+    save_mesh(tmp_path / "me_elf.obj", ex.target.numpy(), head.faces.numpy())
+    monkeypatch.chdir(tmp_path)
+    assert main(["finetune", "--exemplar", "me.obj", "me_elf.obj", "--steps", "2", "--fit-steps", "2",
+                 "--pool", "4"]) == 0
+    assert "dt_me_elf_oneshot.pt" in capsys.readouterr().out
+    _, payload = load_dt(tmp_path / "dt_me_elf_oneshot.pt", load_network(head_files("tiny").ds_path())[0])
+    assert (payload["extra"]["method"], payload["extra"]["recipe"]) == ("distill", "oneshot")
+    config = DistillConfig.from_dict(payload["extra"]["distill_config"])
+    assert (config.transfer, config.pool, config.steps) == ("split", 4, 2)
+
+
 def test_finetune_command_with_a_local_clip(tiny_clip, tmp_path, capsys):
     name, ckpt, folder = tiny_clip
     out = tmp_path / "dt_clip.pt"
-    args = ["finetune", "--style", "elf", "--steps", "1", "--image-size", "48", "--out", str(out)]
+    args = ["finetune", "--style", "elf", "--preset", "tiny", "--steps", "1", "--image-size", "48", "--out", str(out)]
     assert main(args + ["--clip-model", name, "--clip-weights", str(ckpt),
                         "--clip-config", str(folder / f"{name}.json")]) == 0
     assert out.exists() and "ground truth" in capsys.readouterr().out

@@ -220,7 +220,7 @@ def _user_pair(head, tmp_path: Path, style: str, scale: float = 1.0, names=("me.
 def test_a_user_pair_named_like_a_shipped_style_gets_no_ground_truth(head, tmp_path, capsys):
     pair = _user_pair(head, tmp_path, "elf", names=("elf_source.obj", "elf.obj"))
     out = tmp_path / "dt.pt"
-    assert main(["finetune", "--exemplar", *pair, "--steps", "1", "--image-size", "32", "--out", str(out)]) == 0
+    assert main(["finetune", "--exemplar", *pair, "--preset", "tiny", "--steps", "1", "--image-size", "32", "--out", str(out)]) == 0
     assert "ground truth" not in capsys.readouterr().out and out.exists()
 
 
@@ -268,7 +268,7 @@ def test_a_film_ds_is_pointed_at_an_option_the_cli_has(head, tmp_path, capsys):
 
     film = SurfaceDeformationNetwork.for_model(head, conditioning="film")
     save_checkpoint(tmp_path / "film.pt", film)
-    args = ["finetune", "--style", "elf", "--steps", "1", "--image-size", "32", "--ds", str(tmp_path / "film.pt")]
+    args = ["finetune", "--style", "elf", "--preset", "tiny", "--steps", "1", "--image-size", "32", "--ds", str(tmp_path / "film.pt")]
     assert main(args + ["--out", str(tmp_path / "a.pt")]) == 2
     assert "--train deform" in capsys.readouterr().err
     assert main(args + ["--out", str(tmp_path / "b.pt"), "--train", "deform"]) == 0

@@ -105,12 +105,13 @@ def test_shipped_auto_preset_leaves_at_most_015_of_the_style_on_average(shipped_
 
 def test_the_recipe_table_names_each_method_once():
     assert {name: r.method for name, r in RECIPES.items()} == {
-        "tiny": "finetune", "paper": "finetune", "copy": "distill", "hybrid": "distill", "auto": "distill"}
+        "tiny": "finetune", "paper": "finetune", "copy": "distill", "hybrid": "distill", "oneshot": "distill",
+        "auto": "distill"}
     assert SHIPPED_RECIPES == ("tiny", "copy", "hybrid", "auto")
     assert [name for name, r in RECIPES.items() if r.validated] == ["auto"]
     assert RECIPES["tiny"].config == FinetuneConfig.preset("tiny")
     assert RECIPES["copy"].config.transfer == "copy" and RECIPES["hybrid"].config.transfer == "hybrid"
-    with pytest.raises(ValueError, match="unknown preset 'field': choose from auto, copy, hybrid, paper, tiny"):
+    with pytest.raises(ValueError, match="unknown preset 'field': choose from auto, copy, hybrid, oneshot, paper, tiny"):
         recipe("field")
 
 

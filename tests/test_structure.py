@@ -21,7 +21,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("models", ("lego.heads", "lego.styles", "lego.style_zoo", "lego.exemplar", "lego.arkit")),
     ("methods", ("lego.losses", "lego.pretrain", "lego.transfers", "lego.finetune", "lego.distill",
                  "lego.recipes", "lego.encoders", "lego.mage", "lego.photo")),
-    ("evaluation", ("lego.metrics", "lego.scores")),
+    ("evaluation", ("lego.metrics", "lego.scores", "lego.protocol")),
     ("registry", ("lego.assets",)),
     ("applications", ("lego.stylize", "lego.animate", "lego.export", "lego.demo", "lego.widgets", "lego.avatar")),
     ("commands", ("lego.cli", "lego.commands")),
