@@ -5,7 +5,8 @@ and is made from its measurements only, so a re-measured benchmark and the READM
 disagree (``tests/test_readme_tables.py`` checks it):
 
 - ``fidelity``: ``data/synthetic/table1.json`` (``benchmarks/table1.py``), the mean over the styles;
-- ``mage``: ``data/synthetic/mage_quality.json`` (``benchmarks/mage_quality.py``).
+- ``mage``: ``data/synthetic/mage_quality.json`` (``benchmarks/mage_quality.py``);
+- ``zoo``: ``data/synthetic/style_zoo.json`` (``benchmarks/zoo_table.py``), every transfer on every style family.
 
     python benchmarks/readme_tables.py           # rewrite the tables in README.md
     python benchmarks/readme_tables.py --check   # exit 1, naming the tables, if README.md is stale
@@ -83,9 +84,57 @@ def mage_table(quality: dict) -> str:
     return "\n".join(lines)
 
 
+#: The zoo table's rows: (label, row of style_zoo.json's scores).
+ZOO_ROWS: tuple[tuple[str, str], ...] = (
+    ("copy M_T - M_S", "copy"), ("Deformation Transfer", "dt"), ("landmark field", "field"),
+    ("field + DT hybrid", "hybrid"), ("**split** (`oneshot`'s transfer, detail length 0.25)", "split 0.25"),
+)
+
+
+def _score(errors: dict) -> float:
+    """The mean of the neutral and the expressive mean fraction (``lego.protocol.family_scores``)."""
+    return 0.5 * (sum(errors["neutral"]) / len(errors["neutral"]) + sum(errors["expressive"]) / len(errors["expressive"]))
+
+
+def zoo_table(zoo: dict) -> str:
+    """Every transfer on every family of the style zoo, per head, and what the protocol chose held out."""
+    heads, families = zoo["heads"], zoo["families"]
+    best = {h: {f: min(zoo["scores"][h]["copy"][f], zoo["scores"][h]["dt"][f]) for f in families} for h in heads}
+    lines = ["| method | " + " | ".join(families) + " | worse than the better baseline by > 0.01 |",
+             "|---" * (len(families) + 2) + "|"]
+
+    def row(label: str, scores: dict) -> str:
+        lost = [f"{f} ({h})" for f in families for h in scores if scores[h][f] > best[h][f] + 0.01]
+        cells = " | ".join(" · ".join(f"{scores[h][f]:.3f}" for h in scores) for f in families)
+        return f"| {label} | {cells} | {', '.join(lost) or 'none'} |"
+
+    for label, key in ZOO_ROWS:
+        lines.append(row(label, {h: zoo["scores"][h][key] for h in heads}))
+    if "networks_tiny" in zoo:  # one seed per family, on D_S's faces: against the baselines of the same faces
+        nets = zoo["networks_tiny"]
+        base = {f: min(_score(nets["copy on D_S(z)"][f]), _score(nets["dt on D_S(z)"][f])) for f in families}
+        for label, key in (("the split of D_S(z)", "split on D_S(z)"),
+                           ("$D_T$, `oneshot` preset (the network fitted to it)", "oneshot D_T")):
+            score = {f: _score(nets[key][f]) for f in families}
+            lost = [f for f in families if score[f] > base[f] + 0.01]
+            cells = " | ".join(f"{score[f]:.3f}" for f in families)
+            lines.append(f"| tiny head, seed 0, on $D_S(z)$: {label} | {cells} | {', '.join(lost) or 'none'} |")
+        cells = " | ".join(f"{base[f]:.3f}" for f in families)
+        lines.append(f"| tiny head, seed 0, on $D_S(z)$: the better of the copy and DT | {cells} | |")
+    held = {c["family"]: c for c in zoo["held_out"]}
+    cells = " | ".join(f"{held[f]['chosen']}: {held[f]['score']:.3f}" for f in families)
+    lost = [f for f in families if held[f]["score"] > zoo["better_baseline"][f] + 0.01]
+    lines.append(f"| held out: the protocol's choice on the other six, both heads averaged | {cells} | "
+                 f"{', '.join(lost) or 'none'} |")
+    cells = " | ".join(f"{zoo['better_baseline'][f]:.3f}" for f in families)
+    lines.append(f"| the better of the copy and DT, both heads averaged | {cells} | |")
+    return "\n".join(lines)
+
+
 TABLES: dict[str, tuple[Path, Callable[[dict], str]]] = {
     "fidelity": (DATA / "table1.json", fidelity_table),
     "mage": (DATA / "mage_quality.json", mage_table),
+    "zoo": (DATA / "style_zoo.json", zoo_table),
 }
 
 

@@ -8,15 +8,17 @@ expressions, is the truth (``lego.protocol.zoo_errors``; the true faces, so the 
 - the landmark field and the hybrid (beyond the paper, built around the named styles' prior);
 - the split (``lego.transfers.SplitTransfer``) at each detail length of ``SPLIT_CANDIDATES``;
 - ``--networks``: the ``oneshot`` recipe's D_T (a network fitted to the split, on D_S's faces),
-  one seed per family on the tiny head (about a minute a family on 2 cores).
+  one seed per family on the tiny head (about 80 s a family on 2 cores), beside the copy, Deformation
+  Transfer and the split applied to the same D_S(z) (the same D_S floor under all four).
 
 The protocol (``lego.protocol.leave_one_family_out``) chooses among the one-shot candidates on six
 families (both heads' scores averaged) and scores the choice on the seventh; the ``oneshot`` recipe is
 what it chooses with every family in. One shot throughout: no method sees a second pair of a style.
 
-    python benchmarks/zoo_table.py [--heads tiny,ict] [--networks] [--out data/style_zoo.json]
+    python benchmarks/zoo_table.py [--heads tiny,ict] [--networks] [--out data/synthetic/style_zoo.json]
 
-About 3 minutes for the tiny head and 9 for ICT on 2 cores (Deformation Transfer's solves).
+About 1 minute for the tiny head and 10 for ICT on 2 cores, one thread each (Deformation Transfer's solves),
+and 9 more for ``--networks``.
 """
 
 from __future__ import annotations
@@ -51,25 +53,28 @@ def transfers() -> dict:
     return out
 
 
-def network_rows(head: str) -> dict:
-    """The oneshot recipe's D_T fitted per family (seed 0), and the split on D_S's faces it was fitted to,
-    on the same faces: ``rows[name][family]["neutral" | "expressive"]``, per face."""
+def network_rows(head: str, *, fit: bool = True) -> dict:
+    """On D_S's faces (seed 0 of each family): the oneshot recipe's D_T fitted per family (``fit``), and the
+    copy, Deformation Transfer and the split of D_S(z) it is measured beside (the same D_S floor under all):
+    ``rows[name][family]["neutral" | "expressive"]``, per face of ``zoo_faces``' identities."""
     model = load_model(head)
     ds, _ = load_network(head_files(head).ds_path())
     beta, psi = held_out_coefficients(model, 10, seed=HELD_OUT_SEED + 1)  # zoo_faces' identities
     coefficients = exemplar_coefficients(model)
     source = model(*coefficients)[0]
-    rows: dict = {"oneshot D_T": {}, "split on D_S(z)": {}}
+    rows: dict = {}
     for family in FAMILIES:
         target = zoo_style(family, model, source, seed=0)
-        pair = Exemplar(source=source, target=target, shape=coefficients[0], expression=coefficients[1],
-                        style=f"zoo-{family}")
-        start = time.perf_counter()
-        dt, _ = distill(ds, pair, RECIPES["oneshot"].config, model=model, progress=False)
-        print(f"  {family}: the oneshot D_T fitted in {time.perf_counter() - start:.0f} s", flush=True)
-        split = TransferNetwork(ds, make_transfer("split", model, source, target))
-        for name, net in (("oneshot D_T", dt), ("split on D_S(z)", split)):
-            row = rows[name].setdefault(family, {})
+        nets = {f"{name} on D_S(z)": TransferNetwork(ds, make_transfer(name, model, source, target))
+                for name in ("copy", "dt", "split")}
+        if fit:
+            pair = Exemplar(source=source, target=target, shape=coefficients[0], expression=coefficients[1],
+                            style=f"zoo-{family}")
+            start = time.perf_counter()
+            nets["oneshot D_T"], _ = distill(ds, pair, RECIPES["oneshot"].config, model=model, progress=False)
+            print(f"  {family}: the oneshot D_T fitted in {time.perf_counter() - start:.0f} s", flush=True)
+        for name, net in nets.items():
+            row = rows.setdefault(name, {}).setdefault(family, {})
             for kind, p in (("neutral", torch.zeros_like(psi)), ("expressive", psi)):
                 with torch.no_grad():
                     face = model(beta, p)

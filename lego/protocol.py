@@ -12,7 +12,7 @@ scored on the one left out:
   *other* families, and reports what it scores on the one held out; :func:`better_baseline` is the
   better of the copy and Deformation Transfer per family, the oracle a method must beat.
 
-``benchmarks/zoo_table.py`` runs it on both heads and writes ``data/style_zoo.json``.
+``benchmarks/zoo_table.py`` runs it on both heads and writes ``data/synthetic/style_zoo.json``.
 """
 
 from __future__ import annotations
