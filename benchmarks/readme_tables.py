@@ -110,17 +110,16 @@ def zoo_table(zoo: dict) -> str:
 
     for label, key in ZOO_ROWS:
         lines.append(row(label, {h: zoo["scores"][h][key] for h in heads}))
-    if "networks_tiny" in zoo:  # one seed per family, on D_S's faces: against the baselines of the same faces
-        nets = zoo["networks_tiny"]
+    for head, nets in zoo.get("networks", {}).items():  # seed 0, on D_S's faces: against the same faces' baselines
         base = {f: min(_score(nets["copy on D_S(z)"][f]), _score(nets["dt on D_S(z)"][f])) for f in families}
         for label, key in (("the split of D_S(z)", "split on D_S(z)"),
                            ("$D_T$, `oneshot` preset (the network fitted to it)", "oneshot D_T")):
             score = {f: _score(nets[key][f]) for f in families}
             lost = [f for f in families if score[f] > base[f] + 0.01]
             cells = " | ".join(f"{score[f]:.3f}" for f in families)
-            lines.append(f"| tiny head, seed 0, on $D_S(z)$: {label} | {cells} | {', '.join(lost) or 'none'} |")
+            lines.append(f"| {head} head, seed 0, on $D_S(z)$: {label} | {cells} | {', '.join(lost) or 'none'} |")
         cells = " | ".join(f"{base[f]:.3f}" for f in families)
-        lines.append(f"| tiny head, seed 0, on $D_S(z)$: the better of the copy and DT | {cells} | |")
+        lines.append(f"| {head} head, seed 0, on $D_S(z)$: the better of the copy and DT | {cells} | |")
     held = {c["family"]: c for c in zoo["held_out"]}
     cells = " | ".join(f"{held[f]['chosen']}: {held[f]['score']:.3f}" for f in families)
     lost = [f for f in families if held[f]["score"] > zoo["better_baseline"][f] + 0.01]

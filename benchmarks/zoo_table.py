@@ -7,18 +7,18 @@ expressions, is the truth (``lego.protocol.zoo_errors``; the true faces, so the 
 - the copy and Deformation Transfer (the baselines; their better one per family is the oracle);
 - the landmark field and the hybrid (beyond the paper, built around the named styles' prior);
 - the split (``lego.transfers.SplitTransfer``) at each detail length of ``SPLIT_CANDIDATES``;
-- ``--networks``: the ``oneshot`` recipe's D_T (a network fitted to the split, on D_S's faces),
-  one seed per family on the tiny head (about 80 s a family on 2 cores), beside the copy, Deformation
+- ``--networks tiny,ict``: the ``oneshot`` recipe's D_T (a network fitted to the split, on D_S's faces),
+  one seed per family (about 80 s a family on the tiny head, 2 cores), beside the copy, Deformation
   Transfer and the split applied to the same D_S(z) (the same D_S floor under all four).
 
 The protocol (``lego.protocol.leave_one_family_out``) chooses among the one-shot candidates on six
 families (both heads' scores averaged) and scores the choice on the seventh; the ``oneshot`` recipe is
 what it chooses with every family in. One shot throughout: no method sees a second pair of a style.
 
-    python benchmarks/zoo_table.py [--heads tiny,ict] [--networks] [--out data/synthetic/style_zoo.json]
+    python benchmarks/zoo_table.py [--heads tiny,ict] [--networks tiny,ict] [--out data/synthetic/style_zoo.json]
 
 About 1 minute for the tiny head and 10 for ICT on 2 cores, one thread each (Deformation Transfer's solves),
-and 9 more for ``--networks``.
+and 9 more for ``--networks tiny``.
 """
 
 from __future__ import annotations
@@ -88,7 +88,8 @@ def network_rows(head: str, *, fit: bool = True) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--heads", default="tiny,ict")
-    parser.add_argument("--networks", action="store_true", help="also fit the oneshot D_T per family (tiny head)")
+    parser.add_argument("--networks", default="", metavar="HEADS",
+                        help="also fit the oneshot D_T per family on these heads (comma-separated: tiny,ict)")
     parser.add_argument("--out", type=Path, default=None, help="write the table as JSON here")
     args = parser.parse_args()
     heads = args.heads.split(",")
@@ -118,10 +119,10 @@ def main() -> None:
     result = {"heads": heads, "families": list(FAMILIES), "errors": per_head, "scores": scores, "mean_scores": mean,
               "held_out": [c.__dict__ for c in held_out], "better_baseline": best, "held_out_ratio": float(ratio),
               "worst_excess": float(worst), "chosen_all": chosen_all}
-    if args.networks:
-        print("\nthe oneshot recipe's D_T on the tiny head (seed 0 per family):")
-        result["networks_tiny"] = network_rows("tiny")
-        print_table("tiny (networks, seed 0)", result["networks_tiny"])
+    for head in filter(None, args.networks.split(",")):
+        print(f"\nthe oneshot recipe's D_T on the {head} head (seed 0 per family):")
+        result.setdefault("networks", {})[head] = network_rows(head)
+        print_table(f"{head} (on D_S(z), seed 0)", result["networks"][head])
     if args.out:
         args.out.write_text(json.dumps(result, indent=1) + "\n")
         print(f"wrote {args.out}")
