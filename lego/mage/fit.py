@@ -93,7 +93,7 @@ def fit_residual_mm(ds: nn.Module, model: MorphableModel, z: Tensor, points: Any
 def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any, *,
                   steps: int = DEFAULT_REFINE_STEPS, lr: float = DEFAULT_REFINE_LR, match_every: int = 2,
                   coverage: float = 0.004, prior: float = 0.0, z_std: Tensor | None = None,
-                  seed: int = 0, max_points: int = MAX_FIT_POINTS) -> Tensor:
+                  seed: int = 0, max_points: int = MAX_FIT_POINTS, trim: float = 0.0) -> Tensor:
     """Polish a latent so that ``D_S(template; z)`` passes through ``points``.
 
     Args:
@@ -112,6 +112,9 @@ def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any,
         prior: weight of ``mean(((z - z0) / z_std)^2)`` (``z_std`` default: ones).
         seed: picks the subset of points for inputs over ``max_points``.
         max_points: at most this many input points take part (default :data:`MAX_FIT_POINTS`).
+        trim: when > 0, an input point farther from the reconstruction than ``trim`` times the median
+            point's distance (measured at each match) is left out of the pull toward the points: a
+            scan's outliers and stray parts (0: every point pulls).
 
     Returns:
         ``(1, Z)`` the refined latent (no gradient).
@@ -122,6 +125,8 @@ def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any,
     """
     if steps < 0:
         raise ValueError(f"refine_latent: steps must be >= 0, got {steps}")
+    if not (math.isfinite(trim) and trim >= 0):
+        raise ValueError(f"refine_latent: trim must be a finite number >= 0 (0: off), got {trim!r}")
     if match_every < 1 or max_points < 3:
         raise ValueError(f"refine_latent: match_every must be >= 1 and max_points >= 3, got {match_every} and "
                          f"{max_points}")
@@ -154,8 +159,13 @@ def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any,
                 _, face_id, bary, _ = matcher.query(r_np, p)
                 corners = template_faces[torch.as_tensor(face_id, device=device)]
                 weights = torch.as_tensor(bary, dtype=dtype, device=device)[..., None]
+                pulled = None
+                if trim:
+                    gap = np.linalg.norm(p - (r_np[template_faces_np[face_id]] * bary[..., None]).sum(1), axis=1)
+                    pulled = torch.as_tensor(gap <= trim * np.median(gap), device=device)
             on_surface = (recon[corners] * weights).sum(1)
-            forward = (target - on_surface).square().sum(-1).mean()
+            squared = (target - on_surface).square().sum(-1)
+            forward = squared.mean() if pulled is None else (squared * pulled).sum() / pulled.sum().clamp_min(1)
             normals = vertex_normals(recon, template_faces, validate=False)
             # Every step: held between matches, a 2k decimation ended 0.72 mm off, not 0.62 (ICT, 75 steps).
             dist_back, nearest_input = input_tree.query(r_np)

@@ -7,6 +7,13 @@ a 25 % simplification, the face-mask crop, a noisy 3k-point cloud, and a
 which training never shows. Every kind's vertices sit on the true face
 surface, by barycentric coordinates on the template.
 
+Faces from outside do not: :data:`FOREIGN_KINDS` are built from the true face's
+mesh by what a scanner or another tool does to it, and their vertices lie off
+the polygon surface (:class:`ForeignInput`): a real Loop-2 subdivision (Loop's
+rule smooths, unprojected), a marching-cubes surface of a 2 mm voxelization,
+the face region as a scan sees it (holes, 0.3 mm noise), and the noisy cloud with
+5 % outliers in the head's bounding box.
+
 The score is the RMS distance in millimetres between ``D_S(template; z)`` and
 the true face at the template's vertices (only the face region for the crop,
 which sees nothing else), for ``z`` from MAGE alone and from MAGE followed by
@@ -36,12 +43,18 @@ from lego.remesh import (
 )
 from lego.sampling import sample_point_cloud
 
-__all__ = ["INPUT_KINDS", "EvalInput", "evaluation_inputs", "mage_errors"]
+__all__ = ["INPUT_KINDS", "FOREIGN_KINDS", "EvalInput", "ForeignInput", "evaluation_inputs", "foreign_inputs",
+           "mage_errors"]
 
 #: Input kinds of the quality table, in its order; "midpoint" is never trained on.
 INPUT_KINDS = ("template", "loop2", "simplified", "crop", "cloud", "midpoint")
 CLOUD_POINTS = 3000
 CLOUD_NOISE = 3e-4  # meters
+#: Input kinds whose vertices are not on the true surface (:func:`foreign_inputs`), beside the
+#: projected kind each is compared with.
+FOREIGN_KINDS = {"loop2_real": "loop2", "marching": "template", "scan_mask": "crop", "outlier_cloud": "cloud"}
+VOXEL_PITCH = 2e-3  # meters
+OUTLIER_SHARE = 0.05
 
 
 @dataclass(frozen=True)
@@ -96,20 +109,87 @@ def evaluation_inputs(model: MorphableModel, kinds: tuple[str, ...] = INPUT_KIND
     return out
 
 
+@dataclass(frozen=True)
+class ForeignInput:
+    """An input kind made from the true face's mesh, off its polygon surface.
+
+    ``build(face_verts (N, 3), template_faces (F, 3), rng) -> (points (M, 3), faces (K, 3) or None)``.
+    ``region``: the model region it is scored on (``None``: the whole head).
+    """
+
+    kind: str
+    build: Any
+    region: str | None = None
+
+
+def _loop2_real(v: np.ndarray, f: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    sv, sf = trimesh.remesh.subdivide_loop(v, f, iterations=2)
+    return np.asarray(sv, np.float64), np.asarray(sf, np.int64)
+
+
+def _marching(v: np.ndarray, f: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    # A shell voxelization (the head is open at the neck): the surface comes back as a thin double wall,
+    # each side about half a pitch off the true one, decimated to the template's size.
+    grid = trimesh.Trimesh(v, f, process=False).voxelized(VOXEL_PITCH)
+    mesh = grid.marching_cubes
+    mesh.apply_transform(grid.transform)
+    return decimate(np.asarray(mesh.vertices), np.asarray(mesh.faces), vertex_count=len(v))
+
+
+def _scan_mask(model: MorphableModel):
+    face = model.regions["face"].cpu().numpy()
+
+    def build(v: np.ndarray, f: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        keep = np.zeros(len(v), bool)
+        keep[face] = True
+        size = np.linalg.norm(v[face].max(0) - v[face].min(0))
+        for centre in v[rng.choice(face, 3, replace=False)]:  # three holes, each a tenth of the mask across
+            keep &= np.linalg.norm(v - centre, axis=1) > 0.05 * size
+        cv, cf, _ = crop(v, f, keep)
+        return cv + CLOUD_NOISE * rng.standard_normal(cv.shape), cf
+
+    return build
+
+
+def _outlier_cloud(v: np.ndarray, f: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, None]:
+    pts, _, _ = sample_point_cloud(v, f, CLOUD_POINTS, seed=int(rng.integers(2**31)))
+    pts = np.asarray(pts, np.float64) + CLOUD_NOISE * rng.standard_normal((len(pts), 3))
+    lo, hi = v.min(0), v.max(0)
+    centre, half = (lo + hi) / 2, 0.6 * (hi - lo)
+    n_out = int(round(OUTLIER_SHARE * len(pts)))
+    outliers = centre + half * (2 * rng.random((n_out, 3)) - 1)
+    return np.concatenate([pts, outliers]), None
+
+
+def foreign_inputs(model: MorphableModel, kinds: tuple[str, ...] = tuple(FOREIGN_KINDS)) -> dict[str, ForeignInput]:
+    """The :data:`FOREIGN_KINDS` asked for; each is built per face by :func:`mage_errors`."""
+    makers = {"loop2_real": _loop2_real, "marching": _marching, "scan_mask": _scan_mask(model),
+              "outlier_cloud": _outlier_cloud}
+    unknown = [k for k in kinds if k not in makers]
+    if unknown:
+        raise ValueError(f"unknown foreign input kinds {unknown}; valid: {tuple(FOREIGN_KINDS)}")
+    return {k: ForeignInput(k, makers[k], "face" if k == "scan_mask" else None) for k in kinds}
+
+
 def _rms_mm(a: Tensor, b: Tensor) -> float:
     return float((a - b).square().sum(-1).mean().sqrt()) * 1000
 
 
 @torch.no_grad()
 def mage_errors(mage: MAGE, ds: nn.Module, model: MorphableModel, shape: Tensor, expression: Tensor, *,
-                inputs: dict[str, EvalInput] | None = None, refine_steps: int = 0,
-                seed: int = 0) -> dict[str, dict[str, float]]:
+                inputs: dict[str, EvalInput | ForeignInput] | None = None, refine_steps: int = 0,
+                seed: int = 0, **refine_options: Any) -> dict[str, dict[str, float]]:
     """Per input kind: mean RMS error (mm) of ``D_S(MAGE(input))`` against the true face, and seconds.
 
     Args:
         shape, expression: ``(B, S)``, ``(B, E)`` held-out coefficients.
-        inputs: from :func:`evaluation_inputs` (default: all kinds).
+        inputs: from :func:`evaluation_inputs` and :func:`foreign_inputs` (default: every projected kind).
         refine_steps: also score MAGE + :func:`~lego.mage.fit.refine_latent` (0: not).
+        refine_options: more keyword arguments of ``refine_latent`` (``trim``, ``lr``, ...).
 
     Returns:
         ``{kind: {"mage_mm", "expression_mm", "seconds", "vertices"}}``, and
@@ -136,18 +216,26 @@ def mage_errors(mage: MAGE, ds: nn.Module, model: MorphableModel, shape: Tensor,
     for kind, inp in inputs.items():
         rows: dict[str, list[float]] = {"mage_mm": [], "expression_mm": [], "seconds": [], "refined_mm": [],
                                         "refined_expression_mm": [], "refine_seconds": []}
-        region = face if kind == "crop" else slice(None)
+        if isinstance(inp, ForeignInput):
+            region = model.regions[inp.region] if inp.region else slice(None)
+        else:
+            region = face if kind == "crop" else slice(None)
+        sizes = []
         for b in range(len(shape)):
-            pts = inp.verts_on(tf, truth[b].double().cpu().numpy(), rng)
+            if isinstance(inp, ForeignInput):
+                pts, in_faces = inp.build(truth[b].double().cpu().numpy(), tf, rng)
+            else:
+                pts, in_faces = inp.verts_on(tf, truth[b].double().cpu().numpy(), rng), inp.faces
+            sizes.append(len(pts))
             t0 = time.perf_counter()
-            z = mage.encode(pts, inp.faces, cache=False)
+            z = mage.encode(pts, in_faces, cache=False)
             rows["seconds"].append(time.perf_counter() - t0)
             score(rows, "", z, b, region)
             if refine_steps:
                 t0 = time.perf_counter()
-                zr = refine_latent(ds, model, z, pts, steps=refine_steps)
+                zr = refine_latent(ds, model, z, pts, steps=refine_steps, **refine_options)
                 rows["refine_seconds"].append(time.perf_counter() - t0)
                 score(rows, "refined_", zr, b, region)
         out[kind] = {k: float(np.mean(v)) for k, v in rows.items() if v}
-        out[kind]["vertices"] = len(inp.face_id)
+        out[kind]["vertices"] = int(round(np.mean(sizes)))
     return out
