@@ -90,6 +90,26 @@ def fit_residual_mm(ds: nn.Module, model: MorphableModel, z: Tensor, points: Any
     return float(np.sqrt(np.mean(distance ** 2)) * 1000)
 
 
+def _checked_refine_arguments(steps: int, match_every: int, max_points: int, trim: float, z0: Tensor,
+                              points: Any) -> np.ndarray:
+    """``points`` as a float64 ``(P, 3)`` array, after every check of :func:`refine_latent`'s arguments."""
+    if steps < 0:
+        raise ValueError(f"refine_latent: steps must be >= 0, got {steps}")
+    if not (math.isfinite(trim) and trim >= 0):
+        raise ValueError(f"refine_latent: trim must be a finite number >= 0 (0: off), got {trim!r}")
+    if match_every < 1 or max_points < 3:
+        raise ValueError(f"refine_latent: match_every must be >= 1 and max_points >= 3, got {match_every} and "
+                         f"{max_points}")
+    if z0.ndim != 2 or len(z0) != 1:
+        raise ValueError(f"refine_latent: z0 must be one latent (1, Z), got shape {tuple(z0.shape)}")
+    p = np.asarray(points.detach().cpu().numpy() if isinstance(points, Tensor) else points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) < 3:
+        raise ValueError(f"refine_latent: points must be a (P, 3) array with P >= 3, got shape {p.shape}")
+    if not np.isfinite(p).all():
+        raise ValueError("refine_latent: points contain NaN or infinite values")
+    return p
+
+
 def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any, *,
                   steps: int = DEFAULT_REFINE_STEPS, lr: float = DEFAULT_REFINE_LR, match_every: int = 2,
                   coverage: float = 0.004, prior: float = 0.0, z_std: Tensor | None = None,
@@ -123,21 +143,8 @@ def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any,
         ValueError: negative steps, ``match_every < 1``, a ``z0`` that is not
             ``(1, Z)``, points that are not a finite ``(P, 3)`` array with ``P >= 3``.
     """
-    if steps < 0:
-        raise ValueError(f"refine_latent: steps must be >= 0, got {steps}")
-    if not (math.isfinite(trim) and trim >= 0):
-        raise ValueError(f"refine_latent: trim must be a finite number >= 0 (0: off), got {trim!r}")
-    if match_every < 1 or max_points < 3:
-        raise ValueError(f"refine_latent: match_every must be >= 1 and max_points >= 3, got {match_every} and "
-                         f"{max_points}")
-    if z0.ndim != 2 or len(z0) != 1:
-        raise ValueError(f"refine_latent: z0 must be one latent (1, Z), got shape {tuple(z0.shape)}")
+    p = _checked_refine_arguments(steps, match_every, max_points, trim, z0, points)
     z0 = z0.detach()
-    p = np.asarray(points.detach().cpu().numpy() if isinstance(points, Tensor) else points, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 3 or len(p) < 3:
-        raise ValueError(f"refine_latent: points must be a (P, 3) array with P >= 3, got shape {p.shape}")
-    if not np.isfinite(p).all():
-        raise ValueError("refine_latent: points contain NaN or infinite values")
     if steps == 0:
         return z0
     device, dtype = z0.device, z0.dtype
