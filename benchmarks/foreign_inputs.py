@@ -5,11 +5,12 @@ Here each foreign kind of ``lego.mage.quality.FOREIGN_KINDS`` (a real Loop-2, a 
 surface of a 2 mm voxelization, the face region as a scan with holes and noise, a noisy cloud with 5 %
 outliers) stands beside the projected kind it imitates, on held-out faces with expressions. Printed
 per kind: vertices, the RMS error (mm, template vertices; the face region for the masks) of MAGE
-alone, of MAGE + ``refine_latent`` as ``lego stylize`` runs it, and of the refinement with each
-``--trim`` (input points farther than that many times the median distance left out of the pull),
-and the foreign kind's refined error over its projected twin's (the goal: at most 1.5).
+alone, of MAGE + ``refine_latent`` as ``lego stylize`` runs it (a cloud without its stray points,
+``lego.remesh.stray_points``), and of the refinement with each ``--trim`` (input points farther than
+that many times the median distance left out of the pull), and the foreign kind's refined error
+over its projected twin's (the goal: at most 1.5).
 
-    python benchmarks/foreign_inputs.py [--model tiny|ict] [--faces 4] [--trim 2.5,4]
+    python benchmarks/foreign_inputs.py [--model tiny|ict] [--faces 4] [--trim 2.5,4] [--keep-strays]
 
 About 4 minutes on the tiny head (2 cores).
 """
@@ -24,13 +25,15 @@ from lego.assets import head_files, load_mage, load_model
 from lego.checkpoints import load_network
 from lego.mage.quality import FOREIGN_KINDS, evaluation_inputs, foreign_inputs, mage_errors
 from lego.metrics import HELD_OUT_SEED, held_out_coefficients
+from lego.remesh import STRAY_FACTOR
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--model", default="tiny", choices=("tiny", "ict"))
     parser.add_argument("--faces", type=int, default=4)
-    parser.add_argument("--trim", default="2.5,4", help="comma-separated trims to try beside none")
+    parser.add_argument("--trim", default="", help="comma-separated trims to try beside none")
+    parser.add_argument("--keep-strays", action="store_true", help="read clouds with their stray points")
     args = parser.parse_args()
     model = load_model(args.model)
     head = head_files(args.model)
@@ -38,7 +41,8 @@ def main() -> None:
     mage = load_mage(args.model)
     beta, psi = held_out_coefficients(model, args.faces, seed=HELD_OUT_SEED + 3)
     inputs = {**evaluation_inputs(model, tuple(dict.fromkeys(FOREIGN_KINDS.values()))), **foreign_inputs(model)}
-    options = {"lr": head.refine_lr, "max_points": head.refine_points}
+    options = {"lr": head.refine_lr, "max_points": head.refine_points,
+               "stray_factor": 0.0 if args.keep_strays else STRAY_FACTOR}
     runs = {"refined": mage_errors(mage, ds, model, beta, psi, inputs=inputs, refine_steps=head.refine_steps,
                                    **options)}
     trims = [float(t) for t in args.trim.split(",") if t]

@@ -20,7 +20,10 @@ from lego.mesh import ArrayLike, _to_numpy, validate_mesh
 
 __all__ = ["loop_subdivide", "decimate", "crop", "crop_sphere", "closest_point", "ClosestPointIndex",
            "OneRingClosestPoint", "project_to_surface", "vertex_face_barycentrics", "remesh_template", "REMESH_KINDS",
-           "MAX_SUBDIVIDED_VERTS", "MAX_CLOSEST_POINT_PAIRS"]
+           "MAX_SUBDIVIDED_VERTS", "MAX_CLOSEST_POINT_PAIRS", "stray_points", "STRAY_NEIGHBOURS", "STRAY_FACTOR"]
+
+#: :func:`stray_points`' neighbourhood, and how many times the typical spacing counts as stray.
+STRAY_NEIGHBOURS, STRAY_FACTOR = 8, 3.0
 
 #: Valid ``kind`` values of :func:`remesh_template`.
 REMESH_KINDS = ("original", "loop1", "loop2", "simplified")
@@ -192,6 +195,34 @@ def crop_sphere(
 # --------------------------------------------------------------------------
 # proximity
 # --------------------------------------------------------------------------
+
+
+def stray_points(points: ArrayLike, *, neighbours: int = STRAY_NEIGHBOURS, factor: float = STRAY_FACTOR) -> np.ndarray:
+    """``(P,)`` bool: the points of a cloud that lie far from the rest (a scan's outliers).
+
+    Each point's spacing is its mean distance to its ``neighbours`` nearest others; a point is stray
+    when its spacing is more than ``factor`` times the cloud's median spacing. On a scanned surface the
+    spacing varies a few times at most; a point in the air around the head has none close. (Comparing
+    a point with its own neighbours' spacing instead keeps clusters of outliers, each close to the
+    others: measured, it kept outliers 12 cm off.) On held-out tiny-head clouds of 3k points with 5 %
+    of them uniform in the head's box, factor 3 drops 99 of the 150 outliers and no surface point,
+    and MAGE + refinement lands 0.49 mm from the true face, against 0.44 mm for the clean cloud and
+    76 mm with the outliers in (``benchmarks/foreign_inputs.py``). A cloud of very uneven density
+    loses its sparse parts: the ICT head's vertices read as a cloud lose 246 of 5,268 (its scalp is
+    meshed far coarser than its face).
+
+    Raises:
+        ValueError: points that are not ``(P, 3)`` with ``P > neighbours``, or a factor that is not > 1.
+    """
+    p = np.asarray(_to_numpy(points), dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) <= neighbours:
+        raise ValueError(f"stray_points needs a (P, 3) cloud of more than {neighbours} points, got shape {p.shape}")
+    if not factor > 1:
+        raise ValueError(f"factor must be > 1 (times the median spacing), got {factor!r}")
+    distance, _ = cKDTree(p).query(p, k=neighbours + 1)  # the first neighbour is the point itself
+    spacing = distance[:, 1:].mean(1)
+    return spacing > factor * np.median(spacing)
+
 
 
 def _barycentric(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:

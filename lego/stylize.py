@@ -62,7 +62,7 @@ from lego.mage.model import MAGE
 from lego.mesh import Mesh, load_mesh
 from lego.morphable import MorphableModel, check_coefficients
 from lego.nets import SurfaceDeformationNetwork
-from lego.remesh import closest_point, decimate
+from lego.remesh import STRAY_FACTOR, STRAY_NEIGHBOURS, closest_point, decimate, stray_points
 
 #: Larger faces are refused (``check_input_size``): a 579k-vertex mesh took 3.5 GB through MAGE.
 MAX_INPUT_VERTICES = 2_000_000
@@ -240,6 +240,7 @@ class Stylizer:
         ``z_e`` replaced by ``M_exp(expression)`` if given."""
         verts, faces = _drop_unreferenced(verts, faces)
         check_input_size(len(verts))
+        verts = _without_stray_points(verts, faces)
         with torch.no_grad():
             if len(verts) > MAGE_MAX_VERTICES:  # a reduced copy, not cached: it will not come back
                 z = self.mage.encode(*reduced_for_mage(verts, faces), cache=False)
@@ -347,6 +348,21 @@ def reduced_for_mage(verts: Any, faces: Any) -> tuple[np.ndarray, np.ndarray | N
         except ValueError:  # degenerate or non-manifold: read it as a cloud
             pass
     return at_most(verts, MAGE_MAX_VERTICES), None
+
+
+def _without_stray_points(verts: Any, faces: Any) -> Any:
+    """A cloud's points without its strays (:func:`~lego.remesh.stray_points`: a scan's outliers, which
+    put MAGE's latent 76 mm off on the tiny head); warns how many. A mesh comes back as it is."""
+    if faces is not None or len(verts) <= STRAY_NEIGHBOURS:
+        return verts
+    stray = stray_points(np.asarray(verts.detach().cpu() if isinstance(verts, torch.Tensor) else verts))
+    if not stray.any():
+        return verts
+    warnings.warn(f"{int(stray.sum())} of the cloud's {len(verts)} points lie far from the rest (more than "
+                  f"{STRAY_FACTOR:g} times its median spacing from their neighbours); they are ignored when reading "
+                  "its latent", stacklevel=3)
+    keep = np.flatnonzero(~stray)
+    return verts[torch.as_tensor(keep)] if isinstance(verts, torch.Tensor) else np.asarray(verts)[keep]
 
 
 def _drop_unreferenced(verts: Any, faces: Any) -> tuple[Any, Any]:

@@ -77,3 +77,30 @@ def test_the_trim_keeps_outliers_from_pulling_the_fit(head, shipped_ds, true_fac
             recon = shipped_ds.deform_template(head, z)[0].double().numpy()
         errors[trim] = float(np.sqrt(np.square(recon - true_face).sum(1).mean())) * 1000
     assert errors[2.5] < errors[0.0], errors
+
+
+def test_stray_points_finds_the_outliers_and_keeps_the_surface(head, true_face, built):
+    from lego.remesh import stray_points
+
+    cloud, _ = built["outlier_cloud"]
+    far = _distance_mm(head, true_face, cloud) > 5.0
+    stray = stray_points(cloud)
+    assert stray[~far].sum() == 0 and stray[far].mean() > 0.5  # no surface point, most of the outliers
+    assert not stray_points(cloud[~far]).any()
+    with pytest.raises(ValueError, match="more than 8 points"):
+        stray_points(cloud[:5])
+    with pytest.raises(ValueError, match="factor"):
+        stray_points(cloud, factor=1.0)
+
+
+def test_the_stylizer_reads_a_cloud_without_its_stray_points(head, stylizer, true_face, built):
+    """``lego stylize`` of the cloud with outliers: warned, and fitted as near the true face as the clean cloud."""
+    cloud, _ = built["outlier_cloud"]
+    far = _distance_mm(head, true_face, cloud) > 5.0
+    with pytest.warns(UserWarning, match="lie far from the rest"):
+        z = stylizer.encode(cloud)
+    z_clean = stylizer.encode(cloud[~far])
+    with torch.no_grad():
+        errors = [float(np.sqrt(np.square(stylizer.ds.deform_template(head, w)[0].double().numpy() - true_face)
+                                .sum(1).mean())) * 1000 for w in (z, z_clean)]
+    assert errors[0] < errors[1] + 0.3, errors  # measured 0.49 against 0.44 mm on 4 faces

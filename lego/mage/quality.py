@@ -39,6 +39,7 @@ from lego.remesh import (
     crop,
     decimate,
     remesh_template,
+    stray_points,
     vertex_face_barycentrics,
 )
 from lego.sampling import sample_point_cloud
@@ -182,13 +183,15 @@ def _rms_mm(a: Tensor, b: Tensor) -> float:
 @torch.no_grad()
 def mage_errors(mage: MAGE, ds: nn.Module, model: MorphableModel, shape: Tensor, expression: Tensor, *,
                 inputs: dict[str, EvalInput | ForeignInput] | None = None, refine_steps: int = 0,
-                seed: int = 0, **refine_options: Any) -> dict[str, dict[str, float]]:
+                seed: int = 0, stray_factor: float = 0.0, **refine_options: Any) -> dict[str, dict[str, float]]:
     """Per input kind: mean RMS error (mm) of ``D_S(MAGE(input))`` against the true face, and seconds.
 
     Args:
         shape, expression: ``(B, S)``, ``(B, E)`` held-out coefficients.
         inputs: from :func:`evaluation_inputs` and :func:`foreign_inputs` (default: every projected kind).
         refine_steps: also score MAGE + :func:`~lego.mage.fit.refine_latent` (0: not).
+        stray_factor: when > 0, a cloud's stray points (:func:`~lego.remesh.stray_points` at this factor)
+            are left out before MAGE and the refinement, as ``lego stylize`` reads a cloud.
         refine_options: more keyword arguments of ``refine_latent`` (``trim``, ``lr``, ...).
 
     Returns:
@@ -226,6 +229,8 @@ def mage_errors(mage: MAGE, ds: nn.Module, model: MorphableModel, shape: Tensor,
                 pts, in_faces = inp.build(truth[b].double().cpu().numpy(), tf, rng)
             else:
                 pts, in_faces = inp.verts_on(tf, truth[b].double().cpu().numpy(), rng), inp.faces
+            if stray_factor and in_faces is None:
+                pts = pts[~stray_points(pts, factor=stray_factor)]
             sizes.append(len(pts))
             t0 = time.perf_counter()
             z = mage.encode(pts, in_faces, cache=False)
