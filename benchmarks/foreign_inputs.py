@@ -4,7 +4,8 @@ The quality table (``benchmarks/mage_quality.py``) builds every input on the tru
 Here each foreign kind of ``lego.mage.quality.FOREIGN_KINDS`` (a real Loop-2, a marching-cubes
 surface of a 2 mm voxelization, the face region as a scan with holes and noise, a noisy cloud with 5 %
 outliers) stands beside the projected kind it imitates, on held-out faces with expressions. Printed
-per kind: vertices, the RMS error (mm, template vertices; the face region for the masks) of MAGE
+per kind: vertices, the input's own RMS distance from the true surface (what a fit that follows
+the input cannot beat), the RMS error (mm, template vertices; the face region for the masks) of MAGE
 alone, of MAGE + ``refine_latent`` as ``lego stylize`` runs it (a cloud without its stray points,
 ``lego.remesh.stray_points``), and of the refinement with each ``--trim`` (input points farther than
 that many times the median distance left out of the pull), and the foreign kind's refined error
@@ -51,10 +52,10 @@ def main() -> None:
                                              refine_steps=head.refine_steps, trim=trim, **options)
     base = runs["refined"]
     print(f"{args.model} head, {args.faces} held-out faces with expressions; RMS error in mm (face region for masks)")
-    print(f"{'kind':14s} {'vertices':>8s} {'MAGE':>6s} " + " ".join(f"{name:>9s}" for name in runs)
+    print(f"{'kind':14s} {'vertices':>8s} {'input':>6s} {'MAGE':>6s} " + " ".join(f"{name:>9s}" for name in runs)
           + "   foreign / projected, refined" + "".join(f" / {name}" for name in runs if name != "refined"))
     for kind in inputs:
-        row = f"{kind:14s} {base[kind]['vertices']:8d} {base[kind]['mage_mm']:6.2f} " + " ".join(
+        row = f"{kind:14s} {base[kind]['vertices']:8d} {base[kind]['input_mm']:6.2f} {base[kind]['mage_mm']:6.2f} " + " ".join(
             f"{runs[name][kind]['refined_mm']:9.2f}" for name in runs)
         if kind in FOREIGN_KINDS:
             twin = FOREIGN_KINDS[kind]

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from lego.mage.fit import refine_latent
+from lego.mage.fit import at_most, refine_latent
 from lego.mage.model import MAGE
 from lego.morphable import MorphableModel
 from lego.remesh import (
@@ -195,7 +195,8 @@ def mage_errors(mage: MAGE, ds: nn.Module, model: MorphableModel, shape: Tensor,
         refine_options: more keyword arguments of ``refine_latent`` (``trim``, ``lr``, ...).
 
     Returns:
-        ``{kind: {"mage_mm", "expression_mm", "seconds", "vertices"}}``, and
+        ``{kind: {"mage_mm", "expression_mm", "seconds", "vertices", "input_mm"}}`` (``input_mm``: the
+        input's own RMS distance from the true surface, the floor of a fit that follows it), and
         with ``refine_steps`` also ``"refined_mm"``, ``"refined_expression_mm"``
         and ``"refine_seconds"``; ``expression_mm`` is the RMS error of the
         expression displacement ``D_S(z_s, z_e) - D_S(z_s, z_e(0))`` against
@@ -217,7 +218,7 @@ def mage_errors(mage: MAGE, ds: nn.Module, model: MorphableModel, shape: Tensor,
 
     out: dict[str, dict[str, float]] = {}
     for kind, inp in inputs.items():
-        rows: dict[str, list[float]] = {"mage_mm": [], "expression_mm": [], "seconds": [], "refined_mm": [],
+        rows: dict[str, list[float]] = {"mage_mm": [], "expression_mm": [], "seconds": [], "input_mm": [], "refined_mm": [],
                                         "refined_expression_mm": [], "refine_seconds": []}
         if isinstance(inp, ForeignInput):
             region = model.regions[inp.region] if inp.region else slice(None)
@@ -232,6 +233,8 @@ def mage_errors(mage: MAGE, ds: nn.Module, model: MorphableModel, shape: Tensor,
             if stray_factor and in_faces is None:
                 pts = pts[~stray_points(pts, factor=stray_factor)]
             sizes.append(len(pts))
+            off = closest_point(truth[b].double().cpu().numpy(), tf, at_most(pts, 2000, seed))[3]
+            rows["input_mm"].append(float(np.sqrt(np.mean(off ** 2))) * 1000)
             t0 = time.perf_counter()
             z = mage.encode(pts, in_faces, cache=False)
             rows["seconds"].append(time.perf_counter() - t0)
