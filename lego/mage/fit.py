@@ -141,7 +141,8 @@ def refine_latent(ds: nn.Module, model: MorphableModel, z0: Tensor, points: Any,
 
     Raises:
         ValueError: negative steps, ``match_every < 1``, a ``z0`` that is not
-            ``(1, Z)``, points that are not a finite ``(P, 3)`` array with ``P >= 3``.
+            ``(1, Z)``, points that are not a finite ``(P, 3)`` array with ``P >= 3``,
+            a ``trim`` that is not a finite number >= 0.
     """
     p = _checked_refine_arguments(steps, match_every, max_points, trim, z0, points)
     z0 = z0.detach()
