@@ -133,6 +133,11 @@ def _loop2_real(v: np.ndarray, f: np.ndarray, rng: np.random.Generator) -> tuple
 def _marching(v: np.ndarray, f: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     import trimesh
 
+    try:
+        import skimage  # noqa: F401  (trimesh's marching cubes)
+    except ImportError as error:
+        raise ImportError("the marching-cubes input kind needs scikit-image: pip install 'lego[test]'") from error
+
     # A shell voxelization (the head is open at the neck): the surface comes back as a thin double wall,
     # each side about half a pitch off the true one, decimated to the template's size.
     grid = trimesh.Trimesh(v, f, process=False).voxelized(VOXEL_PITCH)
