@@ -192,7 +192,7 @@ def test_the_preset_option_loads_that_presets_shipped_dt(stylizer, faces, tmp_pa
     with pytest.raises(SystemExit):  # argparse: not a recipe at all
         main(args + ["--preset", "fields", "--out", str(tmp_path / "paper.obj")])
     assert "invalid choice" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="unknown preset 'fields': choose from auto, copy, hybrid, paper, tiny "
+    with pytest.raises(ValueError, match="unknown preset 'fields': choose from auto, copy, hybrid, oneshot, paper, tiny "
                                          "\\(the shipped styles come as tiny, copy, hybrid, auto\\)"):
         Stylizer(stylizer.model, stylizer.ds, stylizer.mage, preset="fields")
 
