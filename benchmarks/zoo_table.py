@@ -36,7 +36,7 @@ from lego.checkpoints import load_network
 from lego.distill import distill
 from lego.exemplar import Exemplar, exemplar_coefficients
 from lego.metrics import HELD_OUT_SEED, held_out_coefficients
-from lego.protocol import better_baseline, family_scores, leave_one_family_out, zoo_errors, zoo_faces
+from lego.protocol import better_baseline, family_scores, leave_one_family_out, style_left, zoo_errors, zoo_faces
 from lego.recipes import RECIPES
 from lego.style_zoo import FAMILIES, zoo_style
 from lego.transfers import SPLIT_SMOOTHING, TransferNetwork, make_transfer
@@ -80,8 +80,7 @@ def network_rows(head: str, *, fit: bool = True) -> dict:
                     face = model(beta, p)
                     truth = zoo_style(family, model, face, seed=0)
                     pred = net.deform_template(model, net.encode(beta, p))
-                rms = lambda d: d.square().sum(-1).mean(-1).sqrt()  # noqa: E731
-                row[kind] = (rms(pred - truth) / rms(truth - face)).tolist()
+                row[kind] = style_left(*(t.double().numpy() for t in (pred, truth, face))).tolist()
     return rows
 
 

@@ -29,8 +29,8 @@ from lego.morphable import MorphableModel
 from lego.style_zoo import FAMILIES, zoo_style
 from lego.transfers import Transfer
 
-__all__ = ["ZOO_SEEDS", "HeldOutChoice", "zoo_faces", "zoo_errors", "family_scores", "leave_one_family_out",
-           "better_baseline"]
+__all__ = ["ZOO_SEEDS", "HeldOutChoice", "zoo_faces", "style_left", "zoo_errors", "family_scores",
+           "leave_one_family_out", "better_baseline"]
 
 #: The styles drawn per family (``zoo_style``'s seeds).
 ZOO_SEEDS = (0, 1, 2)
@@ -62,8 +62,9 @@ def zoo_faces(model: MorphableModel, n: int = 10, seed: int = HELD_OUT_SEED + 1)
     return model(beta, torch.zeros_like(psi)), model(beta, psi)
 
 
-def _fractions(prediction: np.ndarray, truth: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """``(B,)`` per face, ``RMS(prediction - truth) / RMS(truth - face)`` over its vertices."""
+def style_left(prediction: np.ndarray, truth: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``(B,)`` per face of ``(B, N, 3)`` arrays, the fraction of the style left:
+    ``RMS(prediction - truth) / RMS(truth - face)`` over its vertices."""
     rms = lambda d: np.sqrt(np.square(d).sum(-1).mean(-1))  # noqa: E731
     return rms(prediction - truth) / rms(truth - faces)
 
@@ -104,7 +105,7 @@ def zoo_errors(model: MorphableModel, transfers: Mapping[str, TransferFactory], 
                 for kind, v in kinds.items():
                     x = v.double().numpy()
                     prediction = np.asarray(transfer.transfer(x), dtype=np.float64)
-                    row[kind].extend(_fractions(prediction, truths[kind], x).tolist())
+                    row[kind].extend(style_left(prediction, truths[kind], x).tolist())
     return out
 
 

@@ -170,17 +170,24 @@ def test_finetune_command(tmp_path, capsys):
     assert "not a lego checkpoint" in capsys.readouterr().err
 
 
-def test_finetune_command_on_a_user_pair_writes_into_the_working_folder(tmp_path, capsys, monkeypatch):
-    from lego.assets import head_files, load_model
-    from lego.checkpoints import load_dt, load_network
+def _user_pair_in_the_working_folder(tmp_path, monkeypatch, style: str) -> None:
+    """The tiny head's ``style`` pair saved as ``me.obj`` and ``me_STYLE.obj``, and ``tmp_path`` the working folder."""
+    from lego.assets import load_model
     from lego.exemplar import make_exemplar
     from lego.mesh import save_mesh
 
     head = load_model("tiny")
-    ex = make_exemplar(head, "ogre")
+    ex = make_exemplar(head, style)
     save_mesh(tmp_path / "me.obj", ex.source.numpy(), head.faces.numpy())
-    save_mesh(tmp_path / "me_ogre.obj", ex.target.numpy(), head.faces.numpy())
+    save_mesh(tmp_path / f"me_{style}.obj", ex.target.numpy(), head.faces.numpy())
     monkeypatch.chdir(tmp_path)
+
+
+def test_finetune_command_on_a_user_pair_writes_into_the_working_folder(tmp_path, capsys, monkeypatch):
+    from lego.assets import head_files
+    from lego.checkpoints import load_dt, load_network
+
+    _user_pair_in_the_working_folder(tmp_path, monkeypatch, "ogre")
     assert main(["finetune", "--exemplar", "me.obj", "me_ogre.obj", "--preset", "tiny", "--steps", "2", "--image-size", "48"]) == 0
     printed = capsys.readouterr().out
     # No procedural ground truth for a user's pair: only where the checkpoint went.
@@ -191,17 +198,11 @@ def test_finetune_command_on_a_user_pair_writes_into_the_working_folder(tmp_path
 
 def test_finetune_without_a_preset_runs_the_one_shot_default(tmp_path, capsys, monkeypatch):
     """No flag but the pair: the oneshot recipe (the split, chosen on the style zoo), from that pair alone."""
-    from lego.assets import head_files, load_model
+    from lego.assets import head_files
     from lego.checkpoints import load_dt, load_network
     from lego.distill import DistillConfig
-    from lego.exemplar import make_exemplar
-    from lego.mesh import save_mesh
 
-    head = load_model("tiny")
-    ex = make_exemplar(head, "elf")
-    save_mesh(tmp_path / "me.obj", ex.source.numpy(), head.faces.numpy())
-    save_mesh(tmp_path / "me_elf.obj", ex.target.numpy(), head.faces.numpy())
-    monkeypatch.chdir(tmp_path)
+    _user_pair_in_the_working_folder(tmp_path, monkeypatch, "elf")
     assert main(["finetune", "--exemplar", "me.obj", "me_elf.obj", "--steps", "2", "--fit-steps", "2",
                  "--pool", "4"]) == 0
     assert "dt_me_elf_oneshot.pt" in capsys.readouterr().out

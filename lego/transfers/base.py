@@ -18,7 +18,7 @@ import torch
 from lego.morphable import MorphableModel
 from lego.nets import SurfaceDeformationNetwork
 
-__all__ = ["ArrayT", "Transfer", "TransferNetwork", "as_f64"]
+__all__ = ["ArrayT", "Transfer", "TransferNetwork", "as_f64", "template_pair", "same_type"]
 
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
@@ -36,6 +36,28 @@ def as_f64(x: np.ndarray | torch.Tensor, name: str) -> np.ndarray:
         raise ValueError(f"{name} has {len(bad)} NaN or infinite coordinates, the first at index {first}")
     return x
 
+
+
+def template_pair(model: MorphableModel, source: np.ndarray | torch.Tensor,
+                  target: np.ndarray | torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """The exemplar pair as two float64 ``(N, 3)`` arrays, meters, checked to be in ``model``'s template topology.
+
+    Raises:
+        ValueError: NaN or infinite coordinates, or meshes that are not ``(N, 3)`` with the template's ``N``.
+    """
+    src, tgt = as_f64(source, "source"), as_f64(target, "target")
+    n = model.v_template.shape[0]
+    if src.shape != (n, 3) or tgt.shape != (n, 3):
+        raise ValueError(f"the exemplar pair must be two ({n}, 3) meshes in the model's template topology, "
+                         f"got {src.shape} and {tgt.shape}")
+    return src, tgt
+
+
+def same_type(out: np.ndarray, like: ArrayT) -> ArrayT:
+    """``out`` as ``like`` came: a torch tensor of its dtype and device, or the numpy array itself."""
+    if isinstance(like, torch.Tensor):
+        return torch.as_tensor(out, dtype=like.dtype, device=like.device)
+    return out
 
 
 class Transfer:

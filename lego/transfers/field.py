@@ -20,7 +20,7 @@ from scipy.linalg import cho_factor, cho_solve
 
 from lego.morphable import MorphableModel
 from lego.styles import Anchors
-from lego.transfers.base import ArrayT, Transfer, as_f64
+from lego.transfers.base import ArrayT, Transfer, as_f64, same_type, template_pair
 
 __all__ = ["FIELD_SETTINGS", "FieldSettings", "LandmarkField", "sharing_designs"]
 
@@ -93,11 +93,7 @@ class LandmarkField(Transfer):
 
     def __init__(self, model: MorphableModel, source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor,
                  *, width: float = 0.3, grid: float = 0.5, ridge: float = 1e-2, grid_points: int = 3) -> None:
-        src, tgt = as_f64(source, "source"), as_f64(target, "target")
-        n = model.v_template.shape[0]
-        if src.shape != (n, 3) or tgt.shape != (n, 3):
-            raise ValueError(f"the exemplar pair must be two ({n}, 3) meshes in the model's template topology, "
-                             f"got {src.shape} and {tgt.shape}")
+        src, tgt = template_pair(model, source, target)
         if not width > 0 or not ridge > 0 or not grid >= 0:
             raise ValueError(f"width and ridge must be > 0 and grid >= 0, got {width}, {ridge}, {grid}")
         if isinstance(grid_points, bool) or not isinstance(grid_points, int) or grid_points < 1 or grid_points % 2 == 0:
@@ -155,7 +151,6 @@ class LandmarkField(Transfer):
 
     def displacement(self, verts: ArrayT) -> ArrayT:
         """The style's displacement on ``(N, 3)`` or ``(B, N, 3)`` faces in template topology, meters, same type."""
-        as_tensor = isinstance(verts, torch.Tensor)
         v = as_f64(verts, "face")
         if v.shape[-2:] != self.residual.shape:
             raise ValueError(f"the face must be in the exemplar's topology {self.residual.shape}, got {v.shape}")
@@ -163,9 +158,7 @@ class LandmarkField(Transfer):
         for i, face in enumerate(v.reshape(-1, *self.residual.shape)):
             landmarks, unit = _landmarks(self.model, torch.as_tensor(face))
             out.reshape(-1, *self.residual.shape)[i] = self._field(face, landmarks, unit) + self.residual
-        if as_tensor:
-            return torch.as_tensor(out, dtype=verts.dtype, device=verts.device)
-        return out
+        return same_type(out, verts)
 
     @classmethod
     def of(cls, model: MorphableModel, pair: Any, **settings: Any) -> LandmarkField:

@@ -10,7 +10,7 @@ import scipy.sparse as sp
 import torch
 
 from lego.morphable import MorphableModel
-from lego.transfers.base import ArrayT, Transfer, as_f64
+from lego.transfers.base import ArrayT, Transfer, as_f64, same_type
 from lego.transfers.deformation import DeformationTransfer, frames
 from lego.transfers.field import LandmarkField
 
@@ -81,9 +81,7 @@ class HybridTransfer(Transfer):
         if v.shape[-2:] != self.weight.shape[:1] + (3,):
             raise ValueError(f"the face must be in the exemplar's topology ({len(self.weight)}, 3), got {v.shape}")
         out = self.weight * (v + self.field.displacement(v)) + (1.0 - self.weight) * self.dt.transfer(v)
-        if isinstance(verts, torch.Tensor):
-            return torch.as_tensor(out, dtype=verts.dtype, device=verts.device)
-        return out
+        return same_type(out, verts)
 
     def displacement(self, verts: ArrayT) -> ArrayT:
         """``transfer(verts) - verts``: the style's displacement on those faces, meters, same type."""

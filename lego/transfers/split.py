@@ -30,7 +30,7 @@ from scipy.sparse.linalg import factorized
 
 from lego.morphable import MorphableModel
 from lego.styles import Anchors
-from lego.transfers.base import ArrayT, Transfer, as_f64
+from lego.transfers.base import ArrayT, Transfer, as_f64, same_type, template_pair
 from lego.transfers.deformation import DeformationTransfer
 
 __all__ = ["SPLIT_SMOOTHING", "SplitTransfer"]
@@ -61,11 +61,7 @@ class SplitTransfer(Transfer):
 
     def __init__(self, model: MorphableModel, source: np.ndarray | torch.Tensor, target: np.ndarray | torch.Tensor,
                  *, smoothing: float = SPLIT_SMOOTHING) -> None:
-        src, tgt = as_f64(source, "source"), as_f64(target, "target")
-        n = model.v_template.shape[0]
-        if src.shape != (n, 3) or tgt.shape != (n, 3):
-            raise ValueError(f"the exemplar pair must be two ({n}, 3) meshes in the model's template topology, "
-                             f"got {src.shape} and {tgt.shape}")
+        src, tgt = template_pair(model, source, target)
         if isinstance(smoothing, bool) or not (isinstance(smoothing, (int, float)) and math.isfinite(smoothing)
                                                 and smoothing > 0):
             raise ValueError(f"smoothing must be a finite number of eye distances > 0, got {smoothing!r}")
@@ -85,10 +81,7 @@ class SplitTransfer(Transfer):
         v = as_f64(verts, "face")
         if v.shape[-2:] != self.detail.shape:
             raise ValueError(f"the face must be in the exemplar's topology {self.detail.shape}, got {v.shape}")
-        out = self.dt.transfer(v) + self.detail
-        if isinstance(verts, torch.Tensor):
-            return torch.as_tensor(out, dtype=verts.dtype, device=verts.device)
-        return out
+        return same_type(self.dt.transfer(v) + self.detail, verts)
 
     def displacement(self, verts: ArrayT) -> ArrayT:
         """``transfer(verts) - verts``: the style's displacement on those faces, meters, same type."""
